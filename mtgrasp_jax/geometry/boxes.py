@@ -1,0 +1,109 @@
+"""Axis-aligned boxes.
+
+Convention (the one definition): a box is ``(x1, y1, x2, y2)`` in continuous, 0-based pixel
+coordinates of the image it belongs to, ``x`` to the right, ``y`` down; width ``x2 - x1`` and
+height ``y2 - y1`` (no "+1"). VMRD's 1-based inclusive XML boxes are converted on reading by
+subtracting 1 from every coordinate (``data/vmrd.py``).
+
+Every function takes ``xp`` (``numpy`` or ``jax.numpy``) and works on arbitrary leading batch
+dimensions.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+# Faster R-CNN's clamp on the predicted log-size deltas before exp().
+BBOX_XFORM_CLIP = math.log(1000.0 / 16.0)
+
+
+def area(boxes, xp=np):
+    """boxes: (..., 4) -> (...,) area, zero for inverted boxes."""
+    w = xp.maximum(boxes[..., 2] - boxes[..., 0], 0.0)
+    h = xp.maximum(boxes[..., 3] - boxes[..., 1], 0.0)
+    return w * h
+
+
+def pairwise_iou(boxes_a, boxes_b, valid_a=None, valid_b=None, xp=np):
+    """IoU of every box in ``boxes_a`` with every box in ``boxes_b``.
+
+    Args:
+      boxes_a: (..., N, 4) x1y1x2y2. boxes_b: (..., M, 4).
+      valid_a: optional (..., N) bool; valid_b: optional (..., M) bool. Pairs involving an
+        invalid (padding) box get IoU 0 (not -1), so ``max`` over them is still well defined.
+    Returns:
+      (..., N, M) float IoU; 0 where the union is empty.
+    """
+    a = boxes_a[..., :, None, :]
+    b = boxes_b[..., None, :, :]
+    iw = xp.maximum(xp.minimum(a[..., 2], b[..., 2]) - xp.maximum(a[..., 0], b[..., 0]), 0.0)
+    ih = xp.maximum(xp.minimum(a[..., 3], b[..., 3]) - xp.maximum(a[..., 1], b[..., 1]), 0.0)
+    inter = iw * ih
+    union = area(boxes_a, xp)[..., :, None] + area(boxes_b, xp)[..., None, :] - inter
+    iou = xp.where(union > 0, inter / xp.where(union > 0, union, 1.0), 0.0)
+    if valid_a is not None:
+        iou = xp.where(valid_a[..., :, None], iou, 0.0)
+    if valid_b is not None:
+        iou = xp.where(valid_b[..., None, :], iou, 0.0)
+    return iou
+
+
+def _centre_size(boxes):
+    w = boxes[..., 2] - boxes[..., 0]
+    h = boxes[..., 3] - boxes[..., 1]
+    return boxes[..., 0] + 0.5 * w, boxes[..., 1] + 0.5 * h, w, h
+
+
+def encode(boxes, anchors, stds=(1.0, 1.0, 1.0, 1.0), xp=np):
+    """Faster R-CNN regression targets of ``boxes`` relative to ``anchors``.
+
+    ``dx = (x - xa) / wa / sx``, ``dy = (y - ya) / ha / sy``, ``dw = log(w / wa) / sw``,
+    ``dh = log(h / ha) / sh`` with centres (x, y) and sizes (w, h) and ``stds = (sx, sy, sw, sh)``.
+
+    Args: boxes, anchors: (..., 4) x1y1x2y2 (broadcastable). Returns (..., 4) deltas.
+    Degenerate sizes are floored at 1e-6 so that padded slots give finite (ignored) targets.
+    """
+    x, y, w, h = _centre_size(boxes)
+    xa, ya, wa, ha = _centre_size(anchors)
+    wa = xp.maximum(wa, 1e-6)
+    ha = xp.maximum(ha, 1e-6)
+    d = xp.stack(
+        [(x - xa) / wa, (y - ya) / ha,
+         xp.log(xp.maximum(w, 1e-6) / wa), xp.log(xp.maximum(h, 1e-6) / ha)], axis=-1)
+    return d / xp.asarray(stds, dtype=d.dtype)
+
+
+def decode(deltas, anchors, stds=(1.0, 1.0, 1.0, 1.0), clip=BBOX_XFORM_CLIP, xp=np):
+    """Inverse of :func:`encode`; dw, dh are clamped to ``clip`` before ``exp``.
+
+    Args: deltas: (..., 4); anchors: (..., 4) x1y1x2y2 (broadcastable). Returns (..., 4) x1y1x2y2.
+    """
+    d = deltas * xp.asarray(stds, dtype=deltas.dtype)
+    xa, ya, wa, ha = _centre_size(anchors)
+    x = d[..., 0] * wa + xa
+    y = d[..., 1] * ha + ya
+    w = xp.exp(xp.minimum(d[..., 2], clip)) * wa
+    h = xp.exp(xp.minimum(d[..., 3], clip)) * ha
+    return xp.stack([x - 0.5 * w, y - 0.5 * h, x + 0.5 * w, y + 0.5 * h], axis=-1)
+
+
+def clip_to_image(boxes, height, width, xp=np):
+    """Clip x1y1x2y2 boxes (..., 4) to ``[0, width] x [0, height]``.
+
+    ``height``/``width`` may be scalars or arrays broadcastable to ``boxes[..., 0]`` (e.g. the
+    valid image size per batch element inside a padded canvas).
+    """
+    x1 = xp.clip(boxes[..., 0], 0.0, width)
+    y1 = xp.clip(boxes[..., 1], 0.0, height)
+    x2 = xp.clip(boxes[..., 2], 0.0, width)
+    y2 = xp.clip(boxes[..., 3], 0.0, height)
+    return xp.stack([x1, y1, x2, y2], axis=-1)
+
+
+def union_box(boxes_a, boxes_b, xp=np):
+    """Smallest box containing both: (..., 4), (..., 4) -> (..., 4)."""
+    return xp.concatenate(
+        [xp.minimum(boxes_a[..., :2], boxes_b[..., :2]),
+         xp.maximum(boxes_a[..., 2:], boxes_b[..., 2:])], axis=-1)

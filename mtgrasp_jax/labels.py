@@ -1,0 +1,38 @@
+"""Label conventions: the VMRD object classes and the relation class ids.
+
+This module is the one definition of both; everything else imports it. NumPy-free and JAX-free.
+
+Object classes: index 0 is ``__background__``; VMRD's 31 classes follow in the order of the
+authors' code (SPEC section 2). A config may replace the list (``data.classes``), e.g. for the
+built-in synthetic scenes, which use their own shape classes.
+
+Relation ids, for an ordered pair (o1, o2) of objects:
+
+* ``PARENT`` (0): o1 is the parent of o2, i.e. o2 lies on top of o1 (o2 must be removed first);
+* ``CHILD`` (1): o1 is the child of o2, i.e. o1 lies on top of o2 (o1 can go before o2);
+* ``NONE`` (2): no manipulation relationship.
+
+The label of (o2, o1) is the mirror of the label of (o1, o2): PARENT <-> CHILD, NONE <-> NONE.
+"""
+
+BACKGROUND = "__background__"
+
+VMRD_CLASSES: tuple[str, ...] = (
+    BACKGROUND,
+    "box", "banana", "notebook", "screwdriver", "toothpaste", "apple", "stapler",
+    "mobile phone", "bottle", "pen", "mouse", "umbrella", "remote controller", "cans",
+    "tape", "knife", "wrench", "cup", "charger", "badminton", "wallet", "wrist developer",
+    "glasses", "pliers", "headset", "toothbrush", "card", "paper", "towel", "shaver", "watch",
+)
+assert len(VMRD_CLASSES) == 32
+
+PARENT = 0
+CHILD = 1
+NONE = 2
+NUM_RELATIONS = 3
+RELATION_NAMES: tuple[str, ...] = ("parent", "child", "none")
+
+
+def mirror_relation(rel: int) -> int:
+    """The label of (o2, o1) given the label of (o1, o2)."""
+    return {PARENT: CHILD, CHILD: PARENT, NONE: NONE}[int(rel)]
