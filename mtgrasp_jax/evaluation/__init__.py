@@ -1,0 +1,21 @@
+"""Evaluation: detection AP, mAP with grasp, relationship metrics, reports (SPEC section 4).
+
+Main entry: ``evaluate_predictions(records, predictions, class_names, ...)`` on
+``{image_id: ImagePrediction}``; ``predictions.load_predictions`` reads the JSON form.
+"""
+
+from mtgrasp_jax.evaluation.metrics import evaluate_predictions
+from mtgrasp_jax.evaluation.predictions import (
+    ImagePrediction,
+    PredictionFormatError,
+    load_predictions,
+    save_predictions,
+)
+
+__all__ = [
+    "ImagePrediction",
+    "PredictionFormatError",
+    "evaluate_predictions",
+    "load_predictions",
+    "save_predictions",
+]

@@ -1,0 +1,55 @@
+"""The embedded default: the built-in synthetic scenes and a small backbone that trains on a CPU.
+
+python train.py --config=configs/synthetic.py --workdir=runs/synthetic
+The scenes are generated on first use into data.root (default: cache/synthetic_default).
+"""
+
+from mtgrasp_jax.defaults import paper_config
+
+
+def get_config():
+    c = paper_config()
+    d = c.data
+    d.dataset = "synthetic"
+    d.classes = "synthetic"
+    d.root = "cache/synthetic_default"
+    d.short_side = 320
+    d.max_size = 320
+    d.canvas = (320, 320)
+    d.max_objects = 8
+    d.max_grasps = 64
+    d.num_workers = 0
+
+    m = c.model
+    b = m.backbone
+    b.depth = "tiny"
+    b.style = "torchvision"
+    b.stage_sizes = (1, 1, 1)
+    b.base_width = 32
+    b.frozen_stages = ()
+    b.conv5_blocks = 1
+    m.rpn.hidden = 128
+    m.rpn.scales = (4, 8, 16)
+    m.rpn.ratios = (0.5, 1.0, 2.0)
+    m.rpn.pre_nms_train = 2000
+    m.rpn.post_nms_train = 256
+    m.rpn.pre_nms_test = 1000
+    m.rpn.post_nms_test = 100
+    m.roi.batch_per_image = 64
+    m.grasp.head_width = 64
+    m.grasp.anchor_size = 12.0
+    m.relation.max_objects = 6
+    m.relation.hidden = (256, 256)
+    m.relation.online_after_steps = 1500
+    m.test.max_detections = 20
+
+    t = c.train
+    t.batch_size = 4
+    t.num_steps = 3000
+    t.lr = 0.02
+    t.lr_step = 2000
+    t.warmup_steps = 100
+    t.grad_clip = 10.0
+    t.checkpoint_every = 250
+    t.log_every = 10
+    return c

@@ -1,0 +1,14 @@
+"""The paper's high-resolution setting: short side 800 (canvas 816x1072).
+
+Other anchor sizes by override: --config.model.grasp.anchor_size=24
+"""
+
+from mtgrasp_jax.defaults import paper_config
+
+
+def get_config():
+    c = paper_config()
+    c.data.short_side = 800
+    c.data.max_size = 1334
+    c.data.canvas = (816, 1072)
+    return c

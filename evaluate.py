@@ -1,0 +1,95 @@
+"""Score saved predictions on a VMRD-layout split (SPEC section 4); the logic is in
+``mtgrasp_jax/evaluation``.
+
+    python evaluate.py --predictions preds.json --data-root PATH [--split test]
+        [--classes vmrd|synthetic] [--relation-score-threshold 0.5] [--reference-gt-counting]
+        [--out metrics.json]
+
+The prediction JSON format is documented in ``mtgrasp_jax/evaluation/predictions.py``. Prints
+Tables I and II and writes the metrics JSON (default: ``metrics.json`` beside the predictions).
+Exit status: 0 on success, 2 for bad arguments or malformed input (the message names the file,
+the image and the field).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--predictions", required=True, help="prediction JSON to score")
+    p.add_argument("--data-root", required=True, help="VMRD-layout dataset root")
+    p.add_argument("--split", default="test", help="ImageSets/Main/<split>.txt (default test)")
+    p.add_argument("--classes", choices=("vmrd", "synthetic"), default="vmrd",
+                   help="class list (default vmrd)")
+    p.add_argument("--relation-score-threshold", type=float, default=0.5,
+                   help="relationship metrics use detections with score > this (default 0.5)")
+    p.add_argument("--reference-gt-counting", action="store_true",
+                   help="mAP with grasp: count a class's GT only in images with a detection of "
+                        "that class (the authors' code)")
+    p.add_argument("--out", default=None,
+                   help="metrics JSON path (default: metrics.json beside --predictions)")
+    return p
+
+
+def class_list(name: str) -> tuple[str, ...]:
+    if name == "synthetic":
+        from mtgrasp_jax.data.synthetic import SYNTHETIC_CLASSES
+
+        return tuple(SYNTHETIC_CLASSES)
+    from mtgrasp_jax.labels import VMRD_CLASSES
+
+    return VMRD_CLASSES
+
+
+def read_records(data_root: str, split: str, classes):
+    from mtgrasp_jax.data.vmrd import VMRDReader
+
+    return VMRDReader(data_root, classes=classes).read_split(split)
+
+
+def score_predictions(args) -> int:
+    from mtgrasp_jax.evaluation.predictions import PredictionFormatError
+    from mtgrasp_jax.evaluation.report import (
+        evaluate_prediction_file,
+        format_report,
+        write_json_atomic,
+    )
+
+    classes = class_list(args.classes)
+    try:
+        records = read_records(args.data_root, args.split, classes)
+    except (OSError, ValueError) as e:
+        print(f"error: {args.data_root} ({args.split}): {e}", file=sys.stderr)
+        return 2
+    try:
+        metrics = evaluate_prediction_file(
+            args.predictions, records, classes, args.relation_score_threshold,
+            args.reference_gt_counting)
+    except PredictionFormatError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    metrics["predictions"] = os.path.abspath(args.predictions)
+    metrics["data_root"] = os.path.abspath(args.data_root)
+    metrics["split"] = args.split
+    metrics["classes"] = args.classes
+    out = args.out or os.path.join(os.path.dirname(os.path.abspath(args.predictions)),
+                                   "metrics.json")
+    print(format_report(metrics, setting=os.path.basename(args.predictions)))
+    write_json_atomic(out, metrics)
+    print(f"\nwrote {out}")
+    return 0
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    # One mode for now: score a saved prediction file. (A model-inference mode branches here.)
+    return score_predictions(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,112 @@
+"""The paper's defaults (SPEC section 3) as one ml_collections ConfigDict.
+
+``configs/*.py`` start from :func:`paper_config` and override what their experiment changes;
+dotted command-line overrides (``--config.train.lr=0.002``) work on every field.
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+
+def paper_config() -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.seed = 0
+
+    c.data = d = ml_collections.ConfigDict()
+    d.dataset = "vmrd"              # "vmrd" (a local copy at data.root) or "synthetic"
+    d.root = ""                     # VMRD root; for synthetic, the cache dir ("" = default)
+    d.classes = "vmrd"              # "vmrd" or "synthetic": the class list
+    d.train_split = "trainval"
+    d.test_split = "test"
+    d.short_side = 600
+    d.max_size = 1000
+    d.canvas = (608, 800)           # fixed (H, W), a multiple of 16; images always fit into it
+    d.max_objects = 20
+    d.max_grasps = 100
+    d.augment_flip = True
+    d.augment_rot90 = True
+    d.augment_photometric = True
+    d.num_workers = 2
+    d.strict = True
+    d.synthetic = s = ml_collections.ConfigDict()
+    s.num_train = 3000
+    s.num_test = 300
+    s.image_size = (320, 320)
+    s.min_objects = 2
+    s.max_objects = 5
+    s.seed = 0
+
+    c.model = m = ml_collections.ConfigDict()
+    m.dtype = "float32"
+    m.backbone_weights = ""         # a file from `python -m mtgrasp_jax.weights convert`
+    m.backbone = b = ml_collections.ConfigDict()
+    b.depth = 101
+    b.style = "caffe"
+    b.frozen_stages = ("stem", "layer1")
+    b.stage_sizes = ()              # only for custom small backbones
+    b.base_width = 64
+    b.conv5_blocks = 3
+    m.rpn = r = ml_collections.ConfigDict()
+    r.base_size = 16
+    r.scales = (8, 16, 32)
+    r.ratios = (0.33, 0.5, 1.0, 2.0, 3.0)
+    r.hidden = 512
+    r.positive_iou = 0.7
+    r.negative_iou = 0.3
+    r.batch_per_image = 256
+    r.fg_fraction = 0.5
+    r.pre_nms_train = 12000
+    r.post_nms_train = 2000
+    r.pre_nms_test = 6000
+    r.post_nms_test = 300
+    r.nms_iou = 0.7
+    r.min_size = 1.0
+    m.roi = o = ml_collections.ConfigDict()
+    o.pool_size = 7
+    o.sampling_ratio = 2
+    o.aligned = False
+    o.batch_per_image = 256
+    o.fg_fraction = 0.25
+    o.fg_iou = 0.5
+    o.bg_iou_hi = 0.5
+    o.bg_iou_lo = 0.0
+    o.box_stds = (0.1, 0.1, 0.2, 0.2)
+    m.grasp = g = ml_collections.ConfigDict()
+    g.k = 4
+    g.anchor_size = 12.0
+    g.std = 0.4
+    g.neg_ratio = 3
+    g.head_width = 256
+    g.top_n = 3
+    m.relation = rel = ml_collections.ConfigDict()
+    rel.max_objects = 10            # relation slots (pairs: D(D-1)); VMRD has <= 5 objects
+    rel.hidden = (2048, 2048)
+    rel.online_after_steps = 2500   # from this step on, also train on pairs of own detections
+    rel.score_threshold = 0.5
+    m.test = t = ml_collections.ConfigDict()
+    t.nms_iou = 0.3
+    t.score_threshold = 0.01
+    t.max_detections = 100
+
+    c.loss = lo = ml_collections.ConfigDict()
+    lo.grasp_weight = 1.0           # lambda
+    lo.relation_weight = 1.0        # beta
+    lo.rpn_box_beta = 1.0 / 9.0     # smooth-L1 beta (sigma 3), as Faster R-CNN's RPN
+    lo.rcnn_box_beta = 1.0
+
+    c.train = tr = ml_collections.ConfigDict()
+    tr.batch_size = 2
+    tr.num_steps = 60000
+    tr.lr = 1e-3
+    tr.momentum = 0.9
+    tr.weight_decay = 5e-4
+    tr.lr_step = 20000              # divide the lr by 10 every lr_step steps
+    tr.lr_gamma = 0.1
+    tr.warmup_steps = 0
+    tr.grad_clip = 0.0              # 0: off
+    tr.checkpoint_every = 2000
+    tr.keep_checkpoints = 3
+    tr.log_every = 20
+    tr.max_minutes = 0.0            # 0: no wall-clock limit; else stop (and save) after it
+    return c

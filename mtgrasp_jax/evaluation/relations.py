@@ -1,0 +1,120 @@
+"""Relationship metrics (paper Table II): Obj. Rec., Obj. Prec., Image Acc.
+
+Per image (SPEC section 4):
+
+1. keep the detections with score strictly above ``score_threshold``;
+2. visit them by score, descending (stable: ties keep detection order); each takes the unmatched
+   same-class GT object with the highest IoU, if that IoU is > 0.5 (one-to-one matching);
+3. for every unordered pair {a, b} of kept detections: TP if both are matched and the predicted
+   label of the ordered pair (a, b) equals the GT label of the ordered pair (matched(a),
+   matched(b)); else FP. Both matrices are mirrored, so the direction chosen does not matter;
+4. ``n_gt = N (N - 1) / 2`` for N GT objects.
+
+Over the split: ``obj_recall = sum tp / sum n_gt``, ``obj_precision = sum tp / sum (tp + fp)``,
+``image_acc`` = share of images with ``fp == 0 and tp == n_gt``. Undefined ratios (a zero
+denominator: no GT pairs at all, no detected pairs at all, no images) are reported as 0.0.
+All in percent.
+
+Consequences worth knowing: an image with fewer than two kept detections has tp = fp = 0, so
+it is accurate only if it has fewer than two GT objects; an image with a single GT object is
+accurate exactly when fewer than two detections are kept.
+
+``image_acc_by_count``: ``{"N": [correct, total]}`` keyed by the exact number N of GT objects
+(a decimal string), for every N that occurs in the split, plus always "2", "3", "4" and "5" (the
+paper's columns, ``[0, 0]`` when absent); keys sorted numerically.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from mtgrasp_jax.data.record import SceneRecord
+from mtgrasp_jax.evaluation.predictions import ImagePrediction
+from mtgrasp_jax.geometry.boxes import pairwise_iou
+
+IOU_THRESHOLD = 0.5
+PAPER_COUNTS = (2, 3, 4, 5)
+
+
+def match_detections(pred_boxes, pred_classes, gt_boxes, gt_classes,
+                     iou_threshold: float = IOU_THRESHOLD) -> np.ndarray:
+    """Greedy one-to-one matching in the given detection order.
+
+    Each detection in turn takes the not-yet-matched GT of its class with the highest IoU,
+    when that IoU is > ``iou_threshold``. Returns (D,) int64: the GT index, or -1.
+    """
+    pred_boxes = np.asarray(pred_boxes, np.float64).reshape(-1, 4)
+    gt_boxes = np.asarray(gt_boxes, np.float64).reshape(-1, 4)
+    pred_classes = np.asarray(pred_classes).reshape(-1)
+    gt_classes = np.asarray(gt_classes).reshape(-1)
+    out = np.full(len(pred_boxes), -1, np.int64)
+    if len(pred_boxes) == 0 or len(gt_boxes) == 0:
+        return out
+    iou = pairwise_iou(pred_boxes, gt_boxes)
+    iou = np.where(pred_classes[:, None] == gt_classes[None, :], iou, -1.0)
+    taken = np.zeros(len(gt_boxes), bool)
+    for d in range(len(pred_boxes)):
+        row = np.where(taken, -1.0, iou[d])
+        j = int(np.argmax(row))
+        if row[j] > iou_threshold:
+            out[d] = j
+            taken[j] = True
+    return out
+
+
+def image_relation_counts(record: SceneRecord, prediction: ImagePrediction | None,
+                          score_threshold: float = 0.5) -> tuple[int, int, int]:
+    """``(tp, fp, n_gt)`` of one image (module docstring)."""
+    n = record.num_objects
+    n_gt = n * (n - 1) // 2
+    if prediction is None or prediction.num_detections == 0:
+        return 0, 0, n_gt
+    keep = np.nonzero(prediction.scores > score_threshold)[0]
+    keep = keep[np.argsort(-prediction.scores[keep], kind="stable")]
+    match = match_detections(prediction.boxes[keep], prediction.classes[keep],
+                             record.boxes, record.classes)
+    gt_rel = np.asarray(record.relations)
+    tp = fp = 0
+    for a in range(len(keep)):
+        for b in range(a + 1, len(keep)):
+            ma, mb = match[a], match[b]
+            if ma >= 0 and mb >= 0 and prediction.relations[keep[a], keep[b]] == gt_rel[ma, mb]:
+                tp += 1
+            else:
+                fp += 1
+    return tp, fp, n_gt
+
+
+def relation_metrics(records: Sequence[SceneRecord],
+                     predictions: Mapping[str, ImagePrediction],
+                     score_threshold: float = 0.5) -> dict:
+    """Split-level relationship metrics.
+
+    Returns ``obj_recall``, ``obj_precision``, ``image_acc`` (percent), ``image_acc_by_count``,
+    and the raw sums ``rel_tp``, ``rel_fp``, ``rel_num_gt_pairs``, ``num_accurate_images``.
+    """
+    tp_sum = fp_sum = gt_sum = accurate = 0
+    by_count: dict[int, list[int]] = {c: [0, 0] for c in PAPER_COUNTS}
+    for rec in records:
+        tp, fp, n_gt = image_relation_counts(rec, predictions.get(rec.image_id), score_threshold)
+        ok = fp == 0 and tp == n_gt
+        tp_sum += tp
+        fp_sum += fp
+        gt_sum += n_gt
+        accurate += ok
+        slot = by_count.setdefault(rec.num_objects, [0, 0])
+        slot[0] += int(ok)
+        slot[1] += 1
+    ratio = lambda a, b: 100.0 * a / b if b > 0 else 0.0
+    return {
+        "obj_recall": ratio(tp_sum, gt_sum),
+        "obj_precision": ratio(tp_sum, tp_sum + fp_sum),
+        "image_acc": ratio(accurate, len(records)),
+        "image_acc_by_count": {str(c): by_count[c] for c in sorted(by_count)},
+        "rel_tp": tp_sum,
+        "rel_fp": fp_sum,
+        "rel_num_gt_pairs": gt_sum,
+        "num_accurate_images": accurate,
+    }

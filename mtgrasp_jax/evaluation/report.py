@@ -1,0 +1,122 @@
+"""Tables laid out like the paper's Tables I and II, atomic JSON writing, and scoring a file.
+
+``format_table_i`` / ``format_table_ii`` / ``format_per_class`` take the dict returned by
+``metrics.evaluate_predictions`` (percentages) and return plain-text tables.
+``evaluate_prediction_file`` is what ``evaluate.py`` runs: read a split, read and validate a
+prediction JSON (``predictions.py``), evaluate.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Sequence
+
+from mtgrasp_jax.evaluation.metrics import evaluate_predictions
+from mtgrasp_jax.evaluation.predictions import ImagePrediction, load_predictions
+
+
+def write_json_atomic(path: str | os.PathLike, obj, indent: int = 2) -> None:
+    """Write ``obj`` as JSON to ``path``: a temp file in the same folder, fsync, ``os.replace``.
+
+    Readers never see a partial file; on failure the temp file is removed and ``path`` is left
+    as it was.
+    """
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp",
+                               dir=folder)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            json.dump(obj, f, indent=indent, sort_keys=False, allow_nan=False)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[str]], title: str) -> str:
+    cols = list(zip(header, *rows, strict=True))
+    widths = [max(len(c) for c in col) for col in cols]
+    fmt = lambda cells: " | ".join(
+        c.ljust(w) if k == 0 else c.rjust(w) for k, (c, w) in enumerate(zip(cells, widths,
+                                                                          strict=True)))
+    rule = "-+-".join("-" * w for w in widths)
+    return "\n".join([title, fmt(header), rule, *(fmt(r) for r in rows)])
+
+
+def _pct(v) -> str:
+    return "-" if v is None else f"{v:.1f}"
+
+
+def format_table_i(metrics: dict, setting: str = "this run") -> str:
+    """Paper Table I (perception): mAP with grasp, plus detection mAP (VOC07 and all points).
+
+    A ``"fps"`` entry in ``metrics``, when present, fills the speed column.
+    """
+    header = ["Setting", "mAP with grasp (%)", "det. mAP VOC07 (%)", "det. mAP all-pts (%)",
+              "Speed (FPS)"]
+    fps = metrics.get("fps")
+    row = [setting, _pct(metrics["map_with_grasp"]), _pct(metrics["det_map_voc07"]),
+           _pct(metrics["det_map_all_points"]), "-" if fps is None else f"{fps:.1f}"]
+    return _table(header, [row], "Table I: perception")
+
+
+def format_table_ii(metrics: dict, setting: str = "this run") -> str:
+    """Paper Table II (reasoning): Obj. Rec., Obj. Prec., Image Acc. total and per object count."""
+    counts = sorted(metrics["image_acc_by_count"], key=int)
+    header = ["Setting", "Obj. Rec. (%)", "Obj. Prec. (%)", "Image Acc. (%)",
+              *(f"{c} obj." for c in counts)]
+    by = metrics["image_acc_by_count"]
+    row = [setting, _pct(metrics["obj_recall"]), _pct(metrics["obj_precision"]),
+           _pct(metrics["image_acc"]), *(f"{by[c][0]}/{by[c][1]}" for c in counts)]
+    return _table(header, [row], "Table II: reasoning (Image Acc. per object count: "
+                                 "correct/total)")
+
+
+def format_per_class(metrics: dict) -> str:
+    """Per-class AP table (classes with GT or detections only)."""
+    rows = []
+    for name, e in metrics["per_class"].items():
+        if e["num_gt"] == 0 and e["num_det"] == 0:
+            continue
+        rows.append([name, str(e["num_gt"]), str(e["num_det"]), _pct(e["ap_voc07"]),
+                     _pct(e["ap_all_points"]), _pct(e["ap_with_grasp"])])
+    return _table(["Class", "GT", "Det", "AP VOC07", "AP all-pts", "AP with grasp"], rows,
+                  "Per class (%)")
+
+
+def format_report(metrics: dict, setting: str = "this run", per_class: bool = True) -> str:
+    """Tables I, II (and the per-class table) separated by blank lines."""
+    parts = [format_table_i(metrics, setting), format_table_ii(metrics, setting)]
+    if per_class:
+        parts.append(format_per_class(metrics))
+    s = metrics.get("settings", {})
+    counting = ("reference (only images with a detection of the class)"
+                if s.get("reference_gt_counting") else "all images")
+    parts.append(f"{metrics['num_images']} images; relations on detections with score > "
+                 f"{s.get('relation_score_threshold', 0.5)}; GT counted for mAP with grasp in: "
+                 f"{counting}")
+    return "\n\n".join(parts)
+
+
+def evaluate_prediction_file(predictions_path: str | os.PathLike, records,
+                             class_names: Sequence[str], relation_score_threshold: float = 0.5,
+                             reference_gt_counting: bool = False) -> dict:
+    """Load + validate a prediction JSON against the split's ``records`` and evaluate it.
+
+    Raises ``predictions.PredictionFormatError`` for malformed input (including an image id not
+    in the split).
+    """
+    preds: dict[str, ImagePrediction] = load_predictions(
+        predictions_path, class_names, image_ids=[r.image_id for r in records])
+    return evaluate_predictions(records, preds, class_names, relation_score_threshold,
+                                reference_gt_counting)

@@ -1,0 +1,307 @@
+"""The multi-task network: shared C4 features, RPN, object / grasp / relationship heads.
+
+One Flax Linen module, ``MultiTaskNet``, with two entry points that are pure functions of
+(variables, inputs):
+
+* ``train_outputs(batch, key, online_relations)``: the training forward. It computes proposals,
+  samples RoIs against the ground truth (``targets.py``, inside the same trace: static shapes),
+  runs every head and returns predictions next to their targets; ``training/step.py`` turns
+  them into losses.
+* ``predict(images, image_size)``: the inference forward on a fixed canvas: padded detections,
+  each with its top-N grasps, and relation probabilities for ordered pairs of the confident
+  detections.
+
+All coordinates are CANVAS pixels, x1y1x2y2 boxes and (cx, cy, w, h, theta) grasps
+(``geometry/``). Images are (B, Hc, Wc, 3) float32 RGB in [0, 255]; the backbone's
+normalisation (``model/resnet.normalise_image``) happens here.
+
+Variable collections: ``params`` (trainable, but the frozen stages are masked in the optimizer)
+and ``frozen`` (FrozenBatchNorm statistics, never trained).
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mtgrasp_jax import targets as tgt
+from mtgrasp_jax.geometry import boxes as box_ops
+from mtgrasp_jax.geometry import grasps as grasp_ops
+from mtgrasp_jax.labels import CHILD, NONE, PARENT
+from mtgrasp_jax.model.heads import GraspHead, ObjectHead, RelationHead, RPNHead
+from mtgrasp_jax.model.resnet import ResNetC4, ResNetConv5Head, feature_size, normalise_image
+from mtgrasp_jax.ops.anchors import grasp_anchors, rpn_anchors
+from mtgrasp_jax.ops.nms import class_wise_nms, nms
+from mtgrasp_jax.ops.roi_align import roi_align
+
+FEATURE_STRIDE = 16
+
+
+def ordered_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Static index arrays (first, second) of all ordered pairs (i, j), i != j, of n slots."""
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    keep = i != j
+    return i[keep].astype(np.int32), j[keep].astype(np.int32)
+
+
+def pairs_to_matrix(values, n: int, fill=0.0):
+    """(B, n(n-1), ...) values on ``ordered_pairs(n)`` -> (B, n, n, ...) with ``fill`` on the
+    diagonal."""
+    pi, pj = ordered_pairs(n)
+    shape = values.shape[:1] + (n, n) + values.shape[2:]
+    out = jnp.full(shape, fill, values.dtype)
+    return out.at[:, pi, pj].set(values)
+
+
+def combine_directions(probs):
+    """Average the two directions of every pair: (B, n, n, 3) -> (B, n, n, 3).
+
+    ``P'(i,j) = (P(i,j) + mirror(P(j,i))) / 2`` where mirror swaps PARENT and CHILD, so that
+    ``P'(i,j,PARENT) == P'(j,i,CHILD)`` (SPEC section 4: we average both directions).
+    """
+    t = jnp.swapaxes(probs, 1, 2)
+    mirrored = jnp.stack([t[..., CHILD], t[..., PARENT], t[..., NONE]], axis=-1)
+    return 0.5 * (probs + mirrored)
+
+
+class MultiTaskNet(nn.Module):
+    """cfg: the ``model`` part of a config (a FrozenConfigDict); num_classes includes background;
+    canvas: static (Hc, Wc)."""
+
+    cfg: object
+    num_classes: int
+    canvas: tuple[int, int]
+
+    def setup(self):
+        c = self.cfg
+        bb = c.backbone
+        dtype = jnp.dtype(c.dtype)
+        kw = dict(depth=bb.depth, style=bb.style, dtype=dtype)
+        if bb.get("stage_sizes"):
+            kw.update(stage_sizes=tuple(bb.stage_sizes), base_width=bb.base_width)
+        self.backbone = ResNetC4(frozen_stages=tuple(bb.frozen_stages), **kw)
+        head_kw = dict(kw)
+        head_kw.pop("stage_sizes", None)
+        if bb.get("stage_sizes"):
+            head_kw["num_blocks"] = bb.conv5_blocks
+        self.obj_conv5 = ResNetConv5Head(**head_kw)
+        self.rel_conv5_o1 = ResNetConv5Head(**head_kw)
+        self.rel_conv5_o2 = ResNetConv5Head(**head_kw)
+        self.rel_conv5_union = ResNetConv5Head(**head_kw)
+        self.rpn = RPNHead(num_anchors=len(c.rpn.scales) * len(c.rpn.ratios),
+                           hidden=c.rpn.hidden, dtype=dtype)
+        self.object_head = ObjectHead(self.num_classes)
+        self.grasp_head = GraspHead(k=c.grasp.k, width=c.grasp.head_width, dtype=dtype)
+        self.relation_head = RelationHead(hidden=tuple(c.relation.hidden))
+
+    # ------------------------------------------------------------------ shared pieces
+    def anchors(self) -> np.ndarray:
+        """(h*w*A, 4) RPN anchors of the canvas (a NumPy constant)."""
+        h, w = feature_size(self.canvas[0]), feature_size(self.canvas[1])
+        r = self.cfg.rpn
+        return rpn_anchors(h, w, stride=FEATURE_STRIDE, base_size=r.base_size,
+                           scales=tuple(r.scales), ratios=tuple(r.ratios))
+
+    def extract(self, images):
+        """(B, Hc, Wc, 3) RGB 0..255 -> (B, Hc/16, Wc/16, C4) features."""
+        x = normalise_image(images, self.cfg.backbone.style, xp=jnp)
+        return self.backbone(x.astype(jnp.dtype(self.cfg.dtype)))
+
+    def pool(self, features, boxes):
+        """RoIAlign ``boxes`` (B, N, 4) canvas pixels from features (B, h, w, C) ->
+        (B * N, g, g, C), image-major."""
+        b, n = boxes.shape[:2]
+        r = self.cfg.roi
+        return roi_align(features, boxes.reshape(-1, 4), jnp.repeat(jnp.arange(b), n),
+                         output_size=r.pool_size, spatial_scale=1.0 / FEATURE_STRIDE,
+                         sampling_ratio=r.sampling_ratio, aligned=r.aligned)
+
+    def propose(self, rpn_logits, rpn_deltas, image_size, pre_nms, post_nms):
+        """Proposals per image (no gradient): (B, post_nms, 4) boxes and (B, post_nms) valid."""
+        anchors = jnp.asarray(self.anchors())
+        r = self.cfg.rpn
+        boxes = box_ops.decode(jax.lax.stop_gradient(rpn_deltas), anchors, xp=jnp)
+        hw = image_size.astype(jnp.float32)
+        boxes = box_ops.clip_to_image(boxes, hw[:, 0:1], hw[:, 1:2], xp=jnp)
+        wh = boxes[..., 2:] - boxes[..., :2]
+        valid = jnp.all(wh >= r.min_size, axis=-1)
+        scores = jax.lax.stop_gradient(rpn_logits)
+        pre = min(pre_nms, anchors.shape[0])
+        post = min(post_nms, pre)
+
+        def one(b, s, v):
+            idx, keep = nms(b, s, r.nms_iou, post, valid=v, pre_nms_top_k=pre)
+            return b[idx], keep
+
+        props, keep = jax.vmap(one)(boxes, scores, valid)
+        return props, keep
+
+    def object_outputs(self, features, rois):
+        """rois (B, R, 4) -> pooled (B, R, g, g, C4), logits (B, R, C), deltas (B, R, C, 4)."""
+        b, n = rois.shape[:2]
+        pooled = self.pool(features, rois)
+        logits, deltas = self.object_head(self.obj_conv5(pooled))
+        return (pooled.reshape((b, n) + pooled.shape[1:]), logits.reshape(b, n, -1),
+                deltas.reshape(b, n, self.num_classes, 4))
+
+    def grasp_outputs(self, pooled):
+        """pooled (B, F, g, g, C4) -> deltas (B, F, g*g*k, 5), logits (B, F, g*g*k, 2)."""
+        b, f = pooled.shape[:2]
+        deltas, logits = self.grasp_head(pooled.reshape((b * f,) + pooled.shape[2:]))
+        return deltas.reshape(b, f, -1, 5), logits.reshape(b, f, -1, 2)
+
+    def relation_outputs(self, features, boxes, valid):
+        """OP2L on every ordered pair of the D object slots.
+
+        boxes (B, D, 4), valid (B, D) -> logits (B, D(D-1), 3) on ``ordered_pairs(D)``,
+        pair_valid (B, D(D-1)).
+        """
+        b, d = boxes.shape[:2]
+        pi, pj = ordered_pairs(d)
+        pooled = self.pool(features, boxes)
+        f1 = jnp.mean(self.rel_conv5_o1(pooled), axis=(1, 2)).reshape(b, d, -1)
+        f2 = jnp.mean(self.rel_conv5_o2(pooled), axis=(1, 2)).reshape(b, d, -1)
+        union = box_ops.union_box(boxes[:, pi], boxes[:, pj], xp=jnp)
+        fu = jnp.mean(self.rel_conv5_union(self.pool(features, union)), axis=(1, 2))
+        fu = fu.reshape(b, len(pi), -1)
+        logits = self.relation_head(f1[:, pi], f2[:, pj], fu)
+        return logits, valid[:, pi] & valid[:, pj]
+
+    def grasp_rois(self, rois):
+        """Oriented anchors of the RoIs (B, F, 4) -> (B, F, g*g*k, 5)."""
+        g = self.cfg.grasp
+        return grasp_anchors(rois, grid=self.cfg.roi.pool_size, k=g.k, size=g.anchor_size,
+                             xp=jnp)
+
+    # ------------------------------------------------------------------ training
+    def train_outputs(self, batch, key, online_relations: bool = False):
+        """The training forward: predictions and their targets (dict of arrays).
+
+        batch: the fixed-shape batch of ``data/record.py``. key: a PRNG key for the samplers.
+        online_relations (static): also build relation pairs from this step's own detections.
+        """
+        c = self.cfg
+        k_rpn, k_roi = jax.random.split(key)
+        feats = self.extract(batch["image"])
+        rpn_logits, rpn_deltas = self.rpn(feats)
+        anchors = jnp.asarray(self.anchors())
+        rpn_t = tgt.rpn_targets(
+            k_rpn, anchors, batch["boxes"], batch["object_valid"], batch["image_size"],
+            positive_iou=c.rpn.positive_iou, negative_iou=c.rpn.negative_iou,
+            num_samples=c.rpn.batch_per_image, positive_fraction=c.rpn.fg_fraction)
+        props, prop_valid = self.propose(rpn_logits, rpn_deltas, batch["image_size"],
+                                         c.rpn.pre_nms_train, c.rpn.post_nms_train)
+        roi_t = tgt.roi_targets(
+            k_roi, props, prop_valid, batch["boxes"], batch["classes"], batch["object_valid"],
+            num_samples=c.roi.batch_per_image, fg_fraction=c.roi.fg_fraction,
+            fg_iou=c.roi.fg_iou, bg_iou_hi=c.roi.bg_iou_hi, bg_iou_lo=c.roi.bg_iou_lo,
+            stds=tuple(c.roi.box_stds))
+        rois = roi_t["rois"]
+        pooled, cls_logits, box_deltas = self.object_outputs(feats, rois)
+
+        # Foreground RoIs come first in the sample: the grasp head sees a static F of them.
+        nf = int(round(c.roi.batch_per_image * c.roi.fg_fraction))
+        grasp_t = tgt.grasp_targets(
+            rois[:, :nf], roi_t["matched_gt"][:, :nf], roi_t["is_fg"][:, :nf],
+            batch["grasps"], batch["grasp_owner"], batch["grasp_valid"],
+            grid=c.roi.pool_size, k=c.grasp.k, anchor_size=c.grasp.anchor_size,
+            std=c.grasp.std)
+        g_deltas, g_logits = self.grasp_outputs(pooled[:, :nf])
+
+        d = c.relation.max_objects
+        rel_labels, _ = tgt.relation_targets(batch["relations"][:, :d, :d],
+                                             batch["object_valid"][:, :d])
+        pi, pj = ordered_pairs(d)
+        rel_logits, rel_valid = self.relation_outputs(
+            feats, batch["boxes"][:, :d], batch["object_valid"][:, :d])
+        out = dict(
+            rpn_logits=rpn_logits, rpn_deltas=rpn_deltas, rpn_targets=rpn_t,
+            cls_logits=cls_logits, box_deltas=box_deltas, roi_targets=roi_t,
+            grasp_deltas=g_deltas, grasp_logits=g_logits, grasp_targets=grasp_t,
+            grasp_roi_fg=roi_t["is_fg"][:, :nf] & roi_t["roi_valid"][:, :nf],
+            rel_logits=rel_logits, rel_labels=rel_labels[:, pi, pj], rel_valid=rel_valid,
+            num_proposals=jnp.sum(prop_valid, axis=1),
+        )
+        if online_relations:
+            det_boxes, det_classes, _, det_valid = self._detections(
+                rois, roi_t["roi_valid"], cls_logits, box_deltas, batch["image_size"],
+                max_output=d, score_threshold=c.relation.score_threshold)
+            det_boxes = jax.lax.stop_gradient(det_boxes)
+            labels, valid = tgt.relation_targets_for_detections(
+                det_boxes, det_classes, det_valid, batch["boxes"], batch["classes"],
+                batch["object_valid"], batch["relations"])
+            logits2, valid2 = self.relation_outputs(feats, det_boxes, det_valid)
+            out["rel_logits_online"] = logits2
+            out["rel_labels_online"] = labels[:, pi, pj]
+            out["rel_valid_online"] = valid2 & valid[:, pi, pj]
+        return out
+
+    # ------------------------------------------------------------------ inference
+    def _detections(self, rois, roi_valid, cls_logits, box_deltas, image_size, max_output,
+                    score_threshold):
+        """Class-wise NMS of the RoIs' class-specific boxes.
+
+        Returns boxes (B, D, 4), classes (B, D), scores (B, D), valid (B, D), sorted by score,
+        plus (as ``keep_idx`` through ``_detections_idx``) nothing else.
+        """
+        boxes, classes, scores, valid, _ = self._detections_idx(
+            rois, roi_valid, cls_logits, box_deltas, image_size, max_output, score_threshold)
+        return boxes, classes, scores, valid
+
+    def _detections_idx(self, rois, roi_valid, cls_logits, box_deltas, image_size, max_output,
+                        score_threshold):
+        c = self.cfg
+        probs = jax.nn.softmax(cls_logits, axis=-1)
+        boxes = box_ops.decode(box_deltas, rois[:, :, None, :], tuple(c.roi.box_stds), xp=jnp)
+        hw = image_size.astype(jnp.float32)[:, None, None, :]
+        boxes = box_ops.clip_to_image(boxes, hw[..., 0], hw[..., 1], xp=jnp)
+
+        def one(b, s, v):
+            idx, cls, score, keep = class_wise_nms(
+                b, s, c.test.nms_iou, max_output, score_threshold, valid=v)
+            return b[idx, cls], cls, score, keep, idx
+
+        return jax.vmap(one)(boxes, probs, roi_valid)
+
+    def predict(self, images, image_size):
+        """Inference on a fixed canvas.
+
+        images (B, Hc, Wc, 3) RGB 0..255; image_size (B, 2) int32 valid (h, w) in the canvas.
+        Returns a dict (canvas pixels):
+          boxes (B, N, 4), classes (B, N) int32, scores (B, N), valid (B, N) bool: up to
+            N = test.max_detections detections after class-wise NMS, by score;
+          grasps (B, N, T, 5), grasp_scores (B, N, T): each detection's top-T (grasp.top_n)
+            candidates from its RoI, by graspable probability;
+          relations (B, D, D, 3): probabilities for ordered pairs of the first D =
+            relation.max_objects detections with score > relation.score_threshold (both
+            directions averaged, ``combine_directions``); relation_valid (B, D, D).
+        """
+        c = self.cfg
+        feats = self.extract(images)
+        rpn_logits, rpn_deltas = self.rpn(feats)
+        props, prop_valid = self.propose(rpn_logits, rpn_deltas, image_size,
+                                         c.rpn.pre_nms_test, c.rpn.post_nms_test)
+        pooled, cls_logits, box_deltas = self.object_outputs(feats, props)
+        boxes, classes, scores, valid, idx = self._detections_idx(
+            props, prop_valid, cls_logits, box_deltas, image_size, c.test.max_detections,
+            c.test.score_threshold)
+
+        b = images.shape[0]
+        bi = jnp.arange(b)[:, None]
+        det_rois = props[bi, idx]
+        g_deltas, g_logits = self.grasp_outputs(pooled[bi, idx])
+        g_boxes = grasp_ops.decode(g_deltas, self.grasp_rois(det_rois), c.grasp.k,
+                                   c.grasp.std, xp=jnp)
+        g_scores = jax.nn.softmax(g_logits, axis=-1)[..., 1]
+        top_s, top_i = jax.lax.top_k(g_scores, c.grasp.top_n)
+        grasps = jnp.take_along_axis(g_boxes, top_i[..., None], axis=2)
+
+        d = c.relation.max_objects
+        rel_valid_obj = valid[:, :d] & (scores[:, :d] > c.relation.score_threshold)
+        rel_logits, pair_valid = self.relation_outputs(feats, boxes[:, :d], rel_valid_obj)
+        probs = combine_directions(pairs_to_matrix(jax.nn.softmax(rel_logits, -1), d))
+        return dict(boxes=boxes, classes=classes, scores=scores, valid=valid,
+                    grasps=grasps, grasp_scores=top_s, relations=probs,
+                    relation_valid=pairs_to_matrix(pair_valid, d, fill=False))

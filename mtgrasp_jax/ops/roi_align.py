@@ -1,0 +1,162 @@
+"""RoIAlign with torchvision's semantics, as separable bilinear weight matrices.
+
+Boxes are ``(x1, y1, x2, y2)`` in continuous, 0-based input-image pixels (the convention of
+``mtgrasp_jax.geometry.boxes``); ``spatial_scale`` maps them to feature-map pixels, where
+feature cell ``(h, w)`` is sampled at the continuous point ``(y, x) = (h, w)``.
+
+Why separable: a torchvision bilinear sample at ``(y, x)`` weights feature cell ``(h, w)`` by
+``ky(y, h) * kx(x, w)``, and its validity test (``y < -1 or y > H or x < -1 or x > W`` gives 0) is
+also a product of a ``y`` and an ``x`` indicator. So the average over the ``ratio x ratio``
+samples of a bin factorises into ``Wy[r, p, h] * Wx[r, q, w]`` and the output is
+
+    out[r, p, q, c] = sum_{h, w} Wy[r, p, h] Wx[r, q, w] features[batch_idx[r], h, w, c]
+
+which is two dense contractions (no gathers, no scatters in the backward pass). The batch index
+is folded into the first weight matrix as a one-hot over images, so that contraction is a single
+``(R * out, B * W) @ (B * W, H * C)`` matmul and ``features[batch_idx]`` (R, H, W, C) is never
+materialised. The largest intermediate is (R, out, H, C): for R = 512, out = 7 and (2, 38, 50, 1024)
+features that is 558 MB in fp32, forward and backward. See ``benchmarks/ops.py`` for the timings
+of the alternatives that were measured (``method=``).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def _axis_weights(start, bin_size, output_size, sampling_ratio, size):
+    """Bilinear weights of one axis, averaged over the samples of each bin.
+
+    Args:
+      start: (R,) RoI start on this axis, in feature pixels (after scale and offset).
+      bin_size: (R,) bin size on this axis, in feature pixels.
+      output_size: number of bins on this axis (static).
+      sampling_ratio: samples per bin on this axis (static, > 0).
+      size: feature-map extent on this axis (static).
+    Returns:
+      (R, output_size, size) float32; row ``[r, p]`` holds the weight of every feature row (or
+      column) in bin ``p``, already divided by ``sampling_ratio``.
+    """
+    p = jnp.arange(output_size, dtype=jnp.float32)
+    s = jnp.arange(sampling_ratio, dtype=jnp.float32)
+    start = start[:, None, None]
+    bin_size = bin_size[:, None, None]
+    # Same operation order as the torchvision kernel: start + p * bin + (s + 0.5) * bin / ratio.
+    coord = start + p[None, :, None] * bin_size + (s[None, None, :] + 0.5) * bin_size / sampling_ratio
+    inside = (coord >= -1.0) & (coord <= size)
+    # torchvision clamps y <= 0 to 0 and y >= size - 1 to size - 1 (both corners on the last
+    # row); on the clamped coordinate its two-tap interpolation equals the tent 1 - |y - h|.
+    coord = jnp.clip(coord, 0.0, size - 1.0)
+    grid = jnp.arange(size, dtype=jnp.float32)
+    w = jnp.maximum(1.0 - jnp.abs(coord[..., None] - grid), 0.0)  # (R, out, ratio, size)
+    w = jnp.where(inside[..., None], w, 0.0)
+    return w.sum(axis=2) / sampling_ratio
+
+
+def roi_align_weights(boxes, feature_height, feature_width, output_size=7, spatial_scale=1.0 / 16,
+                      sampling_ratio=2, aligned=False):
+    """Separable RoIAlign weights.
+
+    Args:
+      boxes: (R, 4) x1y1x2y2 in input pixels.
+      feature_height, feature_width: static feature-map size H, W.
+      output_size, spatial_scale, sampling_ratio, aligned: as in :func:`roi_align`.
+    Returns:
+      wy: (R, out, H) and wx: (R, out, W) float32, each including the 1/ratio of its axis, so
+      ``out[r, p, q] = sum_{h, w} wy[r, p, h] wx[r, q, w] f[h, w]``.
+    """
+    if sampling_ratio <= 0:
+        raise ValueError(f"sampling_ratio must be a static positive int, got {sampling_ratio}")
+    boxes = jax.lax.stop_gradient(jnp.asarray(boxes, jnp.float32))
+    offset = 0.5 if aligned else 0.0
+    x1 = boxes[:, 0] * spatial_scale - offset
+    y1 = boxes[:, 1] * spatial_scale - offset
+    x2 = boxes[:, 2] * spatial_scale - offset
+    y2 = boxes[:, 3] * spatial_scale - offset
+    roi_w = x2 - x1
+    roi_h = y2 - y1
+    if not aligned:
+        roi_w = jnp.maximum(roi_w, 1.0)
+        roi_h = jnp.maximum(roi_h, 1.0)
+    wy = _axis_weights(y1, roi_h / output_size, output_size, sampling_ratio, feature_height)
+    wx = _axis_weights(x1, roi_w / output_size, output_size, sampling_ratio, feature_width)
+    return wy, wx
+
+
+def _contract_onehot_w_first(features, wy, wx, batch_idx):
+    # (R*out, B*W) @ (B*W, H*C), then a per-RoI contraction over H.
+    b, h, w, c = features.shape
+    r, out, _ = wx.shape
+    onehot = jax.nn.one_hot(batch_idx, b, dtype=wx.dtype)  # (R, B)
+    wxb = (wx[:, :, None, :] * onehot[:, None, :, None]).reshape(r * out, b * w)
+    ft = jnp.transpose(features, (0, 2, 1, 3)).reshape(b * w, h * c)
+    t = (wxb.astype(features.dtype) @ ft).reshape(r, out, h, c)  # (R, q, H, C)
+    return jnp.einsum("rph,rqhc->rpqc", wy.astype(features.dtype), t)
+
+
+def _contract_onehot_h_first(features, wy, wx, batch_idx):
+    # (R*out, B*H) @ (B*H, W*C), then a per-RoI contraction over W.
+    b, h, w, c = features.shape
+    r, out, _ = wy.shape
+    onehot = jax.nn.one_hot(batch_idx, b, dtype=wy.dtype)
+    wyb = (wy[:, :, None, :] * onehot[:, None, :, None]).reshape(r * out, b * h)
+    t = (wyb.astype(features.dtype) @ features.reshape(b * h, w * c)).reshape(r, out, w, c)
+    return jnp.einsum("rqw,rpwc->rpqc", wx.astype(features.dtype), t)
+
+
+def _contract_per_image(features, wy, wx, batch_idx):
+    # Static loop over the B images; RoIs of other images get zero weights.
+    b = features.shape[0]
+    total = None
+    for i in range(b):
+        wxi = jnp.where((batch_idx == i)[:, None, None], wx, 0.0).astype(features.dtype)
+        t = jnp.einsum("rqw,hwc->rqhc", wxi, features[i])
+        o = jnp.einsum("rph,rqhc->rpqc", wy.astype(features.dtype), t)
+        total = o if total is None else total + o
+    return total
+
+
+_CONTRACTIONS = {
+    "onehot_w_first": _contract_onehot_w_first,
+    "onehot_h_first": _contract_onehot_h_first,
+    "per_image": _contract_per_image,
+}
+
+
+def roi_align(features, boxes, batch_idx, output_size=7, spatial_scale=1.0 / 16, sampling_ratio=2,
+              aligned=False, method="onehot_w_first"):
+    """RoIAlign (He et al. 2017) with exactly the semantics of ``torchvision.ops.roi_align``.
+
+    Args:
+      features: (B, H, W, C) NHWC float feature map.
+      boxes: (R, 4) x1y1x2y2 in input-image pixels (continuous, 0-based). No gradient flows to
+        the boxes (as in torchvision); gradients flow to ``features``.
+      batch_idx: (R,) int32 image index of each box in ``[0, B)``.
+      output_size: static int, the output is ``output_size x output_size`` bins.
+      spatial_scale: input pixels -> feature pixels factor (1/16 for a stride-16 C4 map).
+      sampling_ratio: static int > 0, samples per bin along each axis (torchvision's adaptive
+        ``sampling_ratio <= 0`` is data-dependent and not supported).
+      aligned: torchvision's ``aligned`` flag (see below).
+      method: which contraction to use; all give the same result (see ``benchmarks/ops.py``).
+
+    Semantics (those of the torchvision CPU/CUDA kernel), per box, on each axis:
+      * ``start = x1 * spatial_scale - offset``, ``end = x2 * spatial_scale - offset`` with
+        ``offset = 0.5`` if ``aligned`` else 0 (aligned: a feature cell's value sits at its
+        centre, pixel-exact sampling).
+      * ``size = end - start``, floored at 1 when not aligned (not floored when aligned);
+        ``bin = size / output_size``.
+      * sample ``i`` of bin ``p`` is at ``start + p * bin + (i + 0.5) * bin / sampling_ratio``.
+      * a sample with ``y < -1`` or ``y > H`` (or ``x < -1`` or ``x > W``) contributes 0;
+        otherwise its coordinate is clamped to ``[0, H - 1]`` (``[0, W - 1]``) and it is
+        bilinearly interpolated between the neighbouring cells.
+      * a bin's value is the mean over its ``sampling_ratio ** 2`` samples (zeros included).
+
+    Returns:
+      (R, output_size, output_size, C) in ``features.dtype``; ``[r, p, q]`` is the bin at row
+      ``p`` (y) and column ``q`` (x).
+    """
+    _, h, w, _ = features.shape
+    batch_idx = jnp.asarray(batch_idx, jnp.int32)
+    wy, wx = roi_align_weights(boxes, h, w, output_size, spatial_scale, sampling_ratio, aligned)
+    return _CONTRACTIONS[method](features, wy, wx, batch_idx)

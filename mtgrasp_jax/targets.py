@@ -1,0 +1,333 @@
+"""Training targets: RPN anchors, RoI sampling, grasp anchors and relation pairs.
+
+All functions are static-shape and jit-compatible (no boolean-mask indexing, no Python loops over
+boxes) and batched over B images. Boxes are x1y1x2y2 canvas pixels (``geometry/boxes.py``),
+grasps ``(cx, cy, w, h, theta)`` (``geometry/grasps.py``), relation ids from ``labels.py``;
+the ground truth arrives in the padded batch layout of ``data/record.py`` (``M`` object slots
+with ``gt_valid``, ``G`` grasp slots with ``grasp_valid`` and ``grasp_owner`` = object slot).
+Static settings (thresholds, counts, stds) are plain Python arguments: bind them with
+``functools.partial`` before ``jax.jit``.
+
+Randomness: one PRNG key per call, split into one key per image (``jax.random.split(key, B)``).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from mtgrasp_jax import labels as rel_labels
+from mtgrasp_jax.geometry import boxes as box_ops
+from mtgrasp_jax.geometry import grasps as grasp_ops
+from mtgrasp_jax.ops import anchors as anchor_ops
+from mtgrasp_jax.ops import sampling
+
+RPN_FG = 1
+RPN_BG = 0
+RPN_IGNORE = -1
+
+
+def _gather_rows(x, idx):
+    """x: (B, N, ...) and idx: (B, ...) int -> x[b, idx[b, ...]]."""
+    return jax.vmap(lambda a, i: a[i])(x, idx)
+
+
+# --------------------------------------------------------------------------------------------
+# RPN
+
+
+def rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou=0.7,
+                         negative_iou=0.3, allowed_border=0.0):
+    """RPN anchor labelling before sampling (Faster R-CNN rules), batched.
+
+    Args:
+      anchors: (A, 4) x1y1x2y2 canvas pixels (``ops.anchors.rpn_anchors``).
+      gt_boxes: (B, M, 4); gt_valid: (B, M) bool.
+      image_size: (B, 2) ``(h, w)`` of the valid image inside the canvas.
+      positive_iou, negative_iou: thresholds; allowed_border: pixels an anchor may stick out.
+    Returns dict:
+      inside: (B, A) bool, the anchor lies within ``[-border, w + border] x [-border, h + border]``;
+        anchors that cross the boundary are ignored (neither positive nor negative);
+      positive: (B, A) bool, inside and (max IoU >= positive_iou, or the anchor attains the
+        maximum IoU of some valid GT over the inside anchors; all tied anchors count, as
+        py-faster-rcnn; a GT that overlaps no inside anchor (max IoU 0) creates none);
+      negative: (B, A) bool, inside, not positive and max IoU < negative_iou;
+      max_iou: (B, A); matched_gt: (B, A) int32 slot of the max-IoU GT (0 when there is none).
+    """
+    anchors = jnp.asarray(anchors, jnp.float32)
+    gt_boxes = jnp.asarray(gt_boxes, jnp.float32)
+    gt_valid = jnp.asarray(gt_valid, bool)
+    size = jnp.asarray(image_size, jnp.float32)
+    h = size[:, 0:1]
+    w = size[:, 1:2]
+    b = allowed_border
+    inside = ((anchors[None, :, 0] >= -b) & (anchors[None, :, 1] >= -b)
+              & (anchors[None, :, 2] <= w + b) & (anchors[None, :, 3] <= h + b))  # (B, A)
+
+    iou = box_ops.pairwise_iou(anchors[None], gt_boxes, valid_b=gt_valid, xp=jnp)  # (B, A, M)
+    max_iou = jnp.max(iou, axis=-1)
+    matched = jnp.argmax(iou, axis=-1).astype(jnp.int32)
+
+    iou_in = jnp.where(inside[:, :, None], iou, -1.0)
+    gt_max = jnp.max(iou_in, axis=1)  # (B, M) best IoU of each GT over inside anchors
+    gt_ok = gt_valid & (gt_max > 0)
+    best = jnp.any((iou_in == gt_max[:, None, :]) & gt_ok[:, None, :], axis=-1)
+
+    positive = inside & ((max_iou >= positive_iou) | best)
+    negative = inside & ~positive & (max_iou < negative_iou)
+    return dict(inside=inside, positive=positive, negative=negative, max_iou=max_iou,
+                matched_gt=matched)
+
+
+def rpn_targets(key, anchors, gt_boxes, gt_valid, image_size, positive_iou=0.7,
+                negative_iou=0.3, num_samples=256, positive_fraction=0.5,
+                stds=(1.0, 1.0, 1.0, 1.0), allowed_border=0.0):
+    """Sampled RPN classification labels and box regression targets.
+
+    Args:
+      key: PRNG key (split per image).
+      anchors: (A, 4); gt_boxes: (B, M, 4); gt_valid: (B, M); image_size: (B, 2) ``(h, w)``.
+      See :func:`rpn_label_candidates` for the labelling rules; then per image at most
+      ``int(num_samples * positive_fraction)`` positives are sampled and negatives fill up to
+      ``num_samples`` (as many as available).
+    Returns dict (candidates of :func:`rpn_label_candidates` plus):
+      labels: (B, A) int32, 1 foreground, 0 background, -1 ignored (not sampled);
+      deltas: (B, A, 4) float32 ``boxes.encode(matched GT, anchor, stds)``; zero where
+        ``labels != 1``.
+    """
+    anchors = jnp.asarray(anchors, jnp.float32)
+    gt_boxes = jnp.asarray(gt_boxes, jnp.float32)
+    cand = rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou,
+                                negative_iou, allowed_border)
+    bsz = gt_boxes.shape[0]
+    keys = jax.random.split(key, bsz)
+    pos_sel, neg_sel = jax.vmap(sampling.sample_mask, in_axes=(0, 0, 0, None, None))(
+        keys, cand["positive"], cand["negative"], num_samples, positive_fraction)
+    labels = jnp.where(pos_sel, RPN_FG, jnp.where(neg_sel, RPN_BG, RPN_IGNORE)).astype(jnp.int32)
+    matched_boxes = _gather_rows(gt_boxes, cand["matched_gt"])  # (B, A, 4)
+    deltas = box_ops.encode(matched_boxes, anchors[None], stds, xp=jnp)
+    deltas = jnp.where(pos_sel[..., None], deltas, 0.0)
+    return dict(cand, labels=labels, deltas=deltas)
+
+
+# --------------------------------------------------------------------------------------------
+# RoIs
+
+
+def roi_targets(key, proposals, proposal_valid, gt_boxes, gt_classes, gt_valid, num_samples=256,
+                fg_fraction=0.25, fg_iou=0.5, bg_iou_hi=0.5, bg_iou_lo=0.0,
+                stds=(0.1, 0.1, 0.2, 0.2)):
+    """Sample RoIs for the detection head and assign their targets (Faster R-CNN).
+
+    The valid GT boxes are appended to the proposals (as the reference), so every valid GT is a
+    foreground candidate. A candidate is foreground when its max IoU with the valid GT boxes is
+    ``>= fg_iou`` and background when it lies in ``[bg_iou_lo, bg_iou_hi)``. Per image at most
+    ``int(num_samples * fg_fraction)`` foregrounds are sampled, then backgrounds fill up to
+    ``num_samples`` as far as there are; unfilled slots are padding (``roi_valid`` False) rather
+    than repeats (the PyTorch reference samples with replacement to fill all slots).
+
+    Args:
+      key: PRNG key. proposals: (B, P, 4) x1y1x2y2; proposal_valid: (B, P) bool.
+      gt_boxes: (B, M, 4); gt_classes: (B, M) int32 (1..C); gt_valid: (B, M) bool.
+    Returns dict, R = num_samples slots, foregrounds first (so the first
+    ``int(num_samples * fg_fraction)`` slots hold every sampled foreground):
+      rois: (B, R, 4); roi_valid: (B, R) bool; labels: (B, R) int32 class of the matched GT on
+      foreground slots, 0 (background) elsewhere; box_targets: (B, R, 4) class-agnostic
+      ``boxes.encode(matched GT, roi, stds)``, zero except on foreground slots; matched_gt: (B, R)
+      int32 GT slot; is_fg: (B, R) bool; max_iou: (B, R); source: (B, R) int32 index into the
+      concatenation ``[proposals, gt_boxes]`` (P + M candidates).
+    """
+    proposals = jnp.asarray(proposals, jnp.float32)
+    gt_boxes = jnp.asarray(gt_boxes, jnp.float32)
+    gt_valid = jnp.asarray(gt_valid, bool)
+    cand_boxes = jnp.concatenate([proposals, gt_boxes], axis=1)  # (B, P+M, 4)
+    cand_valid = jnp.concatenate([jnp.asarray(proposal_valid, bool), gt_valid], axis=1)
+    iou = box_ops.pairwise_iou(cand_boxes, gt_boxes, cand_valid, gt_valid, xp=jnp)
+    max_iou = jnp.max(iou, axis=-1)
+    matched = jnp.argmax(iou, axis=-1).astype(jnp.int32)
+    any_gt = jnp.any(gt_valid, axis=-1, keepdims=True)
+    fg = cand_valid & any_gt & (max_iou >= fg_iou)
+    bg = cand_valid & ~fg & (max_iou < bg_iou_hi) & (max_iou >= bg_iou_lo)
+
+    keys = jax.random.split(key, proposals.shape[0])
+    idx, is_pos, valid = jax.vmap(sampling.sample_indices, in_axes=(0, 0, 0, None, None))(
+        keys, fg, bg, num_samples, fg_fraction)
+    rois = _gather_rows(cand_boxes, idx)
+    matched_gt = _gather_rows(matched, idx)
+    is_fg = is_pos & valid
+    cls = _gather_rows(jnp.asarray(gt_classes, jnp.int32), matched_gt)
+    labels = jnp.where(is_fg, cls, 0).astype(jnp.int32)
+    box_targets = box_ops.encode(_gather_rows(gt_boxes, matched_gt), rois, stds, xp=jnp)
+    box_targets = jnp.where(is_fg[..., None], box_targets, 0.0)
+    return dict(rois=rois, roi_valid=valid, labels=labels, box_targets=box_targets,
+                matched_gt=matched_gt, is_fg=is_fg, max_iou=_gather_rows(max_iou, idx),
+                source=idx)
+
+
+# --------------------------------------------------------------------------------------------
+# Grasps
+
+
+def grasp_match(rois, matched_gt, roi_is_fg, gt_grasps, grasp_owner, grasp_valid, grid=7, k=4,
+                angles=None):
+    """Which GT grasps each oriented anchor of each RoI matches.
+
+    An anchor of a foreground RoI matches a valid GT grasp owned by the RoI's matched object when
+    the grasp centre lies in the anchor's cell and ``|angle_difference(theta_gt, theta_a)| <=
+    90 / k``. Cells are the ``grid x grid`` division of the RoI with half-open intervals
+    ``[x1 + i cw, x1 + (i + 1) cw)`` (a centre on a cell boundary belongs to the cell to its
+    right/below; a centre outside ``[x1, x2) x [y1, y2)`` matches nothing).
+
+    Args:
+      rois: (B, F, 4); matched_gt: (B, F) int32 object slot; roi_is_fg: (B, F) bool.
+      gt_grasps: (B, G, 5); grasp_owner: (B, G) int32 object slot; grasp_valid: (B, G) bool.
+    Returns:
+      (B, F, grid * grid * k, G) bool, anchors ordered (iy, ix, a) as ``ops.anchors``.
+    """
+    if angles is None:
+        angles = anchor_ops.default_grasp_angles(k)
+    rois = jnp.asarray(rois, jnp.float32)
+    g = jnp.asarray(gt_grasps, jnp.float32)
+    bsz, f = rois.shape[:2]
+    n_g = g.shape[1]
+    owner_ok = (jnp.asarray(roi_is_fg, bool)[:, :, None]
+                & jnp.asarray(grasp_valid, bool)[:, None, :]
+                & (jnp.asarray(grasp_owner)[:, None, :] == jnp.asarray(matched_gt)[:, :, None]))
+
+    x1, y1 = rois[..., 0:1], rois[..., 1:2]  # (B, F, 1)
+    cw = (rois[..., 2:3] - x1) / grid
+    ch = (rois[..., 3:4] - y1) / grid
+    pos_ok = (cw > 0) & (ch > 0)
+    cw = jnp.where(pos_ok, cw, 1.0)
+    ch = jnp.where(pos_ok, ch, 1.0)
+    ix = jnp.floor((g[:, None, :, 0] - x1) / cw)  # (B, F, G)
+    iy = jnp.floor((g[:, None, :, 1] - y1) / ch)
+    in_roi = pos_ok & (ix >= 0) & (ix < grid) & (iy >= 0) & (iy < grid)
+    cell = (jnp.clip(iy, 0, grid - 1) * grid + jnp.clip(ix, 0, grid - 1)).astype(jnp.int32)
+    cell_hit = (cell[:, :, None, :] == jnp.arange(grid * grid)[None, None, :, None])
+    cell_hit = cell_hit & (in_roi & owner_ok)[:, :, None, :]  # (B, F, grid*grid, G)
+
+    ang = jnp.asarray(angles, jnp.float32)
+    dth = grasp_ops.angle_difference(g[:, :, 4][:, None, :], ang[None, :, None], xp=jnp)
+    ang_ok = jnp.abs(dth) <= 90.0 / k  # (B, k, G)
+    match = cell_hit[:, :, :, None, :] & ang_ok[:, None, None, :, :]
+    return match.reshape(bsz, f, grid * grid * k, n_g)
+
+
+def grasp_targets(rois, matched_gt, roi_is_fg, gt_grasps, grasp_owner, grasp_valid, grid=7,
+                  k=4, anchor_size=12.0, std=0.4, angles=None):
+    """Oriented-anchor targets of the grasp head (paper Eq. 1, matching of SPEC section 3).
+
+    Matching as :func:`grasp_match`. An anchor with several matching GT grasps gets the MEAN of
+    their Eq. 1 deltas ``grasps.encode(gt, anchor, k, std)``; this is computed exactly as the
+    encoding of the "mean grasp" (mean centre, geometric-mean sizes, anchor angle plus the mean
+    wrapped angle difference), which needs no (B, F, K, G, 5) tensor.
+
+    Args:
+      rois: (B, F, 4) x1y1x2y2 (e.g. the first F = int(R * fg_fraction) slots of
+        :func:`roi_targets`); matched_gt: (B, F) int32; roi_is_fg: (B, F) bool (background or
+        padding RoIs get no positives).
+      gt_grasps: (B, G, 5); grasp_owner: (B, G) int32; grasp_valid: (B, G) bool.
+      grid, k, anchor_size, angles: the anchors (``ops.anchors.grasp_anchors``); std: Eq. 1 std.
+    Returns dict, K = grid * grid * k:
+      positive: (B, F, K) bool; deltas: (B, F, K, 5) mean target deltas, zero where not positive;
+      anchors: (B, F, K, 5); num_matches: (B, F, K) int32.
+    """
+    if angles is None:
+        angles = anchor_ops.default_grasp_angles(k)
+    rois = jnp.asarray(rois, jnp.float32)
+    g = jnp.asarray(gt_grasps, jnp.float32)
+    anchors = anchor_ops.grasp_anchors(rois, grid, k, anchor_size, angles, xp=jnp)
+    match = grasp_match(rois, matched_gt, roi_is_fg, g, grasp_owner, grasp_valid, grid, k,
+                        angles)
+    wgt = match.astype(jnp.float32)  # (B, F, K, G)
+    n = jnp.sum(wgt, axis=-1)
+    positive = n > 0
+    denom = jnp.maximum(n, 1.0)
+
+    def mean_of(v):  # v: (B, G) -> (B, F, K)
+        return jnp.einsum("bfkg,bg->bfk", wgt, v) / denom
+
+    cx = mean_of(g[..., 0])
+    cy = mean_of(g[..., 1])
+    log_w = mean_of(jnp.log(jnp.maximum(g[..., 2], 1e-6)))
+    log_h = mean_of(jnp.log(jnp.maximum(g[..., 3], 1e-6)))
+    ang = jnp.asarray(angles, jnp.float32)
+    dth = grasp_ops.angle_difference(g[:, :, 4][:, None, :], ang[None, :, None], xp=jnp)  # B,k,G
+    bsz, f, kk = n.shape
+    wgt_a = wgt.reshape(bsz, f, kk // k, k, -1)
+    mean_dth = (jnp.einsum("bfcag,bag->bfca", wgt_a, dth).reshape(bsz, f, kk) / denom)
+    mean_grasp = jnp.stack(
+        [cx, cy, jnp.exp(log_w), jnp.exp(log_h), anchors[..., 4] + mean_dth], axis=-1)
+    deltas = grasp_ops.encode(mean_grasp, anchors, k, std, xp=jnp)
+    deltas = jnp.where(positive[..., None], deltas, 0.0)
+    return dict(positive=positive, deltas=deltas, anchors=anchors,
+                num_matches=n.astype(jnp.int32))
+
+
+# --------------------------------------------------------------------------------------------
+# Relations
+
+
+def relation_targets(gt_relations, gt_valid):
+    """Relation labels of all ordered pairs of GT objects.
+
+    Args:
+      gt_relations: (B, M, M) int32 ``labels`` ids (PARENT, CHILD, NONE) of the pair (i, j).
+      gt_valid: (B, M) bool.
+    Returns:
+      labels: (B, M, M) int32 (NONE on invalid pairs);
+      pair_valid: (B, M, M) bool ``valid[i] & valid[j] & (i != j)``.
+    """
+    v = jnp.asarray(gt_valid, bool)
+    m = v.shape[-1]
+    pair_valid = v[:, :, None] & v[:, None, :] & ~jnp.eye(m, dtype=bool)[None]
+    labels = jnp.where(pair_valid, jnp.asarray(gt_relations, jnp.int32), rel_labels.NONE)
+    return labels.astype(jnp.int32), pair_valid
+
+
+def match_detections(det_boxes, det_classes, det_valid, gt_boxes, gt_classes, gt_valid,
+                     iou_threshold=0.5):
+    """Match each detection to its max-IoU GT of the same class.
+
+    Args: det_boxes: (B, D, 4); det_classes: (B, D) int32; det_valid: (B, D) bool; gt_boxes:
+      (B, M, 4); gt_classes: (B, M); gt_valid: (B, M).
+    Returns: matched_gt (B, D) int32 GT slot; matched (B, D) bool, the detection is valid and its
+      best same-class IoU is ``>= iou_threshold``. Several detections may match the same GT.
+    """
+    iou = box_ops.pairwise_iou(jnp.asarray(det_boxes, jnp.float32),
+                               jnp.asarray(gt_boxes, jnp.float32),
+                               jnp.asarray(det_valid, bool), jnp.asarray(gt_valid, bool), xp=jnp)
+    same = jnp.asarray(det_classes)[:, :, None] == jnp.asarray(gt_classes)[:, None, :]
+    iou = jnp.where(same, iou, 0.0)
+    best = jnp.max(iou, axis=-1)
+    matched_gt = jnp.argmax(iou, axis=-1).astype(jnp.int32)
+    matched = jnp.asarray(det_valid, bool) & (best >= iou_threshold) & (best > 0)
+    return matched_gt, matched
+
+
+def relation_targets_for_detections(det_boxes, det_classes, det_valid, gt_boxes, gt_classes,
+                                    gt_valid, gt_relations, iou_threshold=0.5):
+    """Relation labels of ordered pairs of an image's own detections (online training pairs).
+
+    Each detection is matched to its max-IoU same-class GT when that IoU is ``>= iou_threshold``
+    (:func:`match_detections`). A pair (i, j) of detections is valid when both are matched and
+    to two DIFFERENT GT objects; it then gets the label of that GT pair. All other pairs
+    (unmatched detections, i == j, and two detections of the same GT object) are invalid: they are
+    left out of the loss rather than labelled NONE, because the relation of an object with a
+    duplicate of itself is undefined and a NONE label would teach the head that overlapping
+    copies have no relation.
+
+    Args: as :func:`match_detections`, plus gt_relations: (B, M, M) int32.
+    Returns: labels (B, D, D) int32 (NONE on invalid pairs), pair_valid (B, D, D) bool.
+    """
+    matched_gt, matched = match_detections(det_boxes, det_classes, det_valid, gt_boxes,
+                                           gt_classes, gt_valid, iou_threshold)
+    gi = matched_gt[:, :, None]
+    gj = matched_gt[:, None, :]
+    pair_valid = matched[:, :, None] & matched[:, None, :] & (gi != gj)
+    rel = jnp.asarray(gt_relations, jnp.int32)
+    labels = jax.vmap(lambda r, a, b: r[a, b])(rel, jnp.broadcast_to(gi, pair_valid.shape),
+                                               jnp.broadcast_to(gj, pair_valid.shape))
+    labels = jnp.where(pair_valid, labels, rel_labels.NONE).astype(jnp.int32)
+    return labels, pair_valid

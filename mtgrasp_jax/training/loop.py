@@ -1,0 +1,173 @@
+"""The training loop: data, jitted steps, logging, checkpoints and exact resume.
+
+``train(config, workdir)`` trains until ``train.num_steps`` (or ``train.max_minutes``), saving
+every ``train.checkpoint_every`` steps and at the end. Rerunning it on the same workdir
+continues from the latest checkpoint: same step, parameters, optimizer state, RNG and data
+iterator position, so the losses that follow equal those of an uninterrupted run.
+
+Logs: a progress line every ``train.log_every`` steps on stderr (step, losses, steps/s, ETA),
+``DIR/metrics.jsonl`` (every logged step, all loss terms), and TensorBoard event files under
+``DIR/tb`` (tensorboardX). A non-finite loss stops training with ``NonFiniteLossError`` naming
+the step and the term; nothing is saved after it, so the last good checkpoint stays intact.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from mtgrasp_jax.training.checkpoint import Checkpointer, save_config
+from mtgrasp_jax.training.step import (
+    LOSS_TERMS,
+    build_model,
+    init_state,
+    make_mesh,
+    make_train_step,
+    shard_batch,
+)
+
+
+class NonFiniteLossError(FloatingPointError):
+    pass
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _fmt_time(seconds: float) -> str:
+    seconds = int(max(seconds, 0))
+    h, rem = divmod(seconds, 3600)
+    m, s = divmod(rem, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
+
+
+class _Writers:
+    """metrics.jsonl plus TensorBoard event files (process 0 only)."""
+
+    def __init__(self, workdir: Path):
+        self.enabled = jax.process_index() == 0
+        if not self.enabled:
+            return
+        self.jsonl = open(workdir / "metrics.jsonl", "a")
+        from tensorboardX import SummaryWriter
+
+        self.tb = SummaryWriter(str(workdir / "tb"))
+
+    def write(self, step: int, scalars: dict) -> None:
+        if not self.enabled:
+            return
+        self.jsonl.write(json.dumps({"step": step, **scalars}) + "\n")
+        self.jsonl.flush()
+        for k, v in scalars.items():
+            self.tb.add_scalar(k, v, step)
+
+    def close(self):
+        if self.enabled:
+            self.jsonl.close()
+            self.tb.close()
+
+
+def make_train_iterator(config, records):
+    from mtgrasp_jax.data.pipeline import make_train_dataset
+
+    per_process = config.train.batch_size // jax.process_count()
+    ds = make_train_dataset(records, config.data, per_process, seed=config.seed)
+    return iter(ds)
+
+
+def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
+    """Train; returns the last logged metrics. ``crash_after_step`` (tests only) raises after
+    that step without saving, as a SIGKILL would leave the workdir."""
+    from mtgrasp_jax.data.sources import load_records
+
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    tc = config.train
+    mesh = make_mesh()
+    if tc.batch_size % len(mesh.devices.reshape(-1)):
+        raise ValueError(f"train.batch_size={tc.batch_size} is not divisible by the "
+                         f"{mesh.devices.size} devices")
+    records = load_records(config, config.data.train_split)
+    _log(f"data: {len(records)} {config.data.train_split} images "
+         f"({config.data.dataset}); devices: {mesh.devices.size} x {jax.devices()[0].platform}")
+    save_config(config, workdir)
+
+    model = build_model(config)
+    t0 = time.time()
+    state, tx = init_state(config, model)
+    it = make_train_iterator(config, records)
+    ckpt = Checkpointer(workdir, keep=tc.keep_checkpoints)
+    start = ckpt.latest_step()
+    if start is not None:
+        state, data_state = ckpt.restore(state)
+        it.set_state(data_state)
+        _log(f"resumed from {ckpt.directory}/{start} (step {int(state.step)})")
+    state = jax.device_put(state, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+    _log(f"model ready in {time.time() - t0:.1f}s; "
+         f"{sum(x.size for x in jax.tree_util.tree_leaves(state.params)) / 1e6:.2f}M params")
+
+    steps = {}
+
+    def step_fn(online: bool):
+        if online not in steps:
+            steps[online] = make_train_step(config, model, tx, mesh, online_relations=online)
+        return steps[online]
+
+    writers = _Writers(workdir)
+    step = int(state.step)
+    last: dict = {}
+    t_start = time.time()
+    t_log, n_log = time.time(), 0
+    try:
+        while step < tc.num_steps:
+            batch = shard_batch(next(it), mesh)
+            online = step >= config.model.relation.online_after_steps
+            state, metrics = step_fn(online)(state, batch)
+            step += 1
+            n_log += 1
+            host = {k: float(v) for k, v in jax.device_get(metrics).items()}
+            bad = [k for k in ("loss", *LOSS_TERMS) if not math.isfinite(host[k])]
+            if bad:
+                raise NonFiniteLossError(
+                    f"non-finite loss at step {step}: {', '.join(f'{k}={host[k]}' for k in bad)}; "
+                    f"training stopped, the last checkpoint ({ckpt.latest_step()}) is intact")
+            if step % tc.log_every == 0 or step == tc.num_steps:
+                now = time.time()
+                rate = n_log / max(now - t_log, 1e-9)
+                t_log, n_log = now, 0
+                host["steps_per_s"] = rate
+                host["lr"] = float(_lr(config, step))
+                writers.write(step, host)
+                last = dict(host, step=step)
+                _log(f"step {step}/{tc.num_steps} | loss {host['loss']:.3f} "
+                     f"(rpn {host['rpn_cls'] + host['rpn_box']:.3f} "
+                     f"rcnn {host['rcnn_cls'] + host['rcnn_box']:.3f} "
+                     f"grasp {host['grasp_cls'] + host['grasp_reg']:.3f} "
+                     f"rel {host['relation']:.3f}) | {rate:.2f} steps/s | "
+                     f"ETA {_fmt_time((tc.num_steps - step) / max(rate, 1e-9))}")
+            if crash_after_step is not None and step >= crash_after_step:
+                raise RuntimeError(f"simulated crash after step {step}")
+            out_of_time = tc.max_minutes > 0 and (time.time() - t_start) / 60 > tc.max_minutes
+            if step % tc.checkpoint_every == 0 or step == tc.num_steps or out_of_time:
+                ckpt.save(step, state, it.get_state())
+            if out_of_time:
+                _log(f"stopping at step {step}: train.max_minutes={tc.max_minutes} reached")
+                break
+    finally:
+        writers.close()
+        ckpt.close()
+    _log(f"done: step {step}, {_fmt_time(time.time() - t_start)} of training in this run")
+    return last
+
+
+def _lr(config, step: int) -> float:
+    from mtgrasp_jax.training.optimizer import learning_rate_schedule
+
+    return float(np.asarray(learning_rate_schedule(config.train)(step)))

@@ -1,0 +1,146 @@
+"""Model construction, state initialisation, the total loss and the jitted train step.
+
+The train step is one ``jax.jit`` over a 1-D data-parallel mesh (axis ``"data"``) of all
+devices: the batch is sharded along its first axis, the train state replicated; the state is
+donated. Gradients are averaged across devices by XLA (the loss is a mean over the global
+batch). Multi-host: ``jax.distributed.initialize()`` before anything else, and each process
+feeds its local share (``shard_batch``).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from mtgrasp_jax import losses
+from mtgrasp_jax.data.sources import class_list
+from mtgrasp_jax.model.network import MultiTaskNet
+from mtgrasp_jax.training.optimizer import make_optimizer
+from mtgrasp_jax.training.state import TrainState
+
+LOSS_TERMS = ("rpn_cls", "rpn_box", "rcnn_cls", "rcnn_box", "grasp_cls", "grasp_reg",
+              "relation")
+
+
+def build_model(config) -> MultiTaskNet:
+    frozen_cfg = ml_collections.FrozenConfigDict(config.model)
+    return MultiTaskNet(cfg=frozen_cfg, num_classes=len(class_list(config)),
+                        canvas=tuple(config.data.canvas))
+
+
+def dummy_batch(config, batch_size: int | None = None) -> dict:
+    """A zero batch with the exact shapes and dtypes of ``data/record.py`` (for init/shapes)."""
+    b = batch_size or config.train.batch_size
+    h, w = config.data.canvas
+    m, g = config.data.max_objects, config.data.max_grasps
+    return dict(
+        image=np.zeros((b, h, w, 3), np.float32),
+        image_size=np.tile(np.array([[h, w]], np.int32), (b, 1)),
+        scale=np.ones((b,), np.float32),
+        boxes=np.tile(np.array([10.0, 10.0, 60.0, 60.0], np.float32), (b, m, 1)),
+        classes=np.ones((b, m), np.int32),
+        object_valid=np.zeros((b, m), bool),
+        relations=np.full((b, m, m), 2, np.int32),
+        grasps=np.tile(np.array([35.0, 35.0, 20.0, 10.0, 0.0], np.float32), (b, g, 1)),
+        grasp_owner=np.zeros((b, g), np.int32),
+        grasp_valid=np.zeros((b, g), bool),
+        index=np.zeros((b,), np.int32),
+    )
+
+
+def init_state(config, model=None, key=None) -> tuple[TrainState, object]:
+    """Initialise parameters (random; plus the backbone weights file if configured) and the
+    optimizer. Returns (state, optimizer)."""
+    model = model or build_model(config)
+    key = jax.random.PRNGKey(config.seed) if key is None else key
+    k_init, k_fwd, k_state = jax.random.split(key, 3)
+    batch = dummy_batch(config, 1)
+    variables = jax.jit(functools.partial(model.init, method=MultiTaskNet.train_outputs))(
+        k_init, batch, k_fwd)
+    params, frozen = variables["params"], variables.get("frozen", {})
+    if config.model.backbone_weights:
+        from mtgrasp_jax.weights import apply_pretrained_to_network
+
+        params, frozen = apply_pretrained_to_network(params, frozen,
+                                                     config.model.backbone_weights,
+                                                     config.model.backbone)
+    tx = make_optimizer(params, config.train, config.model.backbone.frozen_stages)
+    state = TrainState(step=jnp.zeros((), jnp.int32), params=params, frozen=frozen,
+                       opt_state=tx.init(params), rng=k_state)
+    return state, tx
+
+
+def compute_losses(out, config) -> tuple[jax.Array, dict]:
+    """Total loss L_O + lambda L_G + beta L_R and its terms (dict of scalars)."""
+    lc = config.loss
+    rpn_cls, rpn_box = losses.rpn_loss(out["rpn_logits"], out["rpn_deltas"], out["rpn_targets"],
+                                       beta=lc.rpn_box_beta)
+    rcnn_cls, rcnn_box = losses.rcnn_loss(out["cls_logits"], out["box_deltas"],
+                                          out["roi_targets"], beta=lc.rcnn_box_beta)
+    gt = out["grasp_targets"]
+    grasp_cls, grasp_reg = losses.grasp_loss(out["grasp_logits"], out["grasp_deltas"],
+                                             gt["positive"], gt["deltas"], out["grasp_roi_fg"],
+                                             neg_ratio=config.model.grasp.neg_ratio)
+    relation = losses.relation_loss(out["rel_logits"], out["rel_labels"], out["rel_valid"])
+    if "rel_logits_online" in out:
+        online = losses.relation_loss(out["rel_logits_online"], out["rel_labels_online"],
+                                      out["rel_valid_online"])
+        n_gt = jnp.sum(out["rel_valid"])
+        n_on = jnp.sum(out["rel_valid_online"])
+        relation = (relation * n_gt + online * n_on) / jnp.maximum(n_gt + n_on, 1)
+    terms = dict(rpn_cls=rpn_cls, rpn_box=rpn_box, rcnn_cls=rcnn_cls, rcnn_box=rcnn_box,
+                 grasp_cls=grasp_cls, grasp_reg=grasp_reg, relation=relation)
+    total = (rpn_cls + rpn_box + rcnn_cls + rcnn_box
+             + lc.grasp_weight * (grasp_cls + grasp_reg) + lc.relation_weight * relation)
+    return total, terms
+
+
+def make_mesh(devices=None) -> Mesh:
+    devices = np.asarray(jax.devices() if devices is None else devices)
+    return Mesh(devices.reshape(-1), ("data",))
+
+
+def shard_batch(batch: dict, mesh: Mesh) -> dict:
+    """Place a host batch (this process's share) as global arrays sharded along axis 0."""
+    sharding = NamedSharding(mesh, PartitionSpec("data"))
+    return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v))
+            for k, v in batch.items()}
+
+
+def make_train_step(config, model, tx, mesh: Mesh, online_relations: bool = False):
+    """The jitted, donated, data-parallel train step: (state, batch) -> (state, metrics).
+
+    metrics: ``loss`` (total), every term of ``LOSS_TERMS``, ``lr``-free scalars plus
+    ``grad_norm`` and ``num_proposals``; all replicated scalars.
+    """
+    replicated = NamedSharding(mesh, PartitionSpec())
+    data = NamedSharding(mesh, PartitionSpec("data"))
+
+    def loss_fn(params, frozen, batch, key):
+        out = model.apply({"params": params, "frozen": frozen}, batch, key, online_relations,
+                          method=MultiTaskNet.train_outputs)
+        total, terms = compute_losses(out, config)
+        return total, dict(terms, num_proposals=jnp.mean(out["num_proposals"]))
+
+    def step(state: TrainState, batch):
+        key = jax.random.fold_in(state.rng, state.step)
+        (total, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            state.params, state.frozen, batch, key)
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = jax.tree_util.tree_map(lambda p, u: p + u, state.params, updates)
+        new = state.replace(step=state.step + 1, params=params, opt_state=opt_state)
+        metrics = dict(aux, loss=total, grad_norm=_global_norm(grads))
+        return new, metrics
+
+    return jax.jit(step, in_shardings=(replicated, data), out_shardings=(replicated, replicated),
+                   donate_argnums=(0,))
+
+
+def _global_norm(tree):
+    leaves = jax.tree_util.tree_leaves(tree)
+    return jnp.sqrt(sum(jnp.sum(jnp.square(x.astype(jnp.float32))) for x in leaves))
