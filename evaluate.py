@@ -19,8 +19,9 @@ import sys
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description="Score saved predictions (JSON) on a VMRD-layout split: detection mAP, "
+                    "mAP with grasp, relationship metrics (SPEC section 4).")
     p.add_argument("--predictions", required=True, help="prediction JSON to score")
     p.add_argument("--data-root", required=True, help="VMRD-layout dataset root")
     p.add_argument("--split", default="test", help="ImageSets/Main/<split>.txt (default test)")

@@ -41,7 +41,7 @@ def paper_config() -> ml_collections.ConfigDict:
     m.dtype = "float32"
     m.backbone_weights = ""         # a file from `python -m mtgrasp_jax.weights convert`
     m.backbone = b = ml_collections.ConfigDict()
-    b.depth = 101
+    b.depth = "101"             # "101", "50", "18" or "tiny"
     b.style = "caffe"
     b.frozen_stages = ("stem", "layer1")
     b.stage_sizes = ()              # only for custom small backbones

@@ -461,6 +461,45 @@ def apply_pretrained(
     return out
 
 
+def conv5_module_names(params: Mapping[str, Any]) -> list[str]:
+    """Top-level modules of ``params`` that are conv5 heads (their only child is 'layer4')."""
+    return sorted(k for k, v in params.items() if isinstance(v, Mapping) and set(v) == {"layer4"})
+
+
+def apply_pretrained_to_network(
+    params: Mapping[str, Any],
+    frozen: Mapping[str, Any],
+    path: str | os.PathLike,
+    backbone_cfg: Any,
+    *,
+    backbone_name: str = "backbone",
+    conv5_names: Sequence[str] | None = None,
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Load a converted file into a whole network's ``params`` and ``frozen`` collections.
+
+    ``backbone_cfg`` needs ``depth`` and ``style`` (item or attribute access); they must match
+    the file's metadata. The ``backbone`` part goes to ``backbone_name``; the ``conv5`` part to
+    every module in ``conv5_names`` (default: every top-level module whose only child is
+    ``layer4``, i.e. each ResNetConv5Head: the object head and the three relation branches).
+    Returns new ``(params, frozen)``; WeightsError on any mismatch.
+    """
+    get = (
+        (lambda k: backbone_cfg[k])
+        if isinstance(backbone_cfg, Mapping)
+        else (lambda k: getattr(backbone_cfg, k))
+    )
+    converted, meta = load_backbone_weights(path)
+    check_compatible(meta, depth=get("depth"), style=get("style"))
+    names = list(conv5_names) if conv5_names is not None else conv5_module_names(params)
+    if not names:
+        raise WeightsError("the network has no conv5 head (no top-level module with 'layer4')")
+    v = {"params": params, "frozen": frozen}
+    v = apply_pretrained(v, converted["backbone"], (backbone_name,))
+    for n in names:
+        v = apply_pretrained(v, converted["conv5"], (n,))
+    return v["params"], v["frozen"]
+
+
 # --------------------------------------------------------------------------- CLI
 
 

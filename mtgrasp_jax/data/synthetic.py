@@ -4,7 +4,7 @@ The scenes are a stand-in for VMRD that needs no download: a seeded, determinist
 draws 2-5 (up to 9) flat coloured shapes on a textured table, many of them overlapping, and writes
 
 ```
-<root>/Annotations/<id>.xml        VOC-style: <name>, <bndbox> (1-based), <index>, <father>, <children>
+<root>/Annotations/<id>.xml        VOC: <name>, <bndbox> (1-based), <index>, <father>, <children>
 <root>/JPEGImages/<id>.jpg
 <root>/Grasps/<id>.txt             x1 y1 x2 y2 x3 y3 x4 y4 node_id class_name
 <root>/ImageSets/Main/trainval.txt and test.txt
@@ -66,7 +66,7 @@ MANIFEST = "manifest.json"
 MIN_VISIBLE_FRACTION = 0.5   # of an object's mask that must stay visible
 MAX_GRASP_COVER = 0.2        # of a grasp rectangle that objects on top may cover
 MIN_GRASPS = 2               # per object
-STACK_PROBABILITY = 0.7      # share of placements aimed at an earlier object
+STACK_PROBABILITY = 0.6      # share of placements aimed at an earlier object
 _SPLITS = (("trainval", 0), ("test", 1))
 
 
@@ -250,8 +250,11 @@ class _Obj:
     __slots__ = ("cls", "mask", "area", "bbox", "grasps", "samples", "colour", "texture")
 
 
-def _place_object(rng, cls_name, h, w, s, objs, cover):
-    """Try to place one object; returns an _Obj (not yet committed) or None."""
+def _place_object(rng, cls_name, h, w, s, objs, covers, stack):
+    """Try to place one object (near a visible part of an earlier one if ``stack``).
+
+    Returns an _Obj (not yet committed) or None.
+    """
     poly, holes, cands = _shape(cls_name, rng, s)
     phi = rng.uniform(0, 360)
     rot = np.array([[math.cos(math.radians(phi)), -math.sin(math.radians(phi))],
@@ -264,9 +267,9 @@ def _place_object(rng, cls_name, h, w, s, objs, cover):
     lo_y, hi_y = pad - ymin, h - pad - ymax
     if lo_x > hi_x or lo_y > hi_y:
         return None
-    if objs and rng.uniform() < STACK_PROBABILITY:
+    if stack:
         j = int(rng.integers(len(objs)))
-        vis = objs[j].mask & ~cover
+        vis = objs[j].mask & ~covers[j]
         ys, xs = np.nonzero(vis)
         if len(xs) == 0:
             return None
@@ -325,15 +328,23 @@ def _layout(rng, h, w, n_target, s):
     objs: list[_Obj] = []
     # covers[i]: union of the masks drawn after object i (what lies on top of it).
     covers: list[np.ndarray] = []
-    total_cover = np.zeros((h, w), bool)
     tries = 0
+    cls_name, cls_tries = None, 0
     while len(objs) < n_target and tries < 40 * n_target:
         tries += 1
-        cls_name = names[int(rng.integers(len(names)))]
-        o = _place_object(rng, cls_name, h, w, s, objs, total_cover)
+        # Keep trying the same class (and the same intent to stack) for a while so that
+        # classes that are harder to fit (large crosses, stars) and stacks, which are harder
+        # to fit than free placements, are not under-represented.
+        if cls_name is None or cls_tries >= 12:
+            cls_name, cls_tries = names[int(rng.integers(len(names)))], 0
+            stack = bool(objs) and rng.uniform() < STACK_PROBABILITY
+        cls_tries += 1
+        o = _place_object(rng, cls_name, h, w, s, objs, covers, stack and cls_tries <= 10)
         if o is None:
             continue
         ok = True
+        if stack and cls_tries <= 10 and not any(np.any(p.mask & o.mask) for p in objs):
+            continue
         for i, p in enumerate(objs):
             inter = int(np.count_nonzero(p.mask & o.mask))
             if 0 < inter < max(40 * s * s, 0.04 * min(p.area, o.area)):
@@ -350,11 +361,11 @@ def _layout(rng, h, w, n_target, s):
                 break
         if not ok:
             continue
-        for i, p in enumerate(objs):
-            covers[i] |= o.mask
+        for cov in covers:
+            cov |= o.mask
         objs.append(o)
+        cls_name = None
         covers.append(np.zeros((h, w), bool))
-        total_cover |= o.mask
     n = len(objs)
     rel = np.full((n, n), NONE, np.int32)
     for i in range(n):
@@ -399,7 +410,7 @@ def _background(rng, h, w, s):
         yy, xx = np.mgrid[0:h, 0:w]
         lines = ((xx % period) < 2) | ((yy % period) < 2)
         img[lines] *= 0.8
-    img += rng.normal(0, 3.0, (h, w, 1)).astype(np.float32)
+    img += rng.standard_normal((h, w, 1), dtype=np.float32) * np.float32(3.0)
     return img
 
 
@@ -440,23 +451,29 @@ def _object_appearance(rng, bbox, s):
 def _render(rng, h, w, s, objs):
     img = _background(rng, h, w, s)
     dx, dy = int(round(3 * s)) + 1, int(round(4 * s)) + 1
+    sigma = 2.0 * s + 0.5
+    pad = dx + dy + int(3 * sigma) + 2
     kernel = np.ones((3, 3), np.uint8)
     for o in objs:
-        m8 = o.mask.astype(np.uint8)
-        # A soft drop shadow on everything below.
-        sh = np.zeros_like(m8)
-        sh[dy:, dx:] = m8[:-dy, :-dx]
-        sh = cv2.GaussianBlur(sh.astype(np.float32), (0, 0), 2.0 * s + 0.5)
-        img *= (1.0 - 0.35 * sh)[..., None]
         x1, y1, x2, y2 = (int(v) for v in o.bbox)
+        # Work in a window around the object: a soft drop shadow on everything below, the
+        # textured object, and a darker rim so that stacked objects of similar colour stay
+        # distinct.
+        wx1, wy1 = max(x1 - pad, 0), max(y1 - pad, 0)
+        wx2, wy2 = min(x2 + pad, w), min(y2 + pad, h)
+        win = img[wy1:wy2, wx1:wx2]
+        m8 = o.mask[wy1:wy2, wx1:wx2].astype(np.uint8)
+        sh = np.zeros(m8.shape, np.float32)
+        sh[dy:, dx:] = m8[:-dy, :-dx]
+        sh = cv2.GaussianBlur(sh, (0, 0), sigma)
+        win *= (1.0 - 0.35 * sh)[..., None]
         tex = _object_appearance(rng, o.bbox, s)
         crop = img[y1:y2, x1:x2]
         mk = o.mask[y1:y2, x1:x2]
         crop[mk] = tex[mk]
-        # A darker rim so that stacked objects of similar colour stay distinct.
-        edge = (m8 - cv2.erode(m8, kernel)).astype(bool)
-        img[edge] *= 0.6
-    img += rng.normal(0, rng.uniform(1.5, 5.0), img.shape).astype(np.float32)
+        edge = (m8 - cv2.erode(m8, kernel, borderValue=0)).astype(bool)
+        win[edge] *= 0.6
+    img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(rng.uniform(1.5, 5.0))
     img = cv2.GaussianBlur(img, (3, 3), 0.6)
     return np.clip(img, 0, 255).astype(np.uint8)
 
@@ -621,7 +638,7 @@ def ensure_dataset(root, num_train=3000, num_test=300, image_size=(320, 320), mi
         t0 = time.time()
         print(f"synthetic: generating {total} images {image_size[0]}x{image_size[1]} into "
               f"{root} ({workers} worker(s))", file=sys.stderr)
-        step = max(total // 10, 1)
+        step = max(total // 10, 50)
 
         def progress(done):
             if done % step == 0 or done == total:

@@ -48,11 +48,13 @@ def ap_voc07(recall: np.ndarray, precision: np.ndarray) -> float:
     """VOC2007 11-point AP (fraction in [0, 1]) of a PR curve given per ranked detection."""
     recall = np.asarray(recall, np.float64)
     precision = np.asarray(precision, np.float64)
-    ap = 0.0
-    for t in np.linspace(0.0, 1.0, 11):
-        sel = recall >= t - 1e-12
-        ap += (float(precision[sel].max()) if np.any(sel) else 0.0) / 11.0
-    return ap
+    total = 0.0
+    for k in range(11):
+        # recall >= k / 10, with a tolerance so that e.g. 3/10 counts for t = 0.3 (the devkit's
+        # np.arange thresholds drop such points by float rounding)
+        sel = recall >= k / 10.0 - 1e-12
+        total += float(precision[sel].max()) if np.any(sel) else 0.0
+    return total / 11.0
 
 
 def ap_all_points(recall: np.ndarray, precision: np.ndarray) -> float:

@@ -75,6 +75,8 @@ class ImagePrediction:
         for name, arr in (("classes", classes), ("scores", scores), ("grasps", grasps)):
             if arr.shape[0] != d:
                 raise ValueError(f"ImagePrediction: {name} has {arr.shape[0]} rows, boxes {d}")
+        if not (np.all(np.isfinite(boxes)) and np.all(np.isfinite(scores))):
+            raise ValueError("ImagePrediction: boxes and scores must be finite")
         if relations.shape != (d, d):
             raise ValueError(f"ImagePrediction: relations shape {relations.shape}, want {(d, d)}")
         if np.any((relations < 0) | (relations > 2)):

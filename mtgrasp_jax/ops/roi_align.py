@@ -43,7 +43,8 @@ def _axis_weights(start, bin_size, output_size, sampling_ratio, size):
     start = start[:, None, None]
     bin_size = bin_size[:, None, None]
     # Same operation order as the torchvision kernel: start + p * bin + (s + 0.5) * bin / ratio.
-    coord = start + p[None, :, None] * bin_size + (s[None, None, :] + 0.5) * bin_size / sampling_ratio
+    coord = (start + p[None, :, None] * bin_size
+             + (s[None, None, :] + 0.5) * bin_size / sampling_ratio)
     inside = (coord >= -1.0) & (coord <= size)
     # torchvision clamps y <= 0 to 0 and y >= size - 1 to size - 1 (both corners on the last
     # row); on the clamped coordinate its two-tap interpolation equals the tent 1 - |y - h|.
@@ -84,35 +85,50 @@ def roi_align_weights(boxes, feature_height, feature_width, output_size=7, spati
     return wy, wx
 
 
+def _second_axis(w2, t):
+    """out[r, p, q, c] = sum_k w2[r, p, k] t[r, q, k, c] for w2 (R, out, K), t (R, out, K, C).
+
+    Done as a matmul batched over (r, q) with ``w2`` broadcast over q, so each small matmul
+    contracts the major axis of its ``t`` slice; a plain ``einsum("rpk,rqkc->rpqc")`` made XLA:CPU
+    transpose the large ``t`` and ran about 5x slower.
+    """
+    r, out, k = w2.shape
+    w2b = jnp.broadcast_to(w2[:, None], (r, out, out, k))  # (r, q, p, k)
+    return jnp.einsum("rqpk,rqkc->rqpc", w2b, t).transpose(0, 2, 1, 3)
+
+
 def _contract_onehot_w_first(features, wy, wx, batch_idx):
-    # (R*out, B*W) @ (B*W, H*C), then a per-RoI contraction over H.
+    # (R*out, B*W) @ (B*W, H*C) -> (R, q, H, C), then contract H. Intermediate R*out*H*C.
     b, h, w, c = features.shape
     r, out, _ = wx.shape
     onehot = jax.nn.one_hot(batch_idx, b, dtype=wx.dtype)  # (R, B)
     wxb = (wx[:, :, None, :] * onehot[:, None, :, None]).reshape(r * out, b * w)
     ft = jnp.transpose(features, (0, 2, 1, 3)).reshape(b * w, h * c)
-    t = (wxb.astype(features.dtype) @ ft).reshape(r, out, h, c)  # (R, q, H, C)
-    return jnp.einsum("rph,rqhc->rpqc", wy.astype(features.dtype), t)
+    t = (wxb.astype(features.dtype) @ ft).reshape(r, out, h, c)
+    return _second_axis(wy.astype(features.dtype), t)
 
 
 def _contract_onehot_h_first(features, wy, wx, batch_idx):
-    # (R*out, B*H) @ (B*H, W*C), then a per-RoI contraction over W.
+    # (R*out, B*H) @ (B*H, W*C) -> (R, p, W, C), then contract W. Intermediate R*out*W*C.
     b, h, w, c = features.shape
     r, out, _ = wy.shape
     onehot = jax.nn.one_hot(batch_idx, b, dtype=wy.dtype)
     wyb = (wy[:, :, None, :] * onehot[:, None, :, None]).reshape(r * out, b * h)
     t = (wyb.astype(features.dtype) @ features.reshape(b * h, w * c)).reshape(r, out, w, c)
-    return jnp.einsum("rqw,rpwc->rpqc", wx.astype(features.dtype), t)
+    # t is indexed (r, p, w, c): contract w with p as the broadcast axis, output (r, p, q, c).
+    return _second_axis(wx.astype(features.dtype), t).transpose(0, 2, 1, 3)
 
 
 def _contract_per_image(features, wy, wx, batch_idx):
-    # Static loop over the B images; RoIs of other images get zero weights.
-    b = features.shape[0]
+    # Static loop over the B images; RoIs of other images get zero weights (B x the matmul work).
+    b, h, w, c = features.shape
+    r, out, _ = wx.shape
     total = None
     for i in range(b):
         wxi = jnp.where((batch_idx == i)[:, None, None], wx, 0.0).astype(features.dtype)
-        t = jnp.einsum("rqw,hwc->rqhc", wxi, features[i])
-        o = jnp.einsum("rph,rqhc->rpqc", wy.astype(features.dtype), t)
+        fi = jnp.transpose(features[i], (1, 0, 2)).reshape(w, h * c)
+        t = (wxi.reshape(r * out, w) @ fi).reshape(r, out, h, c)
+        o = _second_axis(wy.astype(features.dtype), t)
         total = o if total is None else total + o
     return total
 

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 
 
 def num_positive_cap(num_samples: int, positive_fraction: float) -> int:
-    """Static maximum number of positives: ``int(num_samples * positive_fraction)`` (py-faster-rcnn)."""
+    """Static maximum number of positives, ``int(num_samples * positive_fraction)``."""
     return int(num_samples * positive_fraction)
 
 

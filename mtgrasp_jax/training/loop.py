@@ -29,6 +29,7 @@ from mtgrasp_jax.training.step import (
     init_state,
     make_mesh,
     make_train_step,
+    place_state,
     shard_batch,
 )
 
@@ -109,7 +110,7 @@ def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
         state, data_state = ckpt.restore(state)
         it.set_state(data_state)
         _log(f"resumed from {ckpt.directory}/{start} (step {int(state.step)})")
-    state = jax.device_put(state, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+    state = place_state(state, mesh)
     _log(f"model ready in {time.time() - t0:.1f}s; "
          f"{sum(x.size for x in jax.tree_util.tree_leaves(state.params)) / 1e6:.2f}M params")
 

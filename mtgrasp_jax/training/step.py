@@ -75,6 +75,11 @@ def init_state(config, model=None, key=None) -> tuple[TrainState, object]:
     return state, tx
 
 
+def place_state(state: TrainState, mesh: Mesh) -> TrainState:
+    """Replicate the state over the mesh (the sharding the train step keeps it in)."""
+    return jax.device_put(state, NamedSharding(mesh, PartitionSpec()))
+
+
 def compute_losses(out, config) -> tuple[jax.Array, dict]:
     """Total loss L_O + lambda L_G + beta L_R and its terms (dict of scalars)."""
     lc = config.loss

@@ -237,8 +237,47 @@ def _ap_reference(tp_flags, npos):
     return float(allp), float(p11 / 11)
 
 
+def _grasp_ok_reference(pg, gts):
+    """Independent grasp test with shapely polygons: angle (mod 180) < 30 and Jaccard > .25."""
+    from shapely.geometry import Polygon
+
+    def poly(g):
+        cx, cy, w, h, t = g
+        u = np.array([np.cos(np.radians(t)), np.sin(np.radians(t))])
+        v = np.array([-u[1], u[0]])
+        c = np.array([cx, cy])
+        return Polygon([c + su * u * w / 2 + sv * v * h / 2
+                        for su, sv in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+
+    a = poly(pg)
+    for g in gts:
+        d = abs((pg[4] - g[4] + 90.0) % 180.0 - 90.0)
+        b = poly(g)
+        if d < 30 and a.intersection(b).area / a.union(b).area > 0.25:
+            return True
+    return False
+
+
+def _grasp_flags_reference(recs, preds, dets, c):
+    used = set()
+    flags = []
+    for _, i, d in dets:
+        p, r = preds[str(i)], recs[i]
+        cands = [(_iou_ref(p.boxes[d], r.boxes[j].astype(float)), j)
+                 for j in range(r.num_objects) if r.classes[j] == c and (i, j) not in used]
+        ok = False
+        for o, j in sorted(cands, key=lambda t: -t[0]):
+            if o > 0.5 and _grasp_ok_reference(p.grasps[d], r.grasps[r.grasp_owner == j]):
+                used.add((i, j))
+                ok = True
+                break
+        flags.append(int(ok))
+    return flags
+
+
 def test_random_detection_ap_matches_brute_force():
     rng = np.random.default_rng(0)
+    total_tp = total_gtp = 0
     for trial in range(20):
         recs, preds = [], {}
         for i in range(4):
@@ -260,8 +299,15 @@ def test_random_detection_ap_matches_brute_force():
                     x, y = rng.uniform(0, 200, 2)
                     b = np.array([x, y, x + 30, y + 30])
                 dboxes.append(b.tolist())
+            # grasps: the GT object's grasp at a random angle offset and shift (some pass)
+            dgrasps = []
+            for b in dboxes:
+                g = np.array(grasp_in(b), float)
+                g[:2] += rng.normal(0, 4, 2)
+                g[4] = rng.choice([0.0, 10.0, 25.0, 40.0, 90.0])
+                dgrasps.append(g)
             # distinct scores so that the ranking is unambiguous
-            preds[str(i)] = pred(dboxes, rng.integers(1, 3, nd), rng.random(nd))
+            preds[str(i)] = pred(dboxes, rng.integers(1, 3, nd), rng.random(nd), dgrasps)
         m = detection_metrics(recs, preds, CLASSES)
         for c in (1, 2):
             dets = [(float(p.scores[d]), i, d) for i, (k, p) in enumerate(preds.items())
@@ -283,12 +329,18 @@ def test_random_detection_ap_matches_brute_force():
                     used.add((i, bj))
                 flags.append(int(ok))
             e = m["per_class"][CLASSES[c]]
+            total_tp += sum(flags)
+            gflags = _grasp_flags_reference(recs, preds, dets, c)
+            total_gtp += sum(gflags)
             if npos == 0:
                 assert e["ap_voc07"] is None, trial
                 continue
             allp, p11 = _ap_reference(flags, npos) if flags else (0.0, 0.0)
             assert e["ap_all_points"] == pytest.approx(100 * allp, abs=1e-9), trial
             assert e["ap_voc07"] == pytest.approx(100 * p11, abs=1e-9), trial
+            gallp = _ap_reference(gflags, npos)[0] if gflags else 0.0
+            assert e["ap_with_grasp"] == pytest.approx(100 * gallp, abs=1e-9), trial
+    assert total_tp > 20 and 5 < total_gtp < total_tp  # the cases are not degenerate
 
 
 def test_random_pr_curves_match_brute_force():

@@ -1,7 +1,4 @@
-import functools
-
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -25,21 +22,18 @@ def _random_masks(rng, n, p_pos, p_neg):
 ])
 def test_exact_counts_and_eligibility(n, num, frac, p_pos, p_neg):
     rng = np.random.default_rng(n + num)
-    sm = jax.jit(functools.partial(sampling.sample_mask, num_samples=num,
-                                   positive_fraction=frac))
-    si = jax.jit(functools.partial(sampling.sample_indices, num_samples=num,
-                                   positive_fraction=frac))
+    both = jax.jit(lambda k, p, q: (sampling.sample_mask(k, p, q, num, frac),
+                                    sampling.sample_indices(k, p, q, num, frac)))
     cap = int(num * frac)
     for trial in range(5):
         pos, neg = _random_masks(rng, n, p_pos, p_neg)
         key = jax.random.key(trial)
-        ps, ns = map(np.asarray, sm(key, pos, neg))
+        (ps, ns), (idx, is_pos, valid) = jax.tree.map(np.asarray, both(key, pos, neg))
         n_pos = min(pos.sum(), cap)
         assert ps.sum() == n_pos
         assert ns.sum() == min(neg.sum(), num - n_pos)
         assert not (ps & ~pos).any() and not (ns & ~neg).any()
 
-        idx, is_pos, valid = map(np.asarray, si(key, pos, neg))
         assert idx.shape == (num,) and idx.dtype == np.int32
         n_valid = n_pos + min(neg.sum(), num - n_pos)
         np.testing.assert_array_equal(is_pos, np.arange(num) < n_pos)  # positives first
@@ -55,7 +49,8 @@ def test_exact_counts_and_eligibility(n, num, frac, p_pos, p_neg):
 def test_overlapping_masks_count_as_positive():
     pos = np.array([True, True, False, False])
     neg = np.array([True, False, True, True])
-    ps, ns = sampling.sample_mask(jax.random.key(0), pos, neg, 4, 0.5)
+    ps, ns = jax.jit(sampling.sample_mask, static_argnums=(3, 4))(jax.random.key(0), pos, neg,
+                                                                   4, 0.5)
     np.testing.assert_array_equal(ps, pos)
     np.testing.assert_array_equal(ns, [False, False, True, True])
 
@@ -63,9 +58,8 @@ def test_overlapping_masks_count_as_positive():
 def test_different_keys_give_different_samples():
     rng = np.random.default_rng(1)
     pos, neg = _random_masks(rng, 500, 0.2, 0.6)
-    a = sampling.sample_indices(jax.random.key(0), pos, neg, 64, 0.25)[0]
-    b = sampling.sample_indices(jax.random.key(1), pos, neg, 64, 0.25)[0]
-    c = sampling.sample_indices(jax.random.key(0), pos, neg, 64, 0.25)[0]
+    fn = jax.jit(lambda k: sampling.sample_indices(k, pos, neg, 64, 0.25)[0])
+    a, b, c = (np.asarray(fn(jax.random.key(i))) for i in (0, 1, 0))
     assert not np.array_equal(np.sort(a[:16]), np.sort(b[:16]))
     assert not np.array_equal(np.sort(a[16:]), np.sort(b[16:]))
     np.testing.assert_array_equal(a, c)
@@ -94,8 +88,9 @@ def test_vmap_over_images():
     neg = rng.uniform(size=(3, 100)) > 0.5
     neg &= ~pos
     keys = jax.random.split(jax.random.key(0), 3)
-    ps, ns = jax.vmap(sampling.sample_mask, in_axes=(0, 0, 0, None, None))(keys, pos, neg, 20, 0.5)
+    fn = jax.jit(jax.vmap(lambda k, p, n: sampling.sample_mask(k, p, n, 20, 0.5)))
+    ps, ns = map(np.asarray, fn(keys, pos, neg))
+    assert ps.shape == (3, 100)
     for b in range(3):
         assert ps[b].sum() == min(pos[b].sum(), 10)
         assert ns[b].sum() == min(neg[b].sum(), 20 - int(ps[b].sum()))
-    assert jnp.asarray(ps).shape == (3, 100)

@@ -1,0 +1,233 @@
+"""Per-example augmentation, resizing into the canvas, and padding to fixed shapes (NumPy/OpenCV).
+
+Images are (H, W, 3) RGB (uint8 or float32 in [0, 255]); boxes (N, 4) x1y1x2y2 and grasps
+(G, 5) ``(cx, cy, w, h, theta)`` in continuous 0-based pixels of the image they come with
+(``geometry/``). Geometric transforms map every label exactly: a pixel's continuous square
+``[x, x+1) x [y, y+1)`` goes to the transformed pixel's square, boxes are the bounding box of
+their transformed corners (exact for flips and 90-degree turns), grasps are mapped through
+their four corners (``rect_to_corners`` -> point map -> ``corners_to_rect``), so theta is right
+in the one convention. Class ids, grasp owners and relations do not change.
+
+Randomness comes only from the ``np.random.Generator`` passed in (grain's per-element RNG in the
+training pipeline), so every example is reproducible.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from mtgrasp_jax.geometry.grasps import corners_to_rect, rect_to_corners
+
+# ----------------------------------------------------------------------------------------------
+# Geometric transforms.
+
+
+def _map_boxes(boxes, fn):
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    pts = np.stack([b[:, [0, 1]], b[:, [2, 1]], b[:, [2, 3]], b[:, [0, 3]]], axis=1)  # (N,4,2)
+    q = fn(pts)
+    return np.concatenate([q.min(axis=1), q.max(axis=1)], axis=1).astype(np.float32)
+
+
+def _map_grasps(grasps, fn):
+    g = np.asarray(grasps, np.float64).reshape(-1, 5)
+    return corners_to_rect(fn(rect_to_corners(g))).astype(np.float32)
+
+
+def hflip_points(pts, width):
+    """Horizontal flip of points (..., 2) in an image of ``width``: x -> width - x."""
+    out = np.array(pts, np.float64, copy=True)
+    out[..., 0] = width - out[..., 0]
+    return out
+
+
+def rot90_points(pts, k, height, width):
+    """Points (..., 2) of an (height, width) image under ``np.rot90(image, k)``.
+
+    ``np.rot90`` with k=1 turns the picture 90 degrees counter-clockwise on screen; a point
+    (x, y) goes to (y, width - x) and the image becomes (width, height). k is taken mod 4.
+    """
+    out = np.array(pts, np.float64, copy=True)
+    h, w = height, width
+    for _ in range(int(k) % 4):
+        x, y = out[..., 0].copy(), out[..., 1].copy()
+        out[..., 0], out[..., 1] = y, w - x
+        h, w = w, h
+    return out
+
+
+def hflip(image, boxes, grasps):
+    """Mirror left-right. Returns (image, boxes, grasps); the size is unchanged."""
+    w = image.shape[1]
+    fn = lambda p: hflip_points(p, w)
+    return (np.ascontiguousarray(image[:, ::-1]), _map_boxes(boxes, fn),
+            _map_grasps(grasps, fn))
+
+
+def rot90(image, boxes, grasps, k):
+    """Turn by ``k`` x 90 degrees counter-clockwise on screen (``np.rot90``).
+
+    Returns (image, boxes, grasps); for odd k the image becomes (W, H).
+    """
+    h, w = image.shape[:2]
+    fn = lambda p: rot90_points(p, k, h, w)
+    return (np.ascontiguousarray(np.rot90(image, k)), _map_boxes(boxes, fn),
+            _map_grasps(grasps, fn))
+
+
+# ----------------------------------------------------------------------------------------------
+# Photometric distortion.
+
+
+def photometric(image, rng, brightness=32.0, contrast=(0.6, 1.4), saturation=(0.6, 1.4),
+                hue=18.0, p_gray=0.1, p_channel_swap=0.1):
+    """Random brightness, contrast, saturation, hue and colour-space changes (SSD-style).
+
+    Each of brightness (additive, +-``brightness``), contrast (multiplicative around the mean),
+    saturation and hue (HSV, hue shift +-``hue`` degrees) is applied with probability 0.5, in a
+    random order (contrast before or after the HSV part); then with ``p_gray`` the image is
+    converted to grayscale (3 equal channels) and with ``p_channel_swap`` its channels are
+    permuted. Input (H, W, 3) RGB uint8/float; returns float32 in [0, 255].
+    """
+    img = np.asarray(image, np.float32).copy()
+    if rng.uniform() < 0.5:
+        img += rng.uniform(-brightness, brightness)
+    contrast_first = rng.uniform() < 0.5
+
+    def _contrast(x):
+        if rng.uniform() < 0.5:
+            m = x.mean()
+            x = (x - m) * rng.uniform(*contrast) + m
+        return x
+
+    if contrast_first:
+        img = _contrast(img)
+    do_sat, do_hue = rng.uniform() < 0.5, rng.uniform() < 0.5
+    if do_sat or do_hue:
+        hsv = cv2.cvtColor(np.clip(img, 0, 255) / 255.0, cv2.COLOR_RGB2HSV)  # H in [0, 360)
+        if do_sat:
+            hsv[..., 1] = np.clip(hsv[..., 1] * rng.uniform(*saturation), 0.0, 1.0)
+        if do_hue:
+            hsv[..., 0] = np.mod(hsv[..., 0] + rng.uniform(-hue, hue), 360.0)
+        img = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB) * 255.0
+    if not contrast_first:
+        img = _contrast(img)
+    if rng.uniform() < p_gray:
+        g = cv2.cvtColor(np.clip(img, 0, 255), cv2.COLOR_RGB2GRAY)
+        img = np.repeat(g[..., None], 3, axis=2)
+    if rng.uniform() < p_channel_swap:
+        img = img[..., rng.permutation(3)]
+    return np.clip(img, 0.0, 255.0).astype(np.float32)
+
+
+def random_augment(image, boxes, grasps, rng, flip=True, rotate=True, photo=True):
+    """The training augmentation: flip (p=0.5), rot90 by k ~ U{0..3}, photometric.
+
+    Returns (image, boxes, grasps); the image is float32 in [0, 255] when ``photo`` is on,
+    else of the input dtype; its size changes for odd k.
+    """
+    if flip and rng.uniform() < 0.5:
+        image, boxes, grasps = hflip(image, boxes, grasps)
+    if rotate:
+        k = int(rng.integers(4))
+        if k:
+            image, boxes, grasps = rot90(image, boxes, grasps, k)
+    if photo:
+        image = photometric(image, rng)
+    return image, np.asarray(boxes, np.float32), np.asarray(grasps, np.float32)
+
+
+# ----------------------------------------------------------------------------------------------
+# Resize into the canvas, pad to fixed shapes.
+
+
+def resize_scale(h, w, short_side, max_size, canvas):
+    """The resize factor: ``min(short_side / min(h, w), max_size / max(h, w), Hc / h, Wc / w)``.
+
+    The usual Faster R-CNN rule (short side to ``short_side`` unless the long side would pass
+    ``max_size``), further capped so that the image always fits the canvas ``(Hc, Wc)``, e.g. a
+    VMRD image turned by 90 degrees (756 x 1008 -> 1008 x 756) into a landscape canvas.
+    """
+    hc, wc = canvas
+    return float(min(short_side / min(h, w), max_size / max(h, w), hc / h, wc / w))
+
+
+def resize_and_pad(image, boxes, grasps, short_side, max_size, canvas):
+    """Bilinear resize by :func:`resize_scale`, placed top-left in a zero canvas.
+
+    Args:
+      image: (h, w, 3) RGB. boxes: (N, 4). grasps: (G, 5). canvas: ``(Hc, Wc)``.
+    Returns:
+      (canvas_image (Hc, Wc, 3) float32, boxes * scale, grasps with (cx, cy, w, h) * scale and
+      theta unchanged, scale (float), (rh, rw) the resized size inside the canvas).
+      Labels use the exact factor ``scale``; the resized size is ``round(h * scale)`` (at most
+      the canvas), so the picture may differ from ``scale`` by under half a pixel.
+    """
+    hc, wc = canvas
+    h, w = image.shape[:2]
+    scale = resize_scale(h, w, short_side, max_size, canvas)
+    rh = min(max(int(round(h * scale)), 1), hc)
+    rw = min(max(int(round(w * scale)), 1), wc)
+    img = np.asarray(image, np.float32)
+    if (rh, rw) != (h, w):
+        img = cv2.resize(img, (rw, rh), interpolation=cv2.INTER_LINEAR)
+    out = np.zeros((hc, wc, 3), np.float32)
+    out[:rh, :rw] = img
+    boxes = np.asarray(boxes, np.float32).reshape(-1, 4) * np.float32(scale)
+    grasps = np.asarray(grasps, np.float32).reshape(-1, 5).copy()
+    grasps[:, :4] *= np.float32(scale)
+    return out, boxes, grasps, scale, (rh, rw)
+
+
+def to_fixed_shapes(image, image_size, scale, boxes, classes, relations, grasps, grasp_owner,
+                    index, max_objects, max_grasps, rng=None) -> dict:
+    """Pad one example to the batch-element layout of ``data/record.py`` (no batch axis).
+
+    Objects beyond ``max_objects`` are dropped, keeping the FIRST ones in record order (with
+    their grasps and relations); the reference never exceeds its cap of 20 on VMRD. Grasps
+    beyond ``max_grasps`` are subsampled at random with ``rng`` (the reference does the same;
+    without ``rng``, the first ones), keeping their order.
+
+    Returns a dict: ``image`` (Hc, Wc, 3) float32, ``image_size`` (2,) int32, ``scale`` ()
+    float32, ``boxes`` (M, 4) float32, ``classes`` (M,) int32, ``object_valid`` (M,) bool,
+    ``relations`` (M, M) int32 (NONE in padding), ``grasps`` (G, 5) float32, ``grasp_owner``
+    (G,) int32, ``grasp_valid`` (G,) bool, ``index`` () int32.
+    """
+    from mtgrasp_jax.labels import NONE
+
+    m, gmax = int(max_objects), int(max_grasps)
+    boxes = np.asarray(boxes, np.float32).reshape(-1, 4)
+    classes = np.asarray(classes, np.int32).reshape(-1)
+    relations = np.asarray(relations, np.int32)
+    grasps = np.asarray(grasps, np.float32).reshape(-1, 5)
+    grasp_owner = np.asarray(grasp_owner, np.int32).reshape(-1)
+    n = min(len(boxes), m)
+    keep_g = np.nonzero(grasp_owner < n)[0]
+    if len(keep_g) > gmax:
+        if rng is None:
+            keep_g = keep_g[:gmax]
+        else:
+            keep_g = np.sort(rng.choice(keep_g, size=gmax, replace=False))
+    ng = len(keep_g)
+    out = {
+        "image": np.asarray(image, np.float32),
+        "image_size": np.asarray(image_size, np.int32).reshape(2),
+        "scale": np.float32(scale),
+        "boxes": np.zeros((m, 4), np.float32),
+        "classes": np.zeros((m,), np.int32),
+        "object_valid": np.zeros((m,), bool),
+        "relations": np.full((m, m), NONE, np.int32),
+        "grasps": np.zeros((gmax, 5), np.float32),
+        "grasp_owner": np.zeros((gmax,), np.int32),
+        "grasp_valid": np.zeros((gmax,), bool),
+        "index": np.int32(index),
+    }
+    out["boxes"][:n] = boxes[:n]
+    out["classes"][:n] = classes[:n]
+    out["object_valid"][:n] = True
+    out["relations"][:n, :n] = relations[:n, :n]
+    out["grasps"][:ng] = grasps[keep_g]
+    out["grasp_owner"][:ng] = grasp_owner[keep_g]
+    out["grasp_valid"][:ng] = True
+    return out

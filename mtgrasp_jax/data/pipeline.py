@@ -1,0 +1,169 @@
+"""The grain input pipeline: records -> augmented, resized, padded, batched examples.
+
+Training::
+
+    MapDataset.source(records)          # (position, SceneRecord) pairs
+      .shuffle(seed)                    # a different permutation every epoch (grain reseeds)
+      .repeat()                         # infinite
+      .random_map(make example)         # load JPEG, augment, resize_and_pad, to_fixed_shapes
+      .batch(B, drop_remainder=True)    # stacked numpy arrays, the layout of data/record.py
+      .to_iter_dataset(...)             # threads prefetch (data.num_threads)
+      [.mp_prefetch(num_workers)]       # optional worker processes (data.num_workers > 0)
+
+The per-element RNG of ``random_map`` is derived by grain from ``seed`` and the element's
+position in the (repeated, shuffled) stream, so an example depends only on (seed, step) and not
+on the number of workers or threads; ``iter(ds).get_state()`` / ``set_state(state)`` restore
+the stream exactly (the state goes into the checkpoint).
+
+Batch layout and coordinate conventions: ``data/record.py`` (canvas pixels, top-left
+placement, ``scale`` = original -> canvas factor).
+"""
+
+from __future__ import annotations
+
+import grain
+import ml_collections
+import numpy as np
+
+from mtgrasp_jax.data.augment import random_augment, resize_and_pad, to_fixed_shapes
+from mtgrasp_jax.data.record import BATCH_KEYS, SceneRecord
+
+
+def default_data_config() -> ml_collections.ConfigDict:
+    """Data settings for the built-in synthetic scenes (320 px images).
+
+    Keys: ``short_side`` (int), ``max_size`` (int), ``canvas`` ((H, W), multiples of 16),
+    ``max_objects`` (int, GT slots M), ``max_grasps`` (int, GT grasp slots G),
+    ``augment_flip``, ``augment_rot90``, ``augment_photometric`` (bools), ``num_workers`` (int,
+    grain worker processes; 0 = in process), ``num_threads`` (int, grain reader threads).
+    For VMRD at the paper's setting use short_side 600, max_size 1000, canvas (608, 800).
+    """
+    c = ml_collections.ConfigDict()
+    c.short_side = 320
+    c.max_size = 320
+    c.canvas = (320, 320)
+    c.max_objects = 20
+    c.max_grasps = 100
+    c.augment_flip = True
+    c.augment_rot90 = True
+    c.augment_photometric = True
+    c.num_workers = 0
+    c.num_threads = 2
+    return c
+
+
+def _get(cfg, key, default):
+    try:
+        v = getattr(cfg, key)
+    except (AttributeError, KeyError):
+        return default
+    return default if v is None else v
+
+
+def example_from_record(record: SceneRecord, data_cfg, image=None, rng=None, augment=False,
+                        index=0) -> dict:
+    """One example in the batch-element layout (``data/record.py``, no batch axis).
+
+    Args:
+      record: the annotations, in original pixels.
+      data_cfg: the data config (:func:`default_data_config` keys).
+      image: optional (H, W, 3) RGB of the record (else ``record.load_image()``).
+      rng: ``np.random.Generator`` for augmentation and grasp subsampling (None: no randomness;
+        the first ``max_grasps`` grasps are kept).
+      augment: apply the augmentations enabled in ``data_cfg`` (needs ``rng``).
+      index: the record's position in its split (the ``index`` entry).
+    """
+    if image is None:
+        image = record.load_image()
+    boxes, grasps = record.boxes, record.grasps
+    if augment:
+        if rng is None:
+            raise ValueError("augment=True needs an rng")
+        image, boxes, grasps = random_augment(
+            image, boxes, grasps, rng, flip=bool(data_cfg.augment_flip),
+            rotate=bool(data_cfg.augment_rot90), photo=bool(data_cfg.augment_photometric))
+    canvas_img, boxes, grasps, scale, size = resize_and_pad(
+        image, boxes, grasps, int(data_cfg.short_side), int(data_cfg.max_size),
+        tuple(int(v) for v in data_cfg.canvas))
+    return to_fixed_shapes(canvas_img, size, scale, boxes, record.classes, record.relations,
+                           grasps, record.grasp_owner, index, int(data_cfg.max_objects),
+                           int(data_cfg.max_grasps), rng=rng)
+
+
+class _Indexed:
+    """A random-access source of (position, record) pairs (picklable for worker processes)."""
+
+    def __init__(self, records):
+        self.records = list(records)
+
+    def __len__(self):
+        return len(self.records)
+
+    def __getitem__(self, i):
+        return int(i), self.records[int(i)]
+
+
+class _MakeExample:
+    """The per-element transform (a picklable callable for ``random_map`` / ``map``)."""
+
+    def __init__(self, data_cfg, augment):
+        # Plain values only, so that worker processes need not unpickle a ConfigDict.
+        self.cfg = ml_collections.ConfigDict({
+            k: (tuple(data_cfg.canvas) if k == "canvas" else getattr(data_cfg, k))
+            for k in ("short_side", "max_size", "canvas", "max_objects", "max_grasps",
+                      "augment_flip", "augment_rot90", "augment_photometric")})
+        self.augment = augment
+
+    def __call__(self, element, rng=None):
+        index, record = element
+        return example_from_record(record, self.cfg, rng=rng, augment=self.augment,
+                                   index=index)
+
+
+def stack_examples(examples) -> dict:
+    """Stack per-example dicts into a batch dict (keys ``record.BATCH_KEYS``)."""
+    return {k: np.stack([e[k] for e in examples]) for k in BATCH_KEYS}
+
+
+def _read_options(data_cfg):
+    threads = int(_get(data_cfg, "num_threads", 2))
+    return grain.ReadOptions(num_threads=threads, prefetch_buffer_size=max(4 * threads, 1))
+
+
+def make_train_dataset(records, data_cfg, batch_size, seed) -> grain.IterDataset:
+    """The infinite, shuffled, augmented training stream.
+
+    Args:
+      records: sequence of ``SceneRecord`` (e.g. ``VMRDReader(...).read_split('trainval')``).
+      data_cfg: :func:`default_data_config` keys.
+      batch_size: B (the last partial batch of each pass is never formed; the stream is
+        infinite).
+      seed: int in [0, 2**32), seeds the shuffle and the augmentation.
+    Returns:
+      a ``grain.IterDataset``; ``iter()`` gives a ``grain.DatasetIterator`` with
+      ``get_state()`` / ``set_state()``; each element is a batch dict (``data/record.py``).
+    """
+    if not records:
+        raise ValueError("make_train_dataset: no records")
+    ds = (grain.MapDataset.source(_Indexed(records))
+          .shuffle(seed=int(seed))
+          .repeat()
+          .random_map(_MakeExample(data_cfg, augment=True), seed=int(seed))
+          .batch(int(batch_size), drop_remainder=True, batch_fn=stack_examples))
+    it = ds.to_iter_dataset(_read_options(data_cfg))
+    workers = int(_get(data_cfg, "num_workers", 0))
+    if workers > 0:
+        it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers))
+    return it
+
+
+def make_eval_dataset(records, data_cfg, batch_size=1) -> grain.IterDataset:
+    """One pass over ``records`` in order, no augmentation, all grasps up to ``max_grasps``.
+
+    With ``batch_size > 1`` the last batch may be smaller (kept, not padded); use 1 for static
+    shapes (the evaluation protocol is batch 1).
+    """
+    ds = (grain.MapDataset.source(_Indexed(records))
+          .map(_MakeExample(data_cfg, augment=False))
+          .batch(int(batch_size), drop_remainder=False, batch_fn=stack_examples))
+    return ds.to_iter_dataset(_read_options(data_cfg))

@@ -1,0 +1,165 @@
+"""evaluate.py end to end on a tiny VMRD tree written here (SPEC section 2 layout)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO))
+
+vmrd = pytest.importorskip("mtgrasp_jax.data.vmrd")
+cv2 = pytest.importorskip("cv2")
+
+import evaluate  # noqa: E402
+
+# Image 000001: "box" (node 5, 0-based box 10 10 60 60) under "mobile phone" (node 7, 40 20 90 50,
+# lies on the box). Image 000002: one "apple" (node 1). Image 000003 is in trainval only.
+SCENES = {
+    "000001": [("box", 5, (10, 10, 60, 60), [], [7]), ("mobile phone", 7, (40, 20, 90, 50), [5],
+                                                      [])],
+    "000002": [("apple", 1, (20, 20, 50, 50), [], [])],
+    "000003": [("apple", 1, (20, 20, 50, 50), [], [])],
+}
+
+
+def grasp_corners(box):
+    """An axis-aligned 16 x 8 grasp at the box centre, corners p1..p4 (0-based pixels)."""
+    cx, cy = 0.5 * (box[0] + box[2]), 0.5 * (box[1] + box[3])
+    return [cx - 8, cy - 4, cx + 8, cy - 4, cx + 8, cy + 4, cx - 8, cy + 4]
+
+
+def write_tree(root: Path):
+    for sub in ("Annotations", "JPEGImages", "Grasps", "ImageSets/Main"):
+        (root / sub).mkdir(parents=True, exist_ok=True)
+    for image_id, objs in SCENES.items():
+        cv2.imwrite(str(root / "JPEGImages" / f"{image_id}.jpg"),
+                    np.full((100, 120, 3), 128, np.uint8))
+        xml = [f"<annotation><filename>{image_id}.jpg</filename>",
+               "<size><width>120</width><height>100</height><depth>3</depth></size>"]
+        lines = []
+        for name, node, box, fathers, children in objs:
+            x1, y1, x2, y2 = (int(v) + 1 for v in box)  # 1-based in the XML
+            xml.append(
+                f"<object><name>{name}</name><pose>Unspecified</pose><truncated>0</truncated>"
+                f"<difficult>0</difficult><bndbox><xmin>{x1}</xmin><ymin>{y1}</ymin>"
+                f"<xmax>{x2}</xmax><ymax>{y2}</ymax></bndbox><index>{node}</index>"
+                f"<father>{''.join(f'<num>{f}</num>' for f in fathers)}</father>"
+                f"<children>{''.join(f'<num>{c}</num>' for c in children)}</children></object>")
+            lines.append(" ".join(f"{v:g}" for v in grasp_corners(box)) + f" {node} {name}")
+        xml.append("</annotation>")
+        (root / "Annotations" / f"{image_id}.xml").write_text("\n".join(xml))
+        (root / "Grasps" / f"{image_id}.txt").write_text("\n".join(lines) + "\n")
+    (root / "ImageSets/Main/test.txt").write_text("000001\n000002\n")
+    (root / "ImageSets/Main/trainval.txt").write_text("000003\n")
+
+
+def perfect_predictions():
+    dets = [{"box": list(box), "class": name, "score": 0.9 - 0.1 * k,
+             "grasp": grasp_corners(box)}
+            for k, (name, _, box, _, _) in enumerate(SCENES["000001"])]
+    # detection 0 (box) is the parent of detection 1 (the phone lies on it)
+    return {"000001": {"detections": dets, "relations": [[0, 1, "parent"]]}}
+
+
+@pytest.fixture(scope="module")
+def tree(tmp_path_factory):
+    root = tmp_path_factory.mktemp("vmrd")
+    write_tree(root)
+    return root
+
+
+def test_cli_scores_and_writes_metrics(tree, tmp_path, capsys):
+    pred = tmp_path / "preds.json"
+    pred.write_text(json.dumps(perfect_predictions()))
+    rc = evaluate.main(["--predictions", str(pred), "--data-root", str(tree)])
+    out = capsys.readouterr().out
+    assert rc == 0
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    # classes with GT in the test split: box, mobile phone (both perfect: AP 100), apple (image
+    # 000002 absent from the file = no detections: AP 0) -> means 200 / 3.
+    assert m["num_images"] == 2
+    for key in ("det_map_voc07", "det_map_all_points", "map_with_grasp"):
+        assert m[key] == pytest.approx(200 / 3), key
+    assert m["per_class"]["apple"]["ap_with_grasp"] == 0.0
+    # relations: 000001 tp 1 of 1 GT pair; 000002 one GT object, no pairs -> both accurate.
+    assert (m["obj_recall"], m["obj_precision"], m["image_acc"]) == (100.0, 100.0, 100.0)
+    assert m["image_acc_by_count"]["1"] == [1, 1] and m["image_acc_by_count"]["2"] == [1, 1]
+    assert "Table I" in out and "Table II" in out and "66.7" in out
+
+    # A wrong relation direction: the pair becomes FP, image 000001 inaccurate.
+    wrong = perfect_predictions()
+    wrong["000001"]["relations"] = [[1, 0, "parent"]]
+    pred.write_text(json.dumps(wrong))
+    out_path = tmp_path / "other" / "m2.json"
+    assert evaluate.main(["--predictions", str(pred), "--data-root", str(tree),
+                          "--out", str(out_path)]) == 0
+    m2 = json.loads(out_path.read_text())
+    assert (m2["rel_tp"], m2["rel_fp"], m2["image_acc"]) == (0, 1, 50.0)
+
+
+def test_cli_malformed_input_exit_code(tree, tmp_path):
+    bad = perfect_predictions()
+    bad["000001"]["detections"][0]["grasp"] = [1, 2, 3, 4, 5, 6]
+    pred = tmp_path / "predictions.json"
+    pred.write_text(json.dumps(bad))
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "evaluate.py"), "--predictions", str(pred),
+         "--data-root", str(tree), "--split", "test"],
+        capture_output=True, text=True, cwd=tmp_path, timeout=120,
+        env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert proc.returncode == 2, proc.stderr
+    assert ("predictions.json: image 000001, detections[0].grasp: expected 8 numbers, got 6"
+            in proc.stderr)
+    assert not (tmp_path / "metrics.json").exists()
+
+
+def test_cli_rejects_image_of_other_split(tree, tmp_path, capsys):
+    p = perfect_predictions()
+    p["000003"] = {"detections": []}
+    pred = tmp_path / "p.json"
+    pred.write_text(json.dumps(p))
+    assert evaluate.main(["--predictions", str(pred), "--data-root", str(tree)]) == 2
+    assert "image 000003 is not in the evaluated split" in capsys.readouterr().err
+    # and the same ids are fine on the split they belong to
+    pred.write_text(json.dumps({"000003": {"detections": []}}))
+    assert evaluate.main(["--predictions", str(pred), "--data-root", str(tree),
+                          "--split", "trainval"]) == 0
+
+
+def test_cli_bad_data_root(tmp_path, capsys):
+    pred = tmp_path / "p.json"
+    pred.write_text("{}")
+    assert evaluate.main(["--predictions", str(pred), "--data-root",
+                          str(tmp_path / "nowhere")]) == 2
+    assert "error:" in capsys.readouterr().err
+
+
+def test_cli_synthetic_scenes_perfect_predictions(tmp_path, capsys):
+    """Perfect predictions built from the reader's own records, saved with save_predictions,
+    scored through the CLI on the built-in synthetic scenes: every metric is 100."""
+    synthetic = pytest.importorskip("mtgrasp_jax.data.synthetic")
+    from mtgrasp_jax.evaluation import ImagePrediction, save_predictions
+
+    root = synthetic.ensure_dataset(tmp_path / "syn", num_train=1, num_test=4,
+                                    image_size=(160, 160), workers=1)
+    classes = synthetic.SYNTHETIC_CLASSES
+    recs = vmrd.VMRDReader(root, classes=classes).read_split("test")
+    preds = {}
+    for r in recs:
+        first = [int(np.nonzero(r.grasp_owner == k)[0][0]) for k in range(r.num_objects)]
+        preds[r.image_id] = ImagePrediction(r.boxes, r.classes, np.full(r.num_objects, 0.9),
+                                            r.grasps[first], r.relations)
+    path = tmp_path / "preds.json"
+    save_predictions(path, preds, classes)
+    assert evaluate.main(["--predictions", str(path), "--data-root", str(root),
+                          "--classes", "synthetic"]) == 0
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    for key in ("det_map_voc07", "det_map_all_points", "map_with_grasp", "obj_recall",
+                "obj_precision", "image_acc"):
+        assert m[key] == pytest.approx(100.0), key
+    assert m["num_images"] == 4

@@ -1,0 +1,78 @@
+"""The jitted train step: one compilation per epoch, frozen parameters, losses falling."""
+
+import jax
+import numpy as np
+
+from mtgrasp_jax.data.sources import load_records
+from mtgrasp_jax.training.loop import make_train_iterator
+from mtgrasp_jax.training.step import (
+    LOSS_TERMS,
+    build_model,
+    init_state,
+    make_mesh,
+    make_train_step,
+    place_state,
+    shard_batch,
+)
+
+
+def _setup(cfg):
+    model = build_model(cfg)
+    state, tx = init_state(cfg, model)
+    mesh = make_mesh(jax.devices()[:1])
+    return model, place_state(state, mesh), tx, mesh
+
+
+def test_one_compilation_for_a_whole_epoch_and_finite_losses(tiny):
+    model, state, tx, mesh = _setup(tiny)
+    step = make_train_step(tiny, model, tx, mesh)
+    records = load_records(tiny, "trainval")
+    it = make_train_iterator(tiny, records)
+    n_batches = len(records) // tiny.train.batch_size
+    for _ in range(n_batches + 1):  # a whole epoch and one batch of the next
+        state, metrics = step(state, shard_batch(next(it), mesh))
+        m = jax.device_get(metrics)
+        for k in ("loss", *LOSS_TERMS):
+            assert np.isfinite(m[k]), k
+    assert step._cache_size() == 1
+    assert int(state.step) == n_batches + 1
+
+
+def test_frozen_stages_do_not_change_and_others_do(tiny):
+    tiny.model.backbone.frozen_stages = ("stem", "layer1")
+    model, state, tx, mesh = _setup(tiny)
+    before = jax.device_get(state.params)
+    frozen_before = jax.device_get(state.frozen)
+    step = make_train_step(tiny, model, tx, mesh)
+    records = load_records(tiny, "trainval")
+    state, _ = step(state, shard_batch(next(make_train_iterator(tiny, records)), mesh))
+    after = jax.device_get(state.params)
+    for stage in ("stem", "layer1"):
+        for a, b in zip(jax.tree_util.tree_leaves(before["backbone"][stage]),
+                        jax.tree_util.tree_leaves(after["backbone"][stage]), strict=True):
+            np.testing.assert_array_equal(a, b)
+    changed = [not np.array_equal(a, b) for a, b in zip(
+        jax.tree_util.tree_leaves(before["backbone"]["layer3"]),
+        jax.tree_util.tree_leaves(after["backbone"]["layer3"]), strict=True)]
+    assert any(changed)
+    for a, b in zip(jax.tree_util.tree_leaves(frozen_before),
+                    jax.tree_util.tree_leaves(jax.device_get(state.frozen)), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_overfitting_one_batch_lowers_every_loss_term(tiny):
+    tiny.train.lr = 0.01
+    tiny.train.grad_clip = 10.0
+    model, state, tx, mesh = _setup(tiny)
+    step = make_train_step(tiny, model, tx, mesh)
+    records = load_records(tiny, "trainval")
+    batch = shard_batch(next(make_train_iterator(tiny, records)), mesh)
+    history = []
+    for _ in range(40):
+        state, metrics = step(state, batch)
+        history.append(jax.device_get(metrics))
+    first = {k: np.mean([h[k] for h in history[:3]]) for k in history[0]}
+    last = {k: np.mean([h[k] for h in history[-3:]]) for k in history[0]}
+    assert last["loss"] < 0.7 * first["loss"], (first, last)
+    for k in ("rpn_cls", "rcnn_cls", "grasp_cls", "relation"):
+        assert last[k] < first[k], (k, first[k], last[k])
