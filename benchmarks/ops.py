@@ -23,7 +23,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mtgrasp_jax.ops.nms import class_wise_nms, nms  # noqa: E402
-from mtgrasp_jax.ops.roi_align import _CONTRACTIONS, roi_align  # noqa: E402
+from mtgrasp_jax.ops.roi_align import _CONTRACTIONS, roi_align, roi_align_per_image  # noqa: E402
 
 
 def _time(fn, args, repeats):
@@ -73,11 +73,18 @@ def main():
         boxes = jnp.asarray(_random_boxes(rng, b * per_image, 700.0, (16.0, 400.0)))
         batch_idx = jnp.asarray(np.repeat(np.arange(b), per_image), jnp.int32)
         cot = jnp.asarray(rng.standard_normal((b * per_image, 7, 7, c)), jnp.float32)
-        for method in _CONTRACTIONS:
-            fwd = lambda f, bx, bi, method=method: roi_align(f, bx, bi, 7, 1 / 16, 2, method=method)
+        per_image_fwd = lambda f, bx, bi: roi_align_per_image(
+            f, bx.reshape(b, per_image, 4), 7, 1 / 16, 2)
+        for method in ("roi_align_per_image", *_CONTRACTIONS):
+            if method == "roi_align_per_image":
+                fwd = per_image_fwd
+            else:
+                fwd = lambda f, bx, bi, method=method: roi_align(f, bx, bi, 7, 1 / 16, 2,
+                                                                 method=method)
             record("roi_align fwd 2x256 RoIs, (2,38,50,1024) -> 7x7", method,
                    _time(fwd, (features, boxes, batch_idx), args.repeats))
-            grad = jax.grad(lambda f, bx, bi, g, fwd=fwd: jnp.vdot(fwd(f, bx, bi), g))
+            grad = jax.grad(lambda f, bx, bi, g, fwd=fwd: jnp.vdot(
+                fwd(f, bx, bi).reshape(g.shape), g))
             record("roi_align fwd+bwd (grad wrt features)", method,
                    _time(grad, (features, boxes, batch_idx, cot), args.repeats))
 

@@ -203,6 +203,7 @@ def save_image(path, image) -> None:
     try:
         if not cv2.imwrite(tmp, np.ascontiguousarray(np.asarray(image)[:, :, ::-1])):
             raise OSError(f"{path}: could not write image")
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -622,6 +622,7 @@ def ensure_dataset(root, num_train=3000, num_test=300, image_size=(320, 320), mi
     root.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.tmp-", dir=root.parent))
     try:
+        os.chmod(tmp, 0o755)  # mkdtemp makes 0700 directories
         for sub in ("Annotations", "JPEGImages", "Grasps", "ImageSets/Main"):
             (tmp / sub).mkdir(parents=True, exist_ok=True)
         jobs, split_ids = [], {}

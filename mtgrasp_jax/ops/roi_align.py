@@ -133,6 +133,18 @@ def _contract_per_image(features, wy, wx, batch_idx):
     return total
 
 
+def _contract_grouped(features, wy, wx):
+    # wy (B, N, out, H), wx (B, N, out, W): RoIs already grouped per image, so the first
+    # contraction is a matmul batched over images, (N*out, W) @ (W, H*C) each: half the work of
+    # the one-hot form for B = 2 and no masking.
+    b, h, w, c = features.shape
+    _, n, out, _ = wx.shape
+    ft = jnp.transpose(features, (0, 2, 1, 3)).reshape(b, w, h * c)
+    t = jnp.einsum("bmw,bwk->bmk", wx.reshape(b, n * out, w).astype(features.dtype), ft)
+    t = t.reshape(b * n, out, h, c)
+    return _second_axis(wy.reshape(b * n, out, h).astype(features.dtype), t)
+
+
 _CONTRACTIONS = {
     "onehot_w_first": _contract_onehot_w_first,
     "onehot_h_first": _contract_onehot_h_first,
@@ -176,3 +188,26 @@ def roi_align(features, boxes, batch_idx, output_size=7, spatial_scale=1.0 / 16,
     batch_idx = jnp.asarray(batch_idx, jnp.int32)
     wy, wx = roi_align_weights(boxes, h, w, output_size, spatial_scale, sampling_ratio, aligned)
     return _CONTRACTIONS[method](features, wy, wx, batch_idx)
+
+
+def roi_align_per_image(features, boxes, output_size=7, spatial_scale=1.0 / 16, sampling_ratio=2,
+                        aligned=False):
+    """:func:`roi_align` for a fixed number of RoIs per image (the detector's layout).
+
+    Args:
+      features: (B, H, W, C) NHWC float.
+      boxes: (B, N, 4) x1y1x2y2 in input pixels; ``boxes[b]`` are sampled from image ``b``.
+      output_size, spatial_scale, sampling_ratio, aligned: as in :func:`roi_align` (same
+        torchvision semantics; no gradient to the boxes).
+    Returns:
+      (B, N, output_size, output_size, C). Equal to ``roi_align(features, boxes.reshape(-1, 4),
+      repeat(arange(B), N))`` reshaped, but the first contraction is batched per image instead
+      of one-hot over images (about 1.5-2x faster for B = 2 on XLA:CPU, see benchmarks/ops.py).
+    """
+    b, h, w, c = features.shape
+    n = boxes.shape[1]
+    wy, wx = roi_align_weights(boxes.reshape(b * n, 4), h, w, output_size, spatial_scale,
+                               sampling_ratio, aligned)
+    out = _contract_grouped(features, wy.reshape(b, n, output_size, h),
+                            wx.reshape(b, n, output_size, w))
+    return out.reshape(b, n, output_size, output_size, c)

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mtgrasp_jax.ops.roi_align import roi_align
+from mtgrasp_jax.ops.roi_align import roi_align, roi_align_per_image
 
 _STATIC = ("output_size", "spatial_scale", "sampling_ratio", "aligned", "method")
 _roi_align_jit = jax.jit(roi_align, static_argnames=_STATIC)
@@ -117,6 +117,22 @@ def test_matches_torchvision_kernel_on_random_boxes(aligned, spatial_scale, samp
                                    err_msg=method)
 
 
+@pytest.mark.parametrize("aligned", [False, True])
+def test_per_image_layout_matches_reference(aligned):
+    rng = np.random.default_rng(21 + aligned)
+    batch, fh, fw, channels, per_image, scale = 3, 7, 9, 2, 10, 0.25
+    features = rng.standard_normal((batch, fh, fw, channels)).astype(np.float32)
+    boxes = _random_boxes(rng, batch * per_image, fh / scale, fw / scale)
+    batch_idx = np.repeat(np.arange(batch), per_image)
+    expected = roi_align_reference(features, boxes, batch_idx, 4, scale, 2, aligned)
+    fn = jax.jit(roi_align_per_image, static_argnames=("output_size", "spatial_scale", "aligned"))
+    got = fn(jnp.asarray(features), jnp.asarray(boxes.reshape(batch, per_image, 4)),
+             output_size=4, spatial_scale=scale, aligned=aligned)
+    assert got.shape == (batch, per_image, 4, 4, channels)
+    np.testing.assert_allclose(np.asarray(got).reshape(expected.shape), expected, rtol=1e-4,
+                               atol=1e-5)
+
+
 def test_designed_cases():
     # A linear ramp f = y * 10 + x is reproduced exactly by bilinear sampling inside the map.
     fh, fw = 6, 8
@@ -159,6 +175,15 @@ def test_gradient_matches_finite_differences():
     transpose = jax.jit(jax.linear_transpose(
         lambda f: roi_align(f, boxes, batch_idx, output_size=3, spatial_scale=0.25), features))
     np.testing.assert_allclose(grad, np.asarray(transpose(cotangent)[0]), rtol=1e-5, atol=1e-5)
+    # The per-image layout (RoIs grouped by image) has the same gradient as the generic one.
+    grouped = jnp.repeat(jnp.arange(2, dtype=jnp.int32), 3)
+    grad_generic = jax.jit(jax.grad(lambda f: jnp.vdot(
+        roi_align(f, boxes, grouped, output_size=3, spatial_scale=0.25), cotangent)))(features)
+    grad_per_image = jax.jit(jax.grad(lambda f: jnp.vdot(
+        roi_align_per_image(f, boxes.reshape(2, 3, 4), output_size=3, spatial_scale=0.25),
+        cotangent.reshape(2, 3, 3, 3, 2))))(features)
+    np.testing.assert_allclose(np.asarray(grad_per_image), np.asarray(grad_generic), rtol=1e-5,
+                               atol=1e-5)
     # No gradient reaches the boxes (torchvision semantics).
     box_grad = jax.jit(jax.grad(
         lambda b: jnp.sum(roi_align(features, b, batch_idx, 3, 0.25))))(boxes)
