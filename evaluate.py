@@ -1,9 +1,15 @@
-"""Score saved predictions on a VMRD-layout split (SPEC section 4); the logic is in
-``mtgrasp_jax/evaluation``.
+"""Evaluate with the paper's metrics (SPEC section 4); the logic is in ``mtgrasp_jax/evaluation``.
 
+Two modes:
+
+    python evaluate.py --ckpt DIR [--split test] [--data-root PATH] [--out FILE]
     python evaluate.py --predictions preds.json --data-root PATH [--split test]
         [--classes vmrd|synthetic] [--relation-score-threshold 0.5] [--reference-gt-counting]
         [--out metrics.json]
+
+``--ckpt`` runs the trained model of a training workdir over the split (its own data unless
+``--data-root`` is given), prints Tables I and II, and writes ``DIR/eval/metrics.json`` (or
+``--out``), ``DIR/eval/predictions.json`` and pictures of a few images under ``DIR/eval/``.
 
 The prediction JSON format is documented in ``mtgrasp_jax/evaluation/predictions.py``. Prints
 Tables I and II and writes the metrics JSON (default: ``metrics.json`` beside the predictions).
@@ -22,8 +28,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         description="Score saved predictions (JSON) on a VMRD-layout split: detection mAP, "
                     "mAP with grasp, relationship metrics (SPEC section 4).")
-    p.add_argument("--predictions", required=True, help="prediction JSON to score")
-    p.add_argument("--data-root", required=True, help="VMRD-layout dataset root")
+    mode = p.add_mutually_exclusive_group(required=True)
+    mode.add_argument("--ckpt", help="training workdir: evaluate its latest checkpoint")
+    mode.add_argument("--predictions", help="prediction JSON to score")
+    p.add_argument("--step", type=int, default=None, help="--ckpt: checkpoint step (latest)")
+    p.add_argument("--pictures", type=int, default=6, help="--ckpt: images to draw (6)")
+    p.add_argument("--data-root", default=None,
+                   help="VMRD-layout dataset root (required with --predictions; with --ckpt it "
+                        "replaces the data of the training config)")
     p.add_argument("--split", default="test", help="ImageSets/Main/<split>.txt (default test)")
     p.add_argument("--classes", choices=("vmrd", "synthetic"), default="vmrd",
                    help="class list (default vmrd)")
@@ -86,9 +98,38 @@ def score_predictions(args) -> int:
     return 0
 
 
+def evaluate_model(args) -> int:
+    from mtgrasp_jax.data.sources import DataRootError
+    from mtgrasp_jax.evaluation.model_eval import evaluate_checkpoint
+    from mtgrasp_jax.evaluation.report import format_report, write_json_atomic
+
+    if not os.path.isdir(args.ckpt):
+        print(f"error: --ckpt {args.ckpt}: no such directory", file=sys.stderr)
+        return 2
+    try:
+        metrics = evaluate_checkpoint(
+            args.ckpt, split=args.split, data_root=args.data_root,
+            relation_score_threshold=args.relation_score_threshold,
+            reference_gt_counting=args.reference_gt_counting, num_pictures=args.pictures,
+            step=args.step)
+    except (DataRootError, FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    out = args.out or os.path.join(args.ckpt, "eval", "metrics.json")
+    if args.out:
+        write_json_atomic(out, metrics)
+    print(format_report(metrics, setting=os.path.basename(os.path.normpath(args.ckpt))))
+    print(f"\nwrote {out} (predictions and pictures in {os.path.join(args.ckpt, 'eval')})")
+    return 0
+
+
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    # One mode for now: score a saved prediction file. (A model-inference mode branches here.)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.ckpt:
+        return evaluate_model(args)
+    if not args.data_root:
+        parser.error("--predictions needs --data-root")
     return score_predictions(args)
 
 

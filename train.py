@@ -9,7 +9,7 @@ existing workdir resumes from its latest checkpoint.
 
 import sys
 
-from absl import app, flags
+from absl import app, flags, logging
 from ml_collections import config_flags
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/synthetic.py", "Experiment config.")
@@ -18,6 +18,7 @@ _WORKDIR = flags.DEFINE_string("workdir", "runs/synthetic", "Checkpoints, logs a
 
 def main(argv):
     del argv
+    logging.set_verbosity(logging.WARNING)  # orbax logs every checkpoint step at INFO
     from mtgrasp_jax.data.sources import DataRootError
     from mtgrasp_jax.training.loop import NonFiniteLossError, train
 

@@ -25,8 +25,9 @@ def get_config():
     b.depth = "tiny"
     b.style = "torchvision"
     b.stage_sizes = (1, 1, 1)
-    b.base_width = 32
+    b.base_width = 16
     b.frozen_stages = ()
+    b.norm = "group"          # trained from scratch: an identity FrozenBN would not normalise
     b.conv5_blocks = 1
     m.rpn.hidden = 128
     m.rpn.scales = (4, 8, 16)
@@ -35,19 +36,21 @@ def get_config():
     m.rpn.post_nms_train = 256
     m.rpn.pre_nms_test = 1000
     m.rpn.post_nms_test = 100
-    m.roi.batch_per_image = 64
+    m.roi.batch_per_image = 32
+    m.roi.fg_fraction = 0.5
     m.grasp.head_width = 64
     m.grasp.anchor_size = 12.0
-    m.relation.max_objects = 6
+    m.relation.max_objects = 5
     m.relation.hidden = (256, 256)
     m.relation.online_after_steps = 1500
     m.test.max_detections = 20
 
     t = c.train
     t.batch_size = 4
-    t.num_steps = 3000
+    t.num_steps = 6000
+    t.max_minutes = 30.0
     t.lr = 0.02
-    t.lr_step = 2000
+    t.lr_step = 4500
     t.warmup_steps = 100
     t.grad_clip = 10.0
     t.checkpoint_every = 250

@@ -44,6 +44,7 @@ def paper_config() -> ml_collections.ConfigDict:
     b.depth = "101"             # "101", "50", "18" or "tiny"
     b.style = "caffe"
     b.frozen_stages = ("stem", "layer1")
+    b.norm = "frozen_bn"            # "frozen_bn" (pretrained, the paper) or "group" (from scratch)
     b.stage_sizes = ()              # only for custom small backbones
     b.base_width = 64
     b.conv5_blocks = 3

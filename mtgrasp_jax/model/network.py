@@ -78,7 +78,7 @@ class MultiTaskNet(nn.Module):
         c = self.cfg
         bb = c.backbone
         dtype = jnp.dtype(c.dtype)
-        kw = dict(depth=bb.depth, style=bb.style, dtype=dtype)
+        kw = dict(depth=bb.depth, style=bb.style, dtype=dtype, norm=bb.norm)
         if bb.get("stage_sizes"):
             kw.update(stage_sizes=tuple(bb.stage_sizes), base_width=bb.base_width)
         self.backbone = ResNetC4(frozen_stages=tuple(bb.frozen_stages), **kw)

@@ -170,6 +170,32 @@ class FrozenBatchNorm(nn.Module):
         return x.astype(self.dtype) * a.astype(self.dtype) + b.astype(self.dtype)
 
 
+NORMS = ("frozen_bn", "group")
+
+
+def _norm(kind: str, dtype: Dtype, name: str) -> nn.Module:
+    """The normalisation after each conv: ``'frozen_bn'`` (the paper's, for pretrained weights:
+    :class:`FrozenBatchNorm`, collection "frozen") or ``'group'`` (trainable GroupNorm with up to
+    32 groups, collection "params": for backbones trained from scratch, where an identity
+    FrozenBN would leave the network unnormalised)."""
+    if kind == "frozen_bn":
+        return FrozenBatchNorm(dtype=dtype, name=name)
+    if kind == "group":
+        return _GroupNorm(dtype=dtype, name=name)
+    raise ValueError(f"unknown norm {kind!r}; expected one of {NORMS}")
+
+
+class _GroupNorm(nn.Module):
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        c = x.shape[-1]
+        groups = next(g for g in (32, 16, 8, 4, 2, 1) if c % g == 0 and c // g >= 2 or g == 1)
+        return nn.GroupNorm(num_groups=groups, dtype=self.dtype, param_dtype=jnp.float32,
+                            name="gn")(x)
+
+
 def _conv(features: int, k: int, stride: int, dtype: Dtype, name: str) -> nn.Conv:
     """PyTorch-equivalent conv: explicit padding k//2 (7x7 -> 3, 3x3 -> 1, 1x1 -> 0), no bias."""
     p = k // 2
@@ -198,20 +224,21 @@ class Bottleneck(nn.Module):
     stride: int = 1
     stride_in_1x1: bool = False
     dtype: Dtype = jnp.float32
+    norm: str = "frozen_bn"
 
     @nn.compact
     def __call__(self, x):
         out_ch = self.width * 4
         s1, s2 = (self.stride, 1) if self.stride_in_1x1 else (1, self.stride)
         y = _conv(self.width, 1, s1, self.dtype, "conv1")(x)
-        y = nn.relu(FrozenBatchNorm(dtype=self.dtype, name="bn1")(y))
+        y = nn.relu(_norm(self.norm, self.dtype, "bn1")(y))
         y = _conv(self.width, 3, s2, self.dtype, "conv2")(y)
-        y = nn.relu(FrozenBatchNorm(dtype=self.dtype, name="bn2")(y))
+        y = nn.relu(_norm(self.norm, self.dtype, "bn2")(y))
         y = _conv(out_ch, 1, 1, self.dtype, "conv3")(y)
-        y = FrozenBatchNorm(dtype=self.dtype, name="bn3")(y)
+        y = _norm(self.norm, self.dtype, "bn3")(y)
         if self.stride != 1 or x.shape[-1] != out_ch:
             sc = _conv(out_ch, 1, self.stride, self.dtype, "downsample_conv")(x)
-            sc = FrozenBatchNorm(dtype=self.dtype, name="downsample_bn")(sc)
+            sc = _norm(self.norm, self.dtype, "downsample_bn")(sc)
         else:
             sc = x.astype(self.dtype)
         return nn.relu(y + sc)
@@ -227,16 +254,17 @@ class BasicBlock(nn.Module):
     stride: int = 1
     stride_in_1x1: bool = False
     dtype: Dtype = jnp.float32
+    norm: str = "frozen_bn"
 
     @nn.compact
     def __call__(self, x):
         y = _conv(self.width, 3, self.stride, self.dtype, "conv1")(x)
-        y = nn.relu(FrozenBatchNorm(dtype=self.dtype, name="bn1")(y))
+        y = nn.relu(_norm(self.norm, self.dtype, "bn1")(y))
         y = _conv(self.width, 3, 1, self.dtype, "conv2")(y)
-        y = FrozenBatchNorm(dtype=self.dtype, name="bn2")(y)
+        y = _norm(self.norm, self.dtype, "bn2")(y)
         if self.stride != 1 or x.shape[-1] != self.width:
             sc = _conv(self.width, 1, self.stride, self.dtype, "downsample_conv")(x)
-            sc = FrozenBatchNorm(dtype=self.dtype, name="downsample_bn")(sc)
+            sc = _norm(self.norm, self.dtype, "downsample_bn")(sc)
         else:
             sc = x.astype(self.dtype)
         return nn.relu(y + sc)
@@ -254,6 +282,7 @@ class ResNetStage(nn.Module):
     stride: int = 1
     stride_in_1x1: bool = False
     dtype: Dtype = jnp.float32
+    norm: str = "frozen_bn"
 
     @nn.compact
     def __call__(self, x):
@@ -264,6 +293,7 @@ class ResNetStage(nn.Module):
                 stride=self.stride if j == 0 else 1,
                 stride_in_1x1=self.stride_in_1x1,
                 dtype=self.dtype,
+                norm=self.norm,
                 name=f"block_{j}",
             )(x)
         return x
@@ -299,11 +329,12 @@ class Stem(nn.Module):
     width: int = 64
     pool: str = "pytorch"
     dtype: Dtype = jnp.float32
+    norm: str = "frozen_bn"
 
     @nn.compact
     def __call__(self, x):
         x = _conv(self.width, 7, 2, self.dtype, "conv1")(x)
-        x = nn.relu(FrozenBatchNorm(dtype=self.dtype, name="bn1")(x))
+        x = nn.relu(_norm(self.norm, self.dtype, "bn1")(x))
         return max_pool_3x3_s2(x, self.pool)
 
 
@@ -345,6 +376,7 @@ class ResNetC4(nn.Module):
     stage_sizes: Sequence[int] | None = None
     base_width: int | None = None
     stem_pool: str = "pytorch"
+    norm: str = "frozen_bn"
 
     @nn.compact
     def __call__(self, x):
@@ -354,7 +386,8 @@ class ResNetC4(nn.Module):
         if x.ndim != 4 or x.shape[-1] != 3:
             raise ValueError(f"expected (N, H, W, 3) input, got shape {x.shape}")
 
-        x = Stem(width=width, pool=self.stem_pool, dtype=self.dtype, name="stem")(x)
+        x = Stem(width=width, pool=self.stem_pool, dtype=self.dtype, norm=self.norm,
+                 name="stem")(x)
         if "stem" in frozen:
             x = jax.lax.stop_gradient(x)
         for i, stride in enumerate((1, 2, 2)):
@@ -366,6 +399,7 @@ class ResNetC4(nn.Module):
                 stride=stride,
                 stride_in_1x1=s1x1,
                 dtype=self.dtype,
+                norm=self.norm,
                 name=name,
             )(x)
             if name in frozen:
@@ -388,6 +422,7 @@ class ResNetConv5Head(nn.Module):
     base_width: int | None = None
     stride: int = 1
     frozen: bool = False
+    norm: str = "frozen_bn"
 
     @nn.compact
     def __call__(self, x):
@@ -406,6 +441,7 @@ class ResNetConv5Head(nn.Module):
             stride=self.stride,
             stride_in_1x1=s1x1,
             dtype=self.dtype,
+            norm=self.norm,
             name="layer4",
         )(x)
         if self.frozen:

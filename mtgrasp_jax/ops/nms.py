@@ -14,6 +14,10 @@ Two implementations (see ``benchmarks/ops.py`` for the timings that chose the de
   box that overlaps it", a ``while_loop`` that stops once nothing remains; O(max_output * K).
 * ``"matrix"``: the full (K, K) IoU matrix and a ``fori_loop`` over the K sorted boxes building a
   keep mask; O(K^2) memory and K sequential steps.
+
+``"greedy"`` is the default everywhere: on the shared 2-core CPU it took 7-13 ms for 6000 -> 300
+(``"matrix"``: 55-130 ms), 0.2-0.3 ms for 300 -> 100 (``"matrix"``: 0.4 ms) and 5-13 ms for
+class-wise 300 RoIs x 32 classes -> 100 (``"matrix"``: 170-350 ms on its 9300 x 9300 matrix).
 """
 
 from __future__ import annotations

@@ -11,12 +11,19 @@ samples of a bin factorises into ``Wy[r, p, h] * Wx[r, q, w]`` and the output is
 
     out[r, p, q, c] = sum_{h, w} Wy[r, p, h] Wx[r, q, w] features[batch_idx[r], h, w, c]
 
-which is two dense contractions (no gathers, no scatters in the backward pass). The batch index
-is folded into the first weight matrix as a one-hot over images, so that contraction is a single
-``(R * out, B * W) @ (B * W, H * C)`` matmul and ``features[batch_idx]`` (R, H, W, C) is never
-materialised. The largest intermediate is (R, out, H, C): for R = 512, out = 7 and (2, 38, 50, 1024)
-features that is 558 MB in fp32, forward and backward. See ``benchmarks/ops.py`` for the timings
-of the alternatives that were measured (``method=``).
+which is two dense contractions (no gathers, no scatters in the backward pass). In
+:func:`roi_align` (arbitrary ``batch_idx``) the batch index is folded into the first weight matrix
+as a one-hot over images, so that contraction is a single ``(R * out, B * W) @ (B * W, H * C)``
+matmul and ``features[batch_idx]`` (R, H, W, C) is never materialised. :func:`roi_align_per_image`
+takes boxes grouped per image, (B, N, 4), and batches the first matmul over images instead (half
+the work for B = 2). The largest intermediate is (R, out, H, C): 558 MB in fp32 for R = 512,
+out = 7 and (2, 38, 50, 1024) features; XLA's temp allocation for forward + backward is 0.66 GB.
+
+Measured on the 2-core CPU machine (benchmarks/ops.py, 2 x 256 RoIs on (2, 38, 50, 1024), noisy
+because the machine was shared): ``roi_align_per_image`` 0.33-0.6 s forward, about the same for
+forward + backward; ``roi_align`` (``method="onehot_w_first"``, the default) 1.2-1.5x that; the
+H-first order and a static per-image loop (``"onehot_h_first"``, ``"per_image"``) were slower in
+the backward pass; splitting the RoIs into chunks did not help.
 """
 
 from __future__ import annotations

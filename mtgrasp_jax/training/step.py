@@ -64,6 +64,9 @@ def init_state(config, model=None, key=None) -> tuple[TrainState, object]:
         k_init, batch, k_fwd)
     params, frozen = variables["params"], variables.get("frozen", {})
     if config.model.backbone_weights:
+        if config.model.backbone.norm != "frozen_bn":
+            raise ValueError("model.backbone_weights needs model.backbone.norm='frozen_bn' (the "
+                             f"converted BatchNorm statistics), got {config.model.backbone.norm!r}")
         from mtgrasp_jax.weights import apply_pretrained_to_network
 
         params, frozen = apply_pretrained_to_network(params, frozen,

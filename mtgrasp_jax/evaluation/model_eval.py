@@ -1,0 +1,102 @@
+"""Run a trained model over a split and score it with the paper's metrics.
+
+``evaluate_checkpoint(workdir, ...)`` restores the workdir's checkpoint, predicts every image of
+the split at batch 1 without augmentation (progress on stderr), scores the predictions with
+``evaluation.metrics.evaluate_predictions``, measures the whole inference's frames per second
+(image in, NumPy detections + grasps + relations out; after one warm-up image), and writes into
+``out_dir`` (default ``workdir/eval``): ``metrics.json``, ``predictions.json`` (the same JSON
+format ``evaluate.py --predictions`` scores) and pictures of the first few images.
+
+The top-1 grasp of a detection (for mAP with grasp) is its highest-scoring candidate; the
+pictures show the robot's choice (``runtime.grasp_selection``: of the top 3, the one closest to
+the box centre). The relation of a pair is the argmax of the two directions' averaged
+probabilities (``model.network.combine_directions``).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mtgrasp_jax.evaluation.metrics import evaluate_predictions
+from mtgrasp_jax.evaluation.predictions import ImagePrediction, save_predictions
+from mtgrasp_jax.evaluation.report import write_json_atomic
+
+
+def to_image_prediction(pred) -> ImagePrediction:
+    """An ``inference.Prediction`` -> the metrics' ``ImagePrediction`` (top-1 grasp)."""
+    grasps = pred.grasps[:, 0] if pred.grasps.shape[1] else np.full((len(pred.scores), 5), np.nan)
+    return ImagePrediction(boxes=pred.boxes, classes=pred.classes, scores=pred.scores,
+                           grasps=grasps, relations=pred.relation_matrix())
+
+
+def draw_prediction(image, pred, class_names, score_threshold=0.5) -> np.ndarray:
+    """Detections above the threshold with class and score, each one's selected grasp, and the
+    relationship tree beside them: (H, W', 3) uint8 RGB."""
+    from mtgrasp_jax.runtime.grasp_selection import select_grasps
+    from mtgrasp_jax.viz import draw_relation_graph, draw_scene, hstack
+
+    keep = np.flatnonzero(pred.scores > score_threshold)
+    boxes = pred.boxes[keep]
+    _, grasp = select_grasps(pred.grasps[keep], pred.grasp_scores[keep], boxes, top_n=3)
+    ok = np.all(np.isfinite(grasp), axis=1)
+    rel = pred.relation_matrix()[np.ix_(keep, keep)]
+    scene = draw_scene(image, boxes, pred.classes[keep], class_names, grasps=grasp[ok],
+                       grasp_owner=np.flatnonzero(ok), relations=rel, scores=pred.scores[keep])
+    h = image.shape[0]
+    graph = draw_relation_graph(rel, pred.classes[keep], class_names,
+                                size=(h, max(240, int(h * 0.8))), scores=pred.scores[keep])
+    return hstack([scene, graph])
+
+
+def evaluate_checkpoint(workdir, split: str | None = None, data_root: str | None = None,
+                        out_dir=None, relation_score_threshold: float = 0.5,
+                        reference_gt_counting: bool = False, num_pictures: int = 6,
+                        step: int | None = None, log=sys.stderr) -> dict:
+    from mtgrasp_jax.data.sources import load_records
+    from mtgrasp_jax.data.vmrd import VMRDReader
+    from mtgrasp_jax.inference import Predictor
+    from mtgrasp_jax.viz import save_image
+
+    predictor = Predictor.from_workdir(workdir, step=step)
+    config = predictor.config
+    split = split or config.data.test_split
+    if data_root:
+        records = VMRDReader(data_root, classes=predictor.class_names).read_split(split)
+    else:
+        records = load_records(config, split)
+    out_dir = Path(out_dir) if out_dir else Path(workdir) / "eval"
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    preds: dict[str, ImagePrediction] = {}
+    seconds = 0.0
+    t_start = time.time()
+    for n, rec in enumerate(records):
+        image = rec.load_image()
+        if n == 0:
+            predictor(image)  # warm-up: compilation is not inference time
+        t = time.perf_counter()
+        pred = predictor(image)
+        seconds += time.perf_counter() - t
+        preds[rec.image_id] = to_image_prediction(pred)
+        if n < num_pictures:
+            save_image(out_dir / f"{rec.image_id}.png",
+                       draw_prediction(image, pred, predictor.class_names,
+                                       relation_score_threshold))
+        if (n + 1) % 25 == 0 or n + 1 == len(records):
+            rate = (n + 1) / max(time.time() - t_start, 1e-9)
+            print(f"\reval {n + 1}/{len(records)} images | {rate:.1f} img/s | ETA "
+                  f"{(len(records) - n - 1) / max(rate, 1e-9):.0f}s", end="", file=log,
+                  flush=True)
+    print(file=log)
+    metrics = evaluate_predictions(records, preds, predictor.class_names,
+                                   relation_score_threshold, reference_gt_counting)
+    metrics["fps"] = len(records) / max(seconds, 1e-9)
+    metrics["checkpoint"] = str(Path(workdir).absolute())
+    metrics["split"] = split
+    save_predictions(out_dir / "predictions.json", preds, predictor.class_names)
+    write_json_atomic(out_dir / "metrics.json", metrics)
+    return metrics
