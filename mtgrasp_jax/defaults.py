@@ -99,6 +99,7 @@ def paper_config() -> ml_collections.ConfigDict:
     c.train = tr = ml_collections.ConfigDict()
     tr.batch_size = 2
     tr.num_steps = 60000
+    tr.optimizer = "sgd"            # the paper; "adamw" trains from-scratch models faster
     tr.lr = 1e-3
     tr.momentum = 0.9
     tr.weight_decay = 5e-4

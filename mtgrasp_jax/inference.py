@@ -14,15 +14,16 @@
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mtgrasp_jax.labels import NONE, NUM_RELATIONS
 from mtgrasp_jax.model.network import MultiTaskNet
+from mtgrasp_jax.runtime.prediction import Prediction, unpad
+
+__all__ = ["Prediction", "Predictor", "load_image", "make_predict_fn", "unpad"]
 
 
 def make_predict_fn(model: MultiTaskNet):
@@ -33,55 +34,6 @@ def make_predict_fn(model: MultiTaskNet):
                            method=MultiTaskNet.predict)
 
     return jax.jit(predict)
-
-
-@dataclasses.dataclass(frozen=True)
-class Prediction:
-    """One image's detections (sorted by score), in original image pixels.
-
-    boxes (N, 4) x1y1x2y2; classes (N,) int; scores (N,); grasps (N, T, 5) each detection's
-    top-T candidates by score; grasp_scores (N, T); relation_probs (N, N, 3): the combined
-    probabilities (PARENT, CHILD, NONE) of the pair (i, j); pairs outside the relation slots or
-    below the relation score threshold are certain NONE; relation_valid (N, N) marks the pairs
-    the network scored.
-    """
-
-    boxes: np.ndarray
-    classes: np.ndarray
-    scores: np.ndarray
-    grasps: np.ndarray
-    grasp_scores: np.ndarray
-    relation_probs: np.ndarray
-    relation_valid: np.ndarray
-
-    def relation_matrix(self) -> np.ndarray:
-        """(N, N) int relation ids: argmax of the combined probabilities on scored pairs."""
-        rel = np.argmax(self.relation_probs, axis=-1).astype(np.int32)
-        return np.where(self.relation_valid, rel, NONE).astype(np.int32)
-
-
-def unpad(out: dict, index: int, scale: float) -> Prediction:
-    """The ``index``-th image of a padded ``predict`` output, back in original pixels."""
-    valid = np.asarray(out["valid"][index], bool)
-    keep = np.flatnonzero(valid)
-    n = len(keep)
-    grasps = np.asarray(out["grasps"][index], np.float64)[keep].copy()
-    grasps[..., :4] /= scale
-    d = out["relations"].shape[1]
-    probs = np.zeros((n, n, NUM_RELATIONS))
-    probs[..., NONE] = 1.0
-    rvalid = np.zeros((n, n), bool)
-    slots = keep[keep < d]
-    m = len(slots)  # the valid detections are the first ones (sorted by score)
-    probs[:m, :m] = np.asarray(out["relations"][index], np.float64)[np.ix_(slots, slots)]
-    rvalid[:m, :m] = np.asarray(out["relation_valid"][index], bool)[np.ix_(slots, slots)]
-    probs[~rvalid] = np.eye(NUM_RELATIONS)[NONE]
-    return Prediction(
-        boxes=np.asarray(out["boxes"][index], np.float64)[keep] / scale,
-        classes=np.asarray(out["classes"][index])[keep].astype(np.int32),
-        scores=np.asarray(out["scores"][index], np.float64)[keep],
-        grasps=grasps, grasp_scores=np.asarray(out["grasp_scores"][index], np.float64)[keep],
-        relation_probs=probs, relation_valid=rvalid)
 
 
 class Predictor:

@@ -71,3 +71,13 @@ def tiny_root(tmp_path_factory):
 @pytest.fixture()
 def tiny(tiny_root):
     return tiny_config(tiny_root)
+
+
+@pytest.fixture(scope="session")
+def tiny_workdir(tiny_root, tmp_path_factory):
+    """A workdir trained for a few steps on the tiny config (shared, read-only by convention)."""
+    from mtgrasp_jax.training import loop
+
+    workdir = tmp_path_factory.mktemp("tiny_run") / "w"
+    loop.train(tiny_config(tiny_root), workdir)
+    return workdir

@@ -1,4 +1,5 @@
-"""SGD with momentum, a step schedule, weight decay on kernels only, and frozen stages.
+"""SGD with momentum (the paper; ``train.optimizer='adamw'`` for from-scratch models), a step
+schedule, weight decay on kernels only, and frozen stages.
 
 * lr: ``lr * gamma ** floor(step / lr_step)`` (the paper divides by 10 every 20000 steps), after an
   optional linear warm-up over ``warmup_steps``;
@@ -49,10 +50,17 @@ def make_optimizer(params, train_cfg, frozen_stages) -> optax.GradientTransforma
     parts = []
     if train_cfg.grad_clip > 0:
         parts.append(optax.clip_by_global_norm(train_cfg.grad_clip))
-    parts += [
-        optax.add_decayed_weights(train_cfg.weight_decay, mask=decay_mask(params)),
-        optax.sgd(learning_rate_schedule(train_cfg), momentum=train_cfg.momentum),
-    ]
+    name = train_cfg.get("optimizer", "sgd")
+    if name == "sgd":
+        parts += [
+            optax.add_decayed_weights(train_cfg.weight_decay, mask=decay_mask(params)),
+            optax.sgd(learning_rate_schedule(train_cfg), momentum=train_cfg.momentum),
+        ]
+    elif name == "adamw":
+        parts.append(optax.adamw(learning_rate_schedule(train_cfg),
+                                 weight_decay=train_cfg.weight_decay, mask=decay_mask(params)))
+    else:
+        raise ValueError(f"train.optimizer: expected 'sgd' or 'adamw', got {name!r}")
     train_tx = optax.chain(*parts)
     labels = jax.tree_util.tree_map(lambda f: "frozen" if f else "train",
                                     frozen_mask(params, frozen_stages))

@@ -1,0 +1,101 @@
+"""Inference: the jitted predict compiles once, outputs map back to original pixels, the two
+directions of a pair are combined as documented, and evaluate.py --ckpt runs end to end."""
+
+import json
+
+import jax
+import numpy as np
+
+from mtgrasp_jax.inference import Predictor, make_predict_fn, unpad
+from mtgrasp_jax.labels import CHILD, NONE, PARENT
+from mtgrasp_jax.model.network import combine_directions, ordered_pairs, pairs_to_matrix
+
+
+def test_combine_directions_matches_numpy_transcription():
+    rng = np.random.default_rng(0)
+    p = rng.dirichlet(np.ones(3), size=(2, 4, 4)).astype(np.float32)
+    got = np.asarray(combine_directions(p))
+    for b in range(2):
+        for i in range(4):
+            for j in range(4):
+                want = [(p[b, i, j, PARENT] + p[b, j, i, CHILD]) / 2,
+                        (p[b, i, j, CHILD] + p[b, j, i, PARENT]) / 2,
+                        (p[b, i, j, NONE] + p[b, j, i, NONE]) / 2]
+                np.testing.assert_allclose(got[b, i, j], want, rtol=1e-6)
+    np.testing.assert_allclose(got[..., PARENT], np.swapaxes(got[..., CHILD], 1, 2), rtol=1e-6)
+
+
+def test_pairs_to_matrix_places_every_ordered_pair():
+    pi, pj = ordered_pairs(4)
+    assert len(pi) == 12 and not np.any(pi == pj)
+    vals = np.arange(12, dtype=np.float32)[None] + 1
+    m = np.asarray(pairs_to_matrix(vals, 4))
+    for n, (i, j) in enumerate(zip(pi, pj, strict=True)):
+        assert m[0, i, j] == n + 1
+    assert np.all(np.diag(m[0]) == 0)
+
+
+def test_unpad_maps_to_original_pixels_and_expands_relations():
+    d, n = 2, 4
+    probs = np.zeros((1, d, d, 3))
+    probs[0, 0, 1] = [0.7, 0.2, 0.1]
+    probs[0, 1, 0] = [0.2, 0.7, 0.1]
+    out = dict(
+        valid=np.array([[True, True, True, False]]),
+        boxes=np.arange(16, dtype=np.float32).reshape(1, n, 4),
+        classes=np.array([[3, 1, 2, 0]]), scores=np.array([[0.9, 0.8, 0.3, 0.0]]),
+        grasps=np.tile(np.array([10.0, 20.0, 8.0, 4.0, 30.0]), (1, n, 2, 1)),
+        grasp_scores=np.full((1, n, 2), 0.5),
+        relations=probs, relation_valid=np.array([[[False, True], [True, False]]]))
+    p = unpad(out, 0, scale=0.5)
+    np.testing.assert_allclose(p.boxes, np.arange(12).reshape(3, 4) * 2.0)
+    np.testing.assert_allclose(p.grasps[0, 0], [20, 40, 16, 8, 30])  # theta unchanged
+    assert p.relation_probs.shape == (3, 3, 3)
+    rel = p.relation_matrix()
+    assert rel[0, 1] == PARENT and rel[1, 0] == CHILD
+    assert rel[0, 2] == NONE and rel[2, 0] == NONE and not p.relation_valid[2].any()
+
+
+def test_predict_compiles_once_and_predictor_handles_any_size(tiny, tiny_workdir):
+    predictor = Predictor.from_workdir(tiny_workdir)
+    rng = np.random.default_rng(0)
+    for shape in [(96, 96, 3), (60, 130, 3), (200, 80, 3)]:
+        img = rng.integers(0, 255, shape, dtype=np.uint8)
+        p = predictor(img)
+        assert p.boxes.shape[1:] == (4,) and p.grasps.shape[1:] == (tiny.model.grasp.top_n, 5)
+        if len(p.boxes):
+            assert np.all(p.boxes[:, [0, 2]] <= shape[1] + 1e-3)
+            assert np.all(p.boxes[:, [1, 3]] <= shape[0] + 1e-3)
+    assert predictor.predict_fn._cache_size() == 1
+    fn = make_predict_fn(predictor.model)
+    canvas, size, _ = predictor.prepare(rng.integers(0, 255, (96, 96, 3), dtype=np.uint8))
+    a = jax.device_get(fn(predictor.variables, canvas[None], size[None]))
+    b = jax.device_get(fn(predictor.variables, canvas[None] * 0.5, size[None]))
+    assert fn._cache_size() == 1
+    assert set(a) == set(b)
+
+
+def test_evaluate_cli_on_a_checkpoint(tiny, tiny_workdir, tmp_path, capsys):
+    import shutil
+
+    import evaluate
+
+    shutil.copytree(tiny_workdir, tmp_path / "w")
+    assert evaluate.main(["--ckpt", str(tmp_path / "w"), "--pictures", "2"]) == 0
+    printed = capsys.readouterr().out
+    assert "Table I" in printed and "Table II" in printed
+    metrics = json.loads((tmp_path / "w" / "eval" / "metrics.json").read_text())
+    for key in ("det_map_voc07", "det_map_all_points", "map_with_grasp", "obj_recall",
+                "obj_precision", "image_acc", "image_acc_by_count", "num_images", "fps"):
+        assert key in metrics, key
+    assert metrics["num_images"] == tiny.data.synthetic.num_test
+    assert metrics["fps"] > 0
+    pictures = sorted((tmp_path / "w" / "eval").glob("*.png"))
+    assert len(pictures) == 2
+    # The saved predictions score to the same numbers through --predictions.
+    preds = tmp_path / "w" / "eval" / "predictions.json"
+    assert evaluate.main(["--predictions", str(preds), "--data-root", tiny.data.root,
+                          "--classes", "synthetic", "--out", str(tmp_path / "m2.json")]) == 0
+    m2 = json.loads((tmp_path / "m2.json").read_text())
+    for key in ("det_map_voc07", "map_with_grasp", "obj_recall", "image_acc"):
+        assert abs(m2[key] - metrics[key]) < 1e-9, key
