@@ -47,7 +47,6 @@ def main(argv=None) -> int:
     from mtgrasp_jax.evaluation.model_eval import draw_prediction
     from mtgrasp_jax.inference import Predictor, load_image
     from mtgrasp_jax.runtime import build_relation_tree, grasp_order, next_object
-    from mtgrasp_jax.runtime.prediction import to_detections
     from mtgrasp_jax.viz import save_image
 
     try:
@@ -62,7 +61,7 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 2
     pred = predictor(image)
-    det = to_detections(pred, names, a.score)
+    det = pred.subset(pred.scores > a.score)
     print(f"{len(det)} detections with score > {a.score}:")
     for i in range(len(det)):
         x1, y1, x2, y2 = det.boxes[i]

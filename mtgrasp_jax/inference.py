@@ -8,7 +8,7 @@
   ``relation.max_objects`` detections with score > ``relation.score_threshold``, the two
   directions of a pair averaged (``model.network.combine_directions``).
 * :class:`Predictor`: loads a training workdir (config + latest checkpoint), takes an RGB image
-  of any size (resize + pad to the canvas), and returns a :class:`Prediction` of NumPy arrays in
+  of any size (resize + pad to the canvas), and returns ``runtime.detections.Detections`` (NumPy arrays in
   ORIGINAL image pixels.
 """
 
@@ -21,9 +21,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from mtgrasp_jax.model.network import MultiTaskNet
-from mtgrasp_jax.runtime.prediction import Prediction, unpad
+from mtgrasp_jax.runtime.detections import Detections
+from mtgrasp_jax.runtime.prediction import unpad
 
-__all__ = ["Prediction", "Predictor", "load_image", "make_predict_fn", "unpad"]
+__all__ = ["Predictor", "load_image", "make_predict_fn", "unpad"]
 
 
 def make_predict_fn(model: MultiTaskNet):
@@ -40,7 +41,7 @@ class Predictor:
     """Host-side inference for images of any size with a trained model.
 
     ``Predictor.from_workdir(DIR)`` restores the latest (or a given) checkpoint of a training
-    workdir; ``predictor(image)`` takes (H, W, 3) uint8 RGB and returns a :class:`Prediction`.
+    workdir; ``predictor(image)`` takes (H, W, 3) uint8 RGB and returns ``Detections``.
     """
 
     def __init__(self, config, variables, model: MultiTaskNet | None = None):
@@ -81,10 +82,10 @@ class Predictor:
             d.short_side, d.max_size, tuple(d.canvas))
         return canvas, np.asarray(size, np.int32), float(scale)
 
-    def __call__(self, image: np.ndarray) -> Prediction:
+    def __call__(self, image: np.ndarray) -> Detections:
         canvas, size, scale = self.prepare(image)
         out = jax.device_get(self.predict_fn(self.variables, canvas[None], size[None]))
-        return unpad(out, 0, scale)
+        return unpad(out, 0, scale, self.class_names)
 
 
 def load_image(path) -> np.ndarray:

@@ -7,6 +7,7 @@ import jax
 import numpy as np
 
 from mtgrasp_jax.inference import Predictor, make_predict_fn, unpad
+from mtgrasp_jax.runtime.prediction import relation_matrix
 from mtgrasp_jax.labels import CHILD, NONE, PARENT
 from mtgrasp_jax.model.network import combine_directions, ordered_pairs, pairs_to_matrix
 
@@ -47,13 +48,14 @@ def test_unpad_maps_to_original_pixels_and_expands_relations():
         grasps=np.tile(np.array([10.0, 20.0, 8.0, 4.0, 30.0]), (1, n, 2, 1)),
         grasp_scores=np.full((1, n, 2), 0.5),
         relations=probs, relation_valid=np.array([[[False, True], [True, False]]]))
-    p = unpad(out, 0, scale=0.5)
+    p = unpad(out, 0, scale=0.5, class_names=('bg', 'a', 'b', 'c'))
     np.testing.assert_allclose(p.boxes, np.arange(12).reshape(3, 4) * 2.0)
     np.testing.assert_allclose(p.grasps[0, 0], [20, 40, 16, 8, 30])  # theta unchanged
     assert p.relation_probs.shape == (3, 3, 3)
-    rel = p.relation_matrix()
+    rel = relation_matrix(p)
     assert rel[0, 1] == PARENT and rel[1, 0] == CHILD
-    assert rel[0, 2] == NONE and rel[2, 0] == NONE and not p.relation_valid[2].any()
+    assert rel[0, 2] == NONE and rel[2, 0] == NONE
+    np.testing.assert_allclose(p.relation_probs[2, 0], [0, 0, 1])
 
 
 def test_predict_compiles_once_and_predictor_handles_any_size(tiny, tiny_workdir):
@@ -99,3 +101,22 @@ def test_evaluate_cli_on_a_checkpoint(tiny, tiny_workdir, tmp_path, capsys):
     m2 = json.loads((tmp_path / "m2.json").read_text())
     for key in ("det_map_voc07", "map_with_grasp", "obj_recall", "image_acc"):
         assert abs(m2[key] - metrics[key]) < 1e-9, key
+
+
+def test_relation_matrix_is_mirrored_even_on_ties():
+    from mtgrasp_jax.runtime.detections import Detections
+
+    rng = np.random.default_rng(1)
+    n = 5
+    probs = rng.dirichlet(np.ones(3), size=(n, n))
+    probs[0, 1] = probs[1, 0] = [0.4, 0.4, 0.2]  # an exact PARENT/CHILD tie
+    det = Detections(boxes=np.tile([0, 0, 10, 10.0], (n, 1)), classes=np.ones(n, int),
+                     scores=np.ones(n), grasps=np.zeros((n, 1, 5)), grasp_scores=np.zeros((n, 1)),
+                     relation_probs=probs, class_names=("bg", "x"))
+    rel = relation_matrix(det)
+    mirror = {PARENT: CHILD, CHILD: PARENT, NONE: NONE}
+    for i in range(n):
+        assert rel[i, i] == NONE
+        for j in range(i + 1, n):
+            assert rel[i, j] == np.argmax(probs[i, j])
+            assert rel[j, i] == mirror[rel[i, j]]

@@ -24,13 +24,14 @@ import numpy as np
 from mtgrasp_jax.evaluation.metrics import evaluate_predictions
 from mtgrasp_jax.evaluation.predictions import ImagePrediction, save_predictions
 from mtgrasp_jax.evaluation.report import write_json_atomic
+from mtgrasp_jax.runtime.prediction import relation_matrix
 
 
-def to_image_prediction(pred) -> ImagePrediction:
-    """An ``inference.Prediction`` -> the metrics' ``ImagePrediction`` (top-1 grasp)."""
-    grasps = pred.grasps[:, 0] if pred.grasps.shape[1] else np.full((len(pred.scores), 5), np.nan)
-    return ImagePrediction(boxes=pred.boxes, classes=pred.classes, scores=pred.scores,
-                           grasps=grasps, relations=pred.relation_matrix())
+def to_image_prediction(det) -> ImagePrediction:
+    """``runtime.detections.Detections`` -> the metrics' ``ImagePrediction`` (top-1 grasp)."""
+    grasps = det.grasps[:, 0] if det.grasps.shape[1] else np.full((len(det), 5), np.nan)
+    return ImagePrediction(boxes=det.boxes, classes=det.classes, scores=det.scores,
+                           grasps=grasps, relations=relation_matrix(det))
 
 
 def draw_prediction(image, pred, class_names, score_threshold=0.5) -> np.ndarray:
@@ -43,7 +44,7 @@ def draw_prediction(image, pred, class_names, score_threshold=0.5) -> np.ndarray
     boxes = pred.boxes[keep]
     _, grasp = select_grasps(pred.grasps[keep], pred.grasp_scores[keep], boxes, top_n=3)
     ok = np.all(np.isfinite(grasp), axis=1)
-    rel = pred.relation_matrix()[np.ix_(keep, keep)]
+    rel = relation_matrix(pred)[np.ix_(keep, keep)]
     scene = draw_scene(image, boxes, pred.classes[keep], class_names, grasps=grasp[ok],
                        grasp_owner=np.flatnonzero(ok), relations=rel, scores=pred.scores[keep])
     h = image.shape[0]

@@ -41,7 +41,8 @@ class RPNHead(nn.Module):
 
 
 class ObjectHead(nn.Module):
-    """Pooled conv5 features (R, 7, 7, C5) -> spatial mean -> class logits (R, C), deltas (R, C, 4)."""
+    """Pooled conv5 features (R, 7, 7, C5) -> spatial mean -> class logits (R, C) and
+    class-specific deltas (R, C, 4)."""
 
     num_classes: int
 

@@ -1,8 +1,7 @@
 """Load and call a model exported by ``python -m mtgrasp_jax.export`` (no model code).
 
     model = ExportedModel.load("exported/")
-    pred = model(rgb_image)            # runtime.prediction.Prediction, original pixels
-    det = model.detections(rgb_image)  # runtime.detections.Detections, for the planner
+    det = model(rgb_image)   # runtime.detections.Detections, original pixels, for the planner
 
 Running the serialized StableHLO needs ``jax``/``jaxlib``; it is imported when a model is
 loaded, not when this module is imported, so the rest of the runtime stays JAX-free. Nothing of
@@ -16,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mtgrasp_jax.runtime.prediction import Prediction, to_detections, unpad
+from mtgrasp_jax.runtime.detections import Detections
+from mtgrasp_jax.runtime.prediction import unpad
 
 FORMAT = "mtgrasp_jax.exported/1"
 
@@ -61,11 +61,6 @@ class ExportedModel:
         out = self.exported.call(self.weights, canvas, image_size)
         return {k: np.asarray(v) for k, v in out.items()}
 
-    def __call__(self, image: np.ndarray) -> Prediction:
+    def __call__(self, image: np.ndarray) -> Detections:
         canvas, size, scale = self.prepare(image)
-        return unpad(self.raw(canvas, size), 0, scale)
-
-    def detections(self, image: np.ndarray, score_threshold: float | None = None):
-        thr = (self.metadata["thresholds"]["relation_score"] if score_threshold is None
-               else score_threshold)
-        return to_detections(self(image), self.class_names, thr)
+        return unpad(self.raw(canvas, size), 0, scale, self.class_names)

@@ -1,0 +1,667 @@
+"""Export the network's dense parts to ONNX, built node by node from the Flax variables.
+
+    python -m mtgrasp_jax.onnx_export --ckpt DIR --out FOLDER [--step N] [--verify]
+
+writes into FOLDER (each file atomically, ``metadata.json`` last):
+
+* ``backbone_rpn.onnx``: ``image`` (N, Hc, Wc, 3) float32 RGB in [0, 255] (the canvas, N = 1
+  in practice) -> ``features`` (N, h, w, C4) NHWC, ``rpn_logits`` (N, h*w*A) (objectness,
+  sigmoid) and ``rpn_deltas`` (N, h*w*A, 4), ordered (y, x, a): exactly
+  ``MultiTaskNet.extract`` (including the style's input normalisation) followed by
+  ``MultiTaskNet.rpn``.
+* ``object_grasp_heads.onnx``: ``pooled`` (R, g, g, C4) (RoIAlign output, g = roi.pool_size,
+  dynamic R) -> ``cls_logits`` (R, C), ``box_deltas`` (R, C, 4) (``object_head(obj_conv5(.))``)
+  and ``grasp_deltas`` (R, g*g*k, 5), ``grasp_logits`` (R, g*g*k, 2) (``grasp_head``, ordered
+  (iy, ix, a); index 1 of the logits = graspable).
+* ``relation_head.onnx``: ``pooled_objects`` (D, g, g, C4) (RoIAlign of the D detections),
+  ``pooled_unions`` (P, g, g, C4) (RoIAlign of the union boxes of the P pairs), ``first`` and
+  ``second`` (P,) int64 (indices of each pair's o1 and o2 into the D objects) ->
+  ``relation_logits`` (P, 3) (PARENT, CHILD, NONE of o1 w.r.t. o2). The o1 / o2 conv5 branches
+  run once per object and are gathered by ``first`` / ``second``, like
+  ``MultiTaskNet.relation_outputs``.
+* ``metadata.json``: class names, canvas, resize rule, anchor / RoI / decode / NMS parameters,
+  thresholds, relation ids, and each model's inputs and outputs.
+
+Graphs are opset 17 (IR version 8), float32, NCHW inside (Transpose at the NHWC inputs and
+outputs). FrozenBatchNorm is folded into the preceding convolution (per output channel
+``a = scale / sqrt(var + 1e-5)``, ``b = bias - mean * a``); GroupNorm (``norm='group'``) is
+decomposed into Reshape / ReduceMean / Sub / Mul / Sqrt / Div with flax's epsilon 1e-6 and the
+per-channel affine after it (ONNX's own GroupNormalization changed its semantics at opset 21).
+The stem's max pool is Pad(-inf) + MaxPool VALID, the same as the JAX code. A ``bfloat16``
+model is exported in float32.
+
+What an ONNX user does with the raw outputs (the steps of ``MultiTaskNet.predict``; canvas
+pixels, x1y1x2y2 boxes, ``(cx, cy, w, h, theta)`` grasps in degrees). Everything named here is
+NumPy-importable from this package unless marked JAX; ``metadata.json`` holds every parameter:
+
+1. Resize the RGB image by ``scale = min(short_side / min(h, w), max_size / max(h, w))`` (and
+   so that it fits the canvas), place it top-left in a zero canvas (``Predictor.prepare``),
+   run ``backbone_rpn``.
+2. Proposals: ``anchors = mtgrasp_jax.ops.anchors.rpn_anchors(h, w, stride=16, base_size,
+   scales, ratios)`` (ordered (y, x, a) like the outputs); ``boxes =
+   mtgrasp_jax.geometry.boxes.decode(rpn_deltas[0], anchors, xp=np)``; ``clip_to_image(boxes,
+   img_h, img_w, xp=np)`` with the valid (resized) image size; drop boxes with a side below
+   ``rpn.min_size``; take the ``rpn.pre_nms_test`` best by logit, NMS at ``rpn.nms_iou``, keep
+   ``rpn.post_nms_test`` (``mtgrasp_jax.ops.nms.nms`` is JAX; ``torchvision.ops.nms`` is the
+   same greedy NMS, IoU ``>`` threshold suppresses).
+3. RoIAlign of the proposals on ``features`` with torchvision semantics (``aligned=False``,
+   ``spatial_scale=1/16``, ``sampling_ratio=2``, output g x g; e.g.
+   ``torchvision.ops.roi_align`` on the features transposed to NCHW, transposed back to
+   NHWC; ``mtgrasp_jax.ops.roi_align.roi_align`` is JAX) -> ``pooled``; run
+   ``object_grasp_heads``.
+4. Detections: ``softmax(cls_logits)``; class-specific boxes ``geometry.boxes.decode(
+   box_deltas, rois[:, None, :], stds=(0.1, 0.1, 0.2, 0.2), xp=np)`` (``roi.box_stds``), clip
+   as above; class-wise NMS (``test.nms_iou``, classes >= 1, score > ``test.score_threshold``,
+   the ``test.max_detections`` best over all classes: ``ops.nms.class_wise_nms`` semantics).
+5. Grasps of each detection, from the head outputs of the RoI it came from: ``grasps =
+   mtgrasp_jax.geometry.grasps.decode(grasp_deltas, mtgrasp_jax.ops.anchors.grasp_anchors(
+   roi, grid=g, k=grasp.k, size=grasp.anchor_size, xp=np), grasp.k, grasp.std, xp=np)``;
+   graspable probability ``softmax(grasp_logits)[..., 1]``; keep the ``grasp.top_n`` best.
+6. Relations: the first ``relation.max_objects`` detections with score >
+   ``relation.score_threshold``; for all ordered pairs (i, j), i != j
+   (``model.network.ordered_pairs``), RoIAlign the detections and the union boxes
+   (``geometry.boxes.union_box(b[i], b[j], xp=np)``), run ``relation_head`` with
+   ``first = i``, ``second = j``; ``softmax`` the logits into a (D, D, 3) matrix and average
+   both directions: ``P'(i, j) = (P(i, j) + mirror(P(j, i))) / 2`` with mirror swapping PARENT
+   and CHILD (``model.network.combine_directions``; ids in ``mtgrasp_jax.labels``).
+7. Divide boxes and grasp centres/sizes by ``scale`` for original-image pixels.
+
+Library: :func:`build_models` (dict of ``onnx.ModelProto``), :func:`export_onnx` (a model and
+its variables -> folder), :func:`export_workdir` (a training workdir -> folder),
+:func:`jax_reference` and :func:`compare_with_onnxruntime` (check a graph against the Flax
+model).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+FORMAT = "mtgrasp_jax.onnx/1"
+OPSET = 17
+IR_VERSION = 8
+GN_EPS = 1e-6  # flax.linen.GroupNorm's default epsilon (model/resnet._GroupNorm keeps it)
+MODEL_NAMES = ("backbone_rpn", "object_grasp_heads", "relation_head")
+
+
+# --------------------------------------------------------------------------- graph building
+class _Graph:
+    """A minimal builder of an ONNX graph: nodes, initializers, unique names."""
+
+    def __init__(self, name: str):
+        self.name = name
+        self.nodes: list = []
+        self.inits: list = []
+        self._used: set[str] = set()
+
+    def uniq(self, base: str) -> str:
+        name, i = base, 1
+        while name in self._used:
+            name, i = f"{base}_{i}", i + 1
+        self._used.add(name)
+        return name
+
+    def const(self, value, name: str, dtype=np.float32) -> str:
+        from onnx import numpy_helper
+
+        name = self.uniq(name)
+        self.inits.append(numpy_helper.from_array(np.ascontiguousarray(value, dtype=dtype),
+                                                  name))
+        return name
+
+    def ints(self, values, name: str) -> str:
+        return self.const(np.asarray(values), name, np.int64)
+
+    def op(self, op_type: str, inputs, name: str, **attrs) -> str:
+        from onnx import helper
+
+        out = self.uniq(name)
+        self.nodes.append(helper.make_node(op_type, list(inputs), [out], name=out, **attrs))
+        return out
+
+    def model(self, inputs, outputs, doc: str = ""):
+        from onnx import helper
+
+        graph = helper.make_graph(self.nodes, self.name, inputs, outputs, initializer=self.inits)
+        m = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)],
+                              producer_name="mtgrasp_jax", ir_version=IR_VERSION,
+                              doc_string=doc)
+        return m
+
+
+def _f32(x) -> np.ndarray:
+    return np.asarray(x, dtype=np.float32)
+
+
+def _group_count(c: int) -> int:
+    """The number of groups model/resnet._GroupNorm uses for c channels (same rule)."""
+    return next(g for g in (32, 16, 8, 4, 2, 1) if c % g == 0 and c // g >= 2 or g == 1)
+
+
+def _conv(g: _Graph, x: str, kernel, bias, stride: int, pad: int, name: str) -> str:
+    """Conv on NCHW ``x`` with a flax HWIO kernel (and optional bias)."""
+    k = _f32(kernel)
+    w = g.const(k.transpose(3, 2, 0, 1), f"{name}/W")  # HWIO -> OIHW
+    ins = [x, w]
+    if bias is not None:
+        ins.append(g.const(_f32(bias), f"{name}/B"))
+    return g.op("Conv", ins, name, kernel_shape=[k.shape[0], k.shape[1]],
+                strides=[stride, stride], pads=[pad, pad, pad, pad])
+
+
+def _group_norm(g: _Graph, x: str, scale, bias, name: str) -> str:
+    """flax GroupNorm over NCHW ``x``: per (sample, group) mean / variance over (C/G, H, W)."""
+    c = int(np.shape(scale)[0])
+    groups = _group_count(c)
+    r = g.op("Reshape", [x, g.ints([0, groups, -1], f"{name}/group_shape")], f"{name}/grouped")
+    mean = g.op("ReduceMean", [r], f"{name}/mean", axes=[2], keepdims=1)
+    d = g.op("Sub", [r, mean], f"{name}/centred")
+    var = g.op("ReduceMean", [g.op("Mul", [d, d], f"{name}/sq")], f"{name}/var", axes=[2],
+               keepdims=1)
+    std = g.op("Sqrt", [g.op("Add", [var, g.const(GN_EPS, f"{name}/eps")], f"{name}/var_eps")],
+               f"{name}/std")
+    n = g.op("Div", [d, std], f"{name}/normed")
+    n = g.op("Reshape", [n, g.op("Shape", [x], f"{name}/shape")], f"{name}/ungrouped")
+    y = g.op("Mul", [n, g.const(_f32(scale).reshape(1, c, 1, 1), f"{name}/scale")],
+             f"{name}/scaled")
+    return g.op("Add", [y, g.const(_f32(bias).reshape(1, c, 1, 1), f"{name}/bias")], name)
+
+
+def _conv_norm(g: _Graph, x: str, params: dict, frozen: dict, conv: str, norm_name: str,
+               norm: str, stride: int, relu: bool, name: str) -> str:
+    """conv (no bias) -> FrozenBN (folded into the conv) or GroupNorm -> optional ReLU."""
+    kernel = _f32(params[conv]["kernel"])
+    pad = kernel.shape[0] // 2
+    if norm == "frozen_bn":
+        bn = frozen[norm_name]
+        a = (np.asarray(bn["scale"], np.float64)
+             / np.sqrt(np.asarray(bn["var"], np.float64) + _bn_eps()))
+        b = np.asarray(bn["bias"], np.float64) - np.asarray(bn["mean"], np.float64) * a
+        y = _conv(g, x, kernel.astype(np.float64) * a, b, stride, pad, f"{name}/{conv}")
+    elif norm == "group":
+        y = _conv(g, x, kernel, None, stride, pad, f"{name}/{conv}")
+        gn = params[norm_name]["gn"]
+        y = _group_norm(g, y, gn["scale"], gn["bias"], f"{name}/{norm_name}")
+    else:
+        raise ValueError(f"unknown norm {norm!r}")
+    return g.op("Relu", [y], f"{name}/{conv}_relu") if relu else y
+
+
+def _bn_eps() -> float:
+    from mtgrasp_jax.model.resnet import BN_EPS
+
+    return float(BN_EPS)
+
+
+def _res_block(g: _Graph, x: str, kind: str, params: dict, frozen: dict, stride: int,
+               stride_in_1x1: bool, norm: str, name: str) -> str:
+    """Bottleneck / BasicBlock of model/resnet.py on NCHW ``x``."""
+
+    def cn(inp, i, s, relu, conv=None, bn=None):
+        return _conv_norm(g, inp, params, frozen, conv or f"conv{i}", bn or f"bn{i}", norm, s,
+                          relu, name)
+
+    if kind == "bottleneck":
+        s1, s2 = (stride, 1) if stride_in_1x1 else (1, stride)
+        y = cn(x, 1, s1, True)
+        y = cn(y, 2, s2, True)
+        y = cn(y, 3, 1, False)
+    elif kind == "basic":
+        y = cn(x, 1, stride, True)
+        y = cn(y, 2, 1, False)
+    else:
+        raise ValueError(f"unknown block kind {kind!r}")
+    sc = x
+    if "downsample_conv" in params:
+        sc = cn(x, 0, stride, False, conv="downsample_conv", bn="downsample_bn")
+    elif stride != 1:
+        raise ValueError(f"{name}: a strided block without a projection shortcut")
+    return g.op("Relu", [g.op("Add", [y, sc], f"{name}/residual")], f"{name}/out")
+
+
+def _stage(g: _Graph, x: str, kind: str, params: dict, frozen: dict, num_blocks: int,
+           stride: int, stride_in_1x1: bool, norm: str, name: str) -> str:
+    for j in range(num_blocks):
+        blk = f"block_{j}"
+        if blk not in params:
+            raise ValueError(f"{name}: missing {blk} in the parameters")
+        x = _res_block(g, x, kind, params[blk], frozen.get(blk, {}), stride if j == 0 else 1,
+                       stride_in_1x1, norm, f"{name}/{blk}")
+    if f"block_{num_blocks}" in params:
+        raise ValueError(f"{name}: more than {num_blocks} blocks in the parameters")
+    return x
+
+
+def _max_pool_3x3_s2(g: _Graph, x: str, h: int, w: int, mode: str, name: str) -> str:
+    """model/resnet.max_pool_3x3_s2 on NCHW ``x`` of spatial size (h, w): -inf Pad + VALID."""
+    if mode == "pytorch":
+        (pt, pb), (pl, pr) = (1, 1), (1, 1)
+    elif mode == "caffe":
+        (pt, pb), (pl, pr) = ((0, (-(n - 3)) % 2) if n >= 3 else (0, 3 - n) for n in (h, w))
+    else:
+        raise ValueError(f"unknown pool mode {mode!r}")
+    pads = g.ints([0, 0, pt, pl, 0, 0, pb, pr], f"{name}/pads")
+    x = g.op("Pad", [x, pads, g.const(-np.inf, f"{name}/neg_inf")], f"{name}/pad",
+             mode="constant")
+    return g.op("MaxPool", [x], name, kernel_shape=[3, 3], strides=[2, 2])
+
+
+def _conv5(g: _Graph, x: str, head, params: dict, frozen: dict, name: str) -> str:
+    """ResNetConv5Head (layer4) on NCHW ``x``; ``head`` is the bound Flax module."""
+    from mtgrasp_jax.model.resnet import arch_spec
+
+    kind, sizes, _ = arch_spec(head.depth, base_width=head.base_width)
+    n = head.num_blocks if head.num_blocks is not None else sizes[3]
+    return _stage(g, x, kind, params["layer4"], frozen.get("layer4", {}), n, head.stride,
+                  head.style == "caffe", head.norm, f"{name}/layer4")
+
+
+def _spatial_mean(g: _Graph, x: str, name: str) -> str:
+    return g.op("ReduceMean", [x], name, axes=[2, 3], keepdims=0)
+
+
+def _dense(g: _Graph, x: str, params: dict, name: str) -> str:
+    return g.op("Gemm", [x, g.const(params["kernel"], f"{name}/W"),
+                         g.const(params["bias"], f"{name}/B")], name)
+
+
+def _nhwc_to_nchw(g: _Graph, x: str, name: str) -> str:
+    return g.op("Transpose", [x], name, perm=[0, 3, 1, 2])
+
+
+def _nchw_to_nhwc(g: _Graph, x: str, name: str) -> str:
+    return g.op("Transpose", [x], name, perm=[0, 2, 3, 1])
+
+
+def _value_info(name: str, shape, elem=None):
+    from onnx import TensorProto, helper
+
+    return helper.make_tensor_value_info(name, TensorProto.FLOAT if elem is None else elem,
+                                         list(shape))
+
+
+def _split_vars(variables) -> tuple[dict, dict]:
+    import jax
+
+    v = jax.device_get(variables)
+    return v["params"], v.get("frozen", {})
+
+
+def _bound(model, variables):
+    return model.bind(variables)
+
+
+# --------------------------------------------------------------------------- the three graphs
+def build_backbone_rpn(model, variables):
+    """``image`` (N, Hc, Wc, 3) RGB 0..255 -> ``features``, ``rpn_logits``, ``rpn_deltas``."""
+    from mtgrasp_jax.model.resnet import arch_spec, feature_size, pixel_normalisation
+
+    m = _bound(model, variables)
+    params, frozen = _split_vars(variables)
+    bb = m.backbone
+    hc, wc = model.canvas
+    kind, sizes, width = arch_spec(bb.depth, bb.stage_sizes, bb.base_width)
+    pbb, fbb = params["backbone"], frozen.get("backbone", {})
+    g = _Graph("backbone_rpn")
+
+    # normalise_image, in its own order of operations, on NHWC
+    n = pixel_normalisation(bb.style)
+    x = "image"
+    if n.channel_order == "BGR":
+        x = g.op("Gather", [x, g.ints([2, 1, 0], "norm/bgr")], "norm/to_bgr", axis=3)
+    if n.scale != 1.0:
+        x = g.op("Mul", [x, g.const(n.scale, "norm/scale")], "norm/scaled")
+    x = g.op("Sub", [x, g.const(n.mean, "norm/mean")], "norm/centred")
+    if n.std != (1.0, 1.0, 1.0):
+        x = g.op("Div", [x, g.const(n.std, "norm/std")], "norm/standardised")
+    x = _nhwc_to_nchw(g, x, "norm/nchw")
+
+    s1x1 = bb.style == "caffe"
+    x = _conv_norm(g, x, pbb["stem"], fbb.get("stem", {}), "conv1", "bn1", bb.norm, 2, True,
+                   "backbone/stem")
+    ph, pw = ((v + 2 * 3 - 7) // 2 + 1 for v in (hc, wc))
+    x = _max_pool_3x3_s2(g, x, ph, pw, bb.stem_pool, "backbone/stem/pool")
+    for i, stride in enumerate((1, 2, 2)):
+        name = f"layer{i + 1}"
+        x = _stage(g, x, kind, pbb[name], fbb.get(name, {}), sizes[i], stride, s1x1, bb.norm,
+                   f"backbone/{name}")
+    features = g.op("Transpose", [x], "features", perm=[0, 2, 3, 1])
+
+    rpn = params["rpn"]
+    a = m.rpn.num_anchors
+    y = _conv(g, x, rpn["conv"]["kernel"], rpn["conv"]["bias"], 1, 1, "rpn/conv")
+    y = g.op("Relu", [y], "rpn/relu")
+    cls = _conv(g, y, rpn["cls"]["kernel"], rpn["cls"]["bias"], 1, 0, "rpn/cls")
+    box = _conv(g, y, rpn["box"]["kernel"], rpn["box"]["bias"], 1, 0, "rpn/box")
+    h, w = feature_size(hc, bb.stem_pool), feature_size(wc, bb.stem_pool)
+    logits = g.op("Reshape", [_nchw_to_nhwc(g, cls, "rpn/cls_nhwc"),
+                              g.ints([0, h * w * a], "rpn/cls_shape")], "rpn_logits")
+    deltas = g.op("Reshape", [_nchw_to_nhwc(g, box, "rpn/box_nhwc"),
+                              g.ints([0, h * w * a, 4], "rpn/box_shape")], "rpn_deltas")
+    c4 = int(np.shape(pbb["layer3"][f"block_{sizes[2] - 1}"][
+        "conv3" if kind == "bottleneck" else "conv2"]["kernel"])[-1])
+    del width
+    return g.model(
+        [_value_info("image", ["N", hc, wc, 3])],
+        [_value_info(features, ["N", h, w, c4]), _value_info(logits, ["N", h * w * a]),
+         _value_info(deltas, ["N", h * w * a, 4])],
+        doc="MultiTaskNet.extract + rpn: RGB 0..255 canvas -> C4 features (NHWC), RPN logits "
+            "and deltas ordered (y, x, a).")
+
+
+def _c4_c5(model) -> tuple[int, int]:
+    from mtgrasp_jax.model.resnet import out_channels
+
+    bb = model.cfg.backbone
+    return out_channels(bb.depth, bb.base_width if bb.get("stage_sizes") else None)
+
+
+def build_object_grasp_heads(model, variables):
+    """``pooled`` (R, g, g, C4) -> ``cls_logits``, ``box_deltas``, ``grasp_deltas``,
+    ``grasp_logits``."""
+    m = _bound(model, variables)
+    params, frozen = _split_vars(variables)
+    gs = int(model.cfg.roi.pool_size)
+    c4, _ = _c4_c5(model)
+    nc = model.num_classes
+    k = m.grasp_head.k
+    g = _Graph("object_grasp_heads")
+    x = _nhwc_to_nchw(g, "pooled", "pooled_nchw")
+
+    y = _conv5(g, x, m.obj_conv5, params["obj_conv5"], frozen.get("obj_conv5", {}), "obj_conv5")
+    y = _spatial_mean(g, y, "object_head/mean")
+    ph = params["object_head"]
+    cls = g.op("Identity", [_dense(g, y, ph["cls"], "object_head/cls")], "cls_logits")
+    box = g.op("Reshape", [_dense(g, y, ph["box"], "object_head/box"),
+                           g.ints([0, nc, 4], "object_head/box_shape")], "box_deltas")
+
+    pg = params["grasp_head"]
+    z = x
+    for i in range(m.grasp_head.num_blocks):
+        p, name = pg[f"block{i}"], f"grasp_head/block{i}"
+        t = g.op("Relu", [_conv(g, z, p["conv1"]["kernel"], p["conv1"]["bias"], 1, 0,
+                                f"{name}/conv1")], f"{name}/relu1")
+        t = g.op("Relu", [_conv(g, t, p["conv2"]["kernel"], p["conv2"]["bias"], 1, 1,
+                                f"{name}/conv2")], f"{name}/relu2")
+        t = _conv(g, t, p["conv3"]["kernel"], p["conv3"]["bias"], 1, 0, f"{name}/conv3")
+        z = g.op("Relu", [g.op("Add", [z, t], f"{name}/residual")], f"{name}/out")
+    reg = _conv(g, z, pg["reg"]["kernel"], pg["reg"]["bias"], 1, 1, "grasp_head/reg")
+    gcl = _conv(g, z, pg["cls"]["kernel"], pg["cls"]["bias"], 1, 1, "grasp_head/cls")
+    n = gs * gs * k
+    gd = g.op("Reshape", [_nchw_to_nhwc(g, reg, "grasp_head/reg_nhwc"),
+                          g.ints([0, n, 5], "grasp_head/reg_shape")], "grasp_deltas")
+    gl = g.op("Reshape", [_nchw_to_nhwc(g, gcl, "grasp_head/cls_nhwc"),
+                          g.ints([0, n, 2], "grasp_head/cls_shape")], "grasp_logits")
+    return g.model(
+        [_value_info("pooled", ["R", gs, gs, c4])],
+        [_value_info(cls, ["R", nc]), _value_info(box, ["R", nc, 4]),
+         _value_info(gd, ["R", n, 5]), _value_info(gl, ["R", n, 2])],
+        doc="object_head(obj_conv5(pooled)) and grasp_head(pooled) on RoIAligned C4 features.")
+
+
+def build_relation_head(model, variables):
+    """``pooled_objects`` (D, g, g, C4), ``pooled_unions`` (P, g, g, C4), ``first``,
+    ``second`` (P,) int64 -> ``relation_logits`` (P, 3)."""
+    from onnx import TensorProto
+
+    from mtgrasp_jax.labels import NUM_RELATIONS
+
+    m = _bound(model, variables)
+    params, frozen = _split_vars(variables)
+    gs = int(model.cfg.roi.pool_size)
+    c4, _ = _c4_c5(model)
+    g = _Graph("relation_head")
+    xo = _nhwc_to_nchw(g, "pooled_objects", "objects_nchw")
+    xu = _nhwc_to_nchw(g, "pooled_unions", "unions_nchw")
+    feats = []
+    for branch, x, idx in (("rel_conv5_o1", xo, "first"), ("rel_conv5_o2", xo, "second"),
+                           ("rel_conv5_union", xu, None)):
+        y = _conv5(g, x, getattr(m, branch), params[branch], frozen.get(branch, {}), branch)
+        y = _spatial_mean(g, y, f"{branch}/mean")
+        if idx is not None:
+            y = g.op("Gather", [y, idx], f"{branch}/gather", axis=0)
+        feats.append(y)
+    x = g.op("Concat", feats, "relation_head/concat", axis=1)
+    pr = params["relation_head"]
+    for i in range(len(m.relation_head.hidden)):
+        x = g.op("Relu", [_dense(g, x, pr[f"fc{i}"], f"relation_head/fc{i}")],
+                 f"relation_head/relu{i}")
+    out = g.op("Identity", [_dense(g, x, pr["cls"], "relation_head/cls")], "relation_logits")
+    return g.model(
+        [_value_info("pooled_objects", ["D", gs, gs, c4]),
+         _value_info("pooled_unions", ["P", gs, gs, c4]),
+         _value_info("first", ["P"], TensorProto.INT64),
+         _value_info("second", ["P"], TensorProto.INT64)],
+        [_value_info(out, ["P", NUM_RELATIONS])],
+        doc="OP2L relation head: o1 / o2 conv5 branches per object gathered by first / second, "
+            "union branch per pair, concat, MLP.")
+
+
+_BUILDERS = {"backbone_rpn": build_backbone_rpn, "object_grasp_heads": build_object_grasp_heads,
+             "relation_head": build_relation_head}
+
+
+def build_models(model, variables, check: bool = True) -> dict:
+    """The three ``onnx.ModelProto`` (see the module docstring), validated by onnx.checker."""
+    import onnx
+
+    out = {}
+    for name, build in _BUILDERS.items():
+        proto = build(model, variables)
+        if check:
+            onnx.checker.check_model(proto, full_check=True)
+        out[name] = proto
+    return out
+
+
+# --------------------------------------------------------------------------- reference / checks
+def jax_reference(model, variables, name: str, feeds: dict) -> dict:
+    """The Flax model's outputs for the inputs of ONNX graph ``name`` (dict of NumPy arrays)."""
+    import jax
+    import jax.numpy as jnp
+
+    def backbone_rpn(m, image):
+        f = m.extract(image)
+        logits, deltas = m.rpn(f)
+        return dict(features=f.astype(jnp.float32), rpn_logits=logits, rpn_deltas=deltas)
+
+    def heads(m, pooled):
+        cls, box = m.object_head(m.obj_conv5(pooled))
+        gd, gl = m.grasp_head(pooled)
+        return dict(cls_logits=cls, box_deltas=box, grasp_deltas=gd, grasp_logits=gl)
+
+    def relation(m, objects, unions, first, second):
+        f1 = jnp.mean(m.rel_conv5_o1(objects), axis=(1, 2))[first]
+        f2 = jnp.mean(m.rel_conv5_o2(objects), axis=(1, 2))[second]
+        fu = jnp.mean(m.rel_conv5_union(unions), axis=(1, 2))
+        return dict(relation_logits=m.relation_head(f1, f2, fu))
+
+    fns = {"backbone_rpn": (backbone_rpn, ("image",)),
+           "object_grasp_heads": (heads, ("pooled",)),
+           "relation_head": (relation, ("pooled_objects", "pooled_unions", "first", "second"))}
+    fn, names = fns[name]
+    args = [jnp.asarray(feeds[k]) for k in names]
+    out = jax.jit(lambda v, *a: model.apply(v, *a, method=fn))(variables, *args)
+    return {k: np.asarray(v) for k, v in jax.device_get(out).items()}
+
+
+def max_relative_difference(got: np.ndarray, want: np.ndarray) -> float:
+    """max |got - want| / max(max |want|, 1e-6): the error relative to the output's scale."""
+    got, want = np.asarray(got, np.float64), np.asarray(want, np.float64)
+    if got.shape != want.shape:
+        raise ValueError(f"shape {got.shape} != {want.shape}")
+    if want.size == 0:
+        return 0.0
+    return float(np.max(np.abs(got - want)) / max(float(np.max(np.abs(want))), 1e-6))
+
+
+def random_feeds(model, name: str, rng: np.random.Generator, r: int = 3, d: int = 3) -> dict:
+    """Random inputs of graph ``name`` (a canvas in 0..255; pooled features ReLU-like)."""
+    from mtgrasp_jax.model.network import ordered_pairs
+
+    gs = int(model.cfg.roi.pool_size)
+    c4, _ = _c4_c5(model)
+
+    def pooled(n):
+        return np.maximum(rng.normal(0.0, 1.0, (n, gs, gs, c4)), 0.0).astype(np.float32)
+
+    if name == "backbone_rpn":
+        hc, wc = model.canvas
+        return {"image": rng.uniform(0, 255, (1, hc, wc, 3)).astype(np.float32)}
+    if name == "object_grasp_heads":
+        return {"pooled": pooled(r)}
+    first, second = ordered_pairs(d)
+    return {"pooled_objects": pooled(d), "pooled_unions": pooled(len(first)),
+            "first": first.astype(np.int64), "second": second.astype(np.int64)}
+
+
+def onnxruntime_session(proto):
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.log_severity_level = 3
+    return ort.InferenceSession(proto.SerializeToString(), opts,
+                                providers=["CPUExecutionProvider"])
+
+
+def compare_with_onnxruntime(model, variables, protos: dict, feeds: dict | None = None,
+                             seed: int = 0) -> dict:
+    """Run each graph in onnxruntime and in JAX on the same (random unless given) inputs.
+
+    Returns ``{graph: {output: max relative difference}}`` (:func:`max_relative_difference`).
+    """
+    rng = np.random.default_rng(seed)
+    result = {}
+    for name, proto in protos.items():
+        f = (feeds or {}).get(name) or random_feeds(model, name, rng)
+        sess = onnxruntime_session(proto)
+        names = [o.name for o in sess.get_outputs()]
+        got = dict(zip(names, sess.run(names, f), strict=True))
+        want = jax_reference(model, variables, name, f)
+        result[name] = {k: max_relative_difference(got[k], want[k]) for k in names}
+    return result
+
+
+# --------------------------------------------------------------------------- writing
+def _write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def _io_spec(values) -> dict:
+    from onnx import TensorProto
+
+    out = {}
+    for v in values:
+        t = v.type.tensor_type
+        out[v.name] = {"shape": [d.dim_param or d.dim_value for d in t.shape.dim],
+                       "dtype": TensorProto.DataType.Name(t.elem_type).lower()}
+    return out
+
+
+def metadata(config, model, protos: dict, class_names) -> dict:
+    from mtgrasp_jax.labels import RELATION_NAMES
+    from mtgrasp_jax.model.network import FEATURE_STRIDE
+
+    c = model.cfg
+    bb = c.backbone
+    hc, wc = model.canvas
+    return {
+        "format": FORMAT,
+        "opset": OPSET,
+        "class_names": list(class_names),
+        "canvas": [hc, wc],
+        "short_side": config.data.short_side,
+        "max_size": config.data.max_size,
+        "input": "image (1, Hc, Wc, 3) float32 RGB in [0, 255]: the image resized by scale = "
+                 "min(short_side / min(h, w), max_size / max(h, w)) (and to fit the canvas), "
+                 "placed top-left in a zero canvas",
+        "backbone": {"depth": str(bb.depth), "style": bb.style, "norm": bb.norm},
+        "feature_stride": FEATURE_STRIDE,
+        "rpn": {"base_size": c.rpn.base_size, "scales": list(c.rpn.scales),
+                "ratios": list(c.rpn.ratios), "num_anchors": len(c.rpn.scales) * len(c.rpn.ratios),
+                "pre_nms": c.rpn.pre_nms_test, "post_nms": c.rpn.post_nms_test,
+                "nms_iou": c.rpn.nms_iou, "min_size": c.rpn.min_size},
+        "roi": {"pool_size": c.roi.pool_size, "spatial_scale": 1.0 / FEATURE_STRIDE,
+                "sampling_ratio": c.roi.sampling_ratio, "aligned": bool(c.roi.aligned),
+                "box_stds": list(c.roi.box_stds)},
+        "test": {"nms_iou": c.test.nms_iou, "score_threshold": c.test.score_threshold,
+                 "max_detections": c.test.max_detections},
+        "grasp": {"k": c.grasp.k, "anchor_size": c.grasp.anchor_size, "std": c.grasp.std,
+                  "top_n": c.grasp.top_n},
+        "relation": {"max_objects": c.relation.max_objects,
+                     "score_threshold": c.relation.score_threshold},
+        "relation_ids": {name: i for i, name in enumerate(RELATION_NAMES)},
+        "models": {name: {"file": f"{name}.onnx", "inputs": _io_spec(p.graph.input),
+                          "outputs": _io_spec(p.graph.output)}
+                   for name, p in protos.items()},
+    }
+
+
+def export_onnx(config, model, variables, out, extra: dict | None = None,
+                class_names=None) -> dict:
+    """Build, check and write the three graphs and ``metadata.json`` into folder ``out``."""
+    from mtgrasp_jax.data.sources import class_list
+
+    protos = build_models(model, variables)
+    meta = metadata(config, model, protos, class_names or class_list(config))
+    meta.update(extra or {})
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    for name, proto in protos.items():
+        _write_atomic(out / f"{name}.onnx", proto.SerializeToString())
+    _write_atomic(out / "metadata.json", json.dumps(meta, indent=2).encode())
+    return meta
+
+
+def export_workdir(workdir, out, step: int | None = None) -> dict:
+    """Export the (latest or given) checkpoint of a training workdir to folder ``out``."""
+    from mtgrasp_jax.inference import Predictor
+
+    t0 = time.perf_counter()
+    p = Predictor.from_workdir(workdir, step=step)
+    meta = export_onnx(p.config, p.model, p.variables, out,
+                       extra={"checkpoint": str(Path(workdir).absolute()),
+                              "step": "latest" if step is None else int(step)},
+                       class_names=p.class_names)
+    meta["export_seconds"] = time.perf_counter() - t0
+    meta["_predictor"] = p
+    return meta
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--ckpt", required=True, help="training workdir")
+    ap.add_argument("--out", required=True, help="output folder")
+    ap.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
+    ap.add_argument("--verify", action="store_true",
+                    help="run onnxruntime against JAX on random inputs and print the max "
+                         "relative differences")
+    a = ap.parse_args(argv)
+    try:
+        meta = export_workdir(a.ckpt, a.out, a.step)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    p = meta.pop("_predictor")
+    size = sum((Path(a.out) / f"{n}.onnx").stat().st_size for n in MODEL_NAMES) / 2**20
+    print(f"exported {a.ckpt} -> {a.out} ({size:.1f} MiB, {meta['export_seconds']:.1f}s, "
+          f"opset {OPSET})")
+    if a.verify:
+        import onnx
+
+        protos = {n: onnx.load(str(Path(a.out) / f"{n}.onnx")) for n in MODEL_NAMES}
+        for name, diffs in compare_with_onnxruntime(p.model, p.variables, protos).items():
+            print(name + ": " + ", ".join(f"{k} {v:.2e}" for k, v in diffs.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
