@@ -8,8 +8,8 @@
   ``relation.max_objects`` detections with score > ``relation.score_threshold``, the two
   directions of a pair averaged (``model.network.combine_directions``).
 * :class:`Predictor`: loads a training workdir (config + latest checkpoint), takes an RGB image
-  of any size (resize + pad to the canvas), and returns ``runtime.detections.Detections`` (NumPy arrays in
-  ORIGINAL image pixels.
+  of any size (resize + pad to the canvas), and returns ``runtime.detections.Detections``
+  (NumPy arrays in ORIGINAL image pixels).
 """
 
 from __future__ import annotations

@@ -7,9 +7,9 @@ import jax
 import numpy as np
 
 from mtgrasp_jax.inference import Predictor, make_predict_fn, unpad
-from mtgrasp_jax.runtime.prediction import relation_matrix
 from mtgrasp_jax.labels import CHILD, NONE, PARENT
 from mtgrasp_jax.model.network import combine_directions, ordered_pairs, pairs_to_matrix
+from mtgrasp_jax.runtime.prediction import relation_matrix
 
 
 def test_combine_directions_matches_numpy_transcription():
