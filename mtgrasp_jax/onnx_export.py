@@ -34,16 +34,17 @@ What an ONNX user does with the raw outputs (the steps of ``MultiTaskNet.predict
 pixels, x1y1x2y2 boxes, ``(cx, cy, w, h, theta)`` grasps in degrees). Everything named here is
 NumPy-importable from this package unless marked JAX; ``metadata.json`` holds every parameter:
 
-1. Resize the RGB image by ``scale = min(short_side / min(h, w), max_size / max(h, w))`` (and
-   so that it fits the canvas), place it top-left in a zero canvas (``Predictor.prepare``),
-   run ``backbone_rpn``.
+1. Resize the RGB image (bilinear) by ``scale = min(short_side / min(h, w), max_size /
+   max(h, w), Hc / h, Wc / w)`` and place it top-left in a zero canvas:
+   ``mtgrasp_jax.data.augment.resize_and_pad`` (what ``Predictor.prepare`` calls; it also
+   gives the valid size (rh, rw) inside the canvas); run ``backbone_rpn``.
 2. Proposals: ``anchors = mtgrasp_jax.ops.anchors.rpn_anchors(h, w, stride=16, base_size,
    scales, ratios)`` (ordered (y, x, a) like the outputs); ``boxes =
-   mtgrasp_jax.geometry.boxes.decode(rpn_deltas[0], anchors, xp=np)``; ``clip_to_image(boxes,
-   img_h, img_w, xp=np)`` with the valid (resized) image size; drop boxes with a side below
-   ``rpn.min_size``; take the ``rpn.pre_nms_test`` best by logit, NMS at ``rpn.nms_iou``, keep
-   ``rpn.post_nms_test`` (``mtgrasp_jax.ops.nms.nms`` is JAX; ``torchvision.ops.nms`` is the
-   same greedy NMS, IoU ``>`` threshold suppresses).
+   mtgrasp_jax.geometry.boxes.decode(rpn_deltas[0], anchors, xp=np)``;
+   ``geometry.boxes.clip_to_image(boxes, rh, rw, xp=np)`` with the valid (resized) image size;
+   drop boxes with a side below ``rpn.min_size``; take the ``rpn.pre_nms_test`` best by logit,
+   NMS at ``rpn.nms_iou``, keep ``rpn.post_nms_test`` (``mtgrasp_jax.ops.nms.nms`` is JAX;
+   ``torchvision.ops.nms`` is the same greedy NMS: IoU ``>`` threshold suppresses).
 3. RoIAlign of the proposals on ``features`` with torchvision semantics (``aligned=False``,
    ``spatial_scale=1/16``, ``sampling_ratio=2``, output g x g; e.g.
    ``torchvision.ops.roi_align`` on the features transposed to NCHW, transposed back to
@@ -52,18 +53,21 @@ NumPy-importable from this package unless marked JAX; ``metadata.json`` holds ev
 4. Detections: ``softmax(cls_logits)``; class-specific boxes ``geometry.boxes.decode(
    box_deltas, rois[:, None, :], stds=(0.1, 0.1, 0.2, 0.2), xp=np)`` (``roi.box_stds``), clip
    as above; class-wise NMS (``test.nms_iou``, classes >= 1, score > ``test.score_threshold``,
-   the ``test.max_detections`` best over all classes: ``ops.nms.class_wise_nms`` semantics).
-5. Grasps of each detection, from the head outputs of the RoI it came from: ``grasps =
+   the ``test.max_detections`` best over all classes: ``ops.nms.class_wise_nms`` semantics;
+   e.g. ``torchvision.ops.batched_nms`` with the class as the group).
+5. Grasps of each detection, from the grasp outputs of the proposal it came from (anchors
+   of that proposal, not of the refined box): ``grasps =
    mtgrasp_jax.geometry.grasps.decode(grasp_deltas, mtgrasp_jax.ops.anchors.grasp_anchors(
    roi, grid=g, k=grasp.k, size=grasp.anchor_size, xp=np), grasp.k, grasp.std, xp=np)``;
    graspable probability ``softmax(grasp_logits)[..., 1]``; keep the ``grasp.top_n`` best.
 6. Relations: the first ``relation.max_objects`` detections with score >
-   ``relation.score_threshold``; for all ordered pairs (i, j), i != j
-   (``model.network.ordered_pairs``), RoIAlign the detections and the union boxes
+   ``relation.score_threshold``; for all ordered pairs (i, j), i != j (the order of
+   ``model.network.ordered_pairs``), RoIAlign the detection boxes and the union boxes
    (``geometry.boxes.union_box(b[i], b[j], xp=np)``), run ``relation_head`` with
    ``first = i``, ``second = j``; ``softmax`` the logits into a (D, D, 3) matrix and average
    both directions: ``P'(i, j) = (P(i, j) + mirror(P(j, i))) / 2`` with mirror swapping PARENT
-   and CHILD (``model.network.combine_directions``; ids in ``mtgrasp_jax.labels``).
+   and CHILD (``model.network.combine_directions``, a JAX module; ids PARENT=0, CHILD=1,
+   NONE=2 in ``mtgrasp_jax.labels``).
 7. Divide boxes and grasp centres/sizes by ``scale`` for original-image pixels.
 
 Library: :func:`build_models` (dict of ``onnx.ModelProto``), :func:`export_onnx` (a model and
@@ -140,8 +144,10 @@ def _f32(x) -> np.ndarray:
 
 
 def _group_count(c: int) -> int:
-    """The number of groups model/resnet._GroupNorm uses for c channels (same rule)."""
-    return next(g for g in (32, 16, 8, 4, 2, 1) if c % g == 0 and c // g >= 2 or g == 1)
+    """The number of groups the network's GroupNorm uses for c channels (its own rule)."""
+    from mtgrasp_jax.model.resnet import groupnorm_groups
+
+    return groupnorm_groups(c)
 
 
 def _conv(g: _Graph, x: str, kernel, bias, stride: int, pad: int, name: str) -> str:
@@ -344,9 +350,7 @@ def build_backbone_rpn(model, variables):
                               g.ints([0, h * w * a], "rpn/cls_shape")], "rpn_logits")
     deltas = g.op("Reshape", [_nchw_to_nhwc(g, box, "rpn/box_nhwc"),
                               g.ints([0, h * w * a, 4], "rpn/box_shape")], "rpn_deltas")
-    c4 = int(np.shape(pbb["layer3"][f"block_{sizes[2] - 1}"][
-        "conv3" if kind == "bottleneck" else "conv2"]["kernel"])[-1])
-    del width
+    c4 = width * 4 * (4 if kind == "bottleneck" else 1)
     return g.model(
         [_value_info("image", ["N", hc, wc, 3])],
         [_value_info(features, ["N", h, w, c4]), _value_info(logits, ["N", h * w * a]),
@@ -356,6 +360,7 @@ def build_backbone_rpn(model, variables):
 
 
 def _c4_c5(model) -> tuple[int, int]:
+    """(C4, C5) as the network builds them (base_width only with custom stage_sizes)."""
     from mtgrasp_jax.model.resnet import out_channels
 
     bb = model.cfg.backbone
@@ -580,9 +585,9 @@ def metadata(config, model, protos: dict, class_names) -> dict:
         "canvas": [hc, wc],
         "short_side": config.data.short_side,
         "max_size": config.data.max_size,
-        "input": "image (1, Hc, Wc, 3) float32 RGB in [0, 255]: the image resized by scale = "
-                 "min(short_side / min(h, w), max_size / max(h, w)) (and to fit the canvas), "
-                 "placed top-left in a zero canvas",
+        "input": "image (1, Hc, Wc, 3) float32 RGB in [0, 255]: the image resized (bilinear) "
+                 "by scale = min(short_side / min(h, w), max_size / max(h, w), Hc / h, Wc / w) "
+                 "and placed top-left in a zero canvas",
         "backbone": {"depth": str(bb.depth), "style": bb.style, "norm": bb.norm},
         "feature_stride": FEATURE_STRIDE,
         "rpn": {"base_size": c.rpn.base_size, "scales": list(c.rpn.scales),
@@ -606,13 +611,20 @@ def metadata(config, model, protos: dict, class_names) -> dict:
 
 
 def export_onnx(config, model, variables, out, extra: dict | None = None,
-                class_names=None) -> dict:
-    """Build, check and write the three graphs and ``metadata.json`` into folder ``out``."""
+                class_names=None, verify: bool = False) -> dict:
+    """Build, check and write the three graphs and ``metadata.json`` into folder ``out``.
+
+    ``verify``: first run onnxruntime against JAX on random inputs
+    (:func:`compare_with_onnxruntime`) and store the differences in the metadata under
+    ``max_relative_difference``. Returns the metadata.
+    """
     from mtgrasp_jax.data.sources import class_list
 
     protos = build_models(model, variables)
     meta = metadata(config, model, protos, class_names or class_list(config))
     meta.update(extra or {})
+    if verify:
+        meta["max_relative_difference"] = compare_with_onnxruntime(model, variables, protos)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     for name, proto in protos.items():
@@ -621,7 +633,7 @@ def export_onnx(config, model, variables, out, extra: dict | None = None,
     return meta
 
 
-def export_workdir(workdir, out, step: int | None = None) -> dict:
+def export_workdir(workdir, out, step: int | None = None, verify: bool = False) -> dict:
     """Export the (latest or given) checkpoint of a training workdir to folder ``out``."""
     from mtgrasp_jax.inference import Predictor
 
@@ -630,9 +642,8 @@ def export_workdir(workdir, out, step: int | None = None) -> dict:
     meta = export_onnx(p.config, p.model, p.variables, out,
                        extra={"checkpoint": str(Path(workdir).absolute()),
                               "step": "latest" if step is None else int(step)},
-                       class_names=p.class_names)
+                       class_names=p.class_names, verify=verify)
     meta["export_seconds"] = time.perf_counter() - t0
-    meta["_predictor"] = p
     return meta
 
 
@@ -642,24 +653,19 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, help="output folder")
     ap.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
     ap.add_argument("--verify", action="store_true",
-                    help="run onnxruntime against JAX on random inputs and print the max "
-                         "relative differences")
+                    help="also run onnxruntime against JAX on random inputs; the max relative "
+                         "differences are printed and stored in metadata.json")
     a = ap.parse_args(argv)
     try:
-        meta = export_workdir(a.ckpt, a.out, a.step)
+        meta = export_workdir(a.ckpt, a.out, a.step, verify=a.verify)
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    p = meta.pop("_predictor")
     size = sum((Path(a.out) / f"{n}.onnx").stat().st_size for n in MODEL_NAMES) / 2**20
     print(f"exported {a.ckpt} -> {a.out} ({size:.1f} MiB, {meta['export_seconds']:.1f}s, "
           f"opset {OPSET})")
-    if a.verify:
-        import onnx
-
-        protos = {n: onnx.load(str(Path(a.out) / f"{n}.onnx")) for n in MODEL_NAMES}
-        for name, diffs in compare_with_onnxruntime(p.model, p.variables, protos).items():
-            print(name + ": " + ", ".join(f"{k} {v:.2e}" for k, v in diffs.items()))
+    for name, diffs in meta.get("max_relative_difference", {}).items():
+        print(f"  {name}: " + ", ".join(f"{k} {v:.2e}" for k, v in diffs.items()))
     return 0
 
 

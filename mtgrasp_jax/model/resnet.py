@@ -185,14 +185,19 @@ def _norm(kind: str, dtype: Dtype, name: str) -> nn.Module:
     raise ValueError(f"unknown norm {kind!r}; expected one of {NORMS}")
 
 
+def groupnorm_groups(channels: int) -> int:
+    """Groups of the ``'group'`` norm for ``channels``: the largest of 32, 16, ..., 2 that divides
+    it with at least 2 channels per group (else 1)."""
+    return next(g for g in (32, 16, 8, 4, 2, 1)
+                if (channels % g == 0 and channels // g >= 2) or g == 1)
+
+
 class _GroupNorm(nn.Module):
     dtype: Dtype = jnp.float32
 
     @nn.compact
     def __call__(self, x):
-        c = x.shape[-1]
-        groups = next(g for g in (32, 16, 8, 4, 2, 1) if c % g == 0 and c // g >= 2 or g == 1)
-        return nn.GroupNorm(num_groups=groups, dtype=self.dtype, param_dtype=jnp.float32,
+        return nn.GroupNorm(num_groups=groupnorm_groups(x.shape[-1]), dtype=self.dtype, param_dtype=jnp.float32,
                             name="gn")(x)
 
 
