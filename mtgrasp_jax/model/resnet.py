@@ -197,8 +197,8 @@ class _GroupNorm(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        return nn.GroupNorm(num_groups=groupnorm_groups(x.shape[-1]), dtype=self.dtype, param_dtype=jnp.float32,
-                            name="gn")(x)
+        return nn.GroupNorm(num_groups=groupnorm_groups(x.shape[-1]), dtype=self.dtype,
+                            param_dtype=jnp.float32, name="gn")(x)
 
 
 def _conv(features: int, k: int, stride: int, dtype: Dtype, name: str) -> nn.Conv:
