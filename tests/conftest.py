@@ -4,6 +4,7 @@ import os
 import tempfile
 
 import pytest
+from tiny_setup import tiny_config
 
 # Many tests build the same tiny train step in fresh jit wrappers; XLA:CPU compiles of the whole
 # network take seconds, so share them through JAX's persistent compilation cache (per run).
@@ -16,46 +17,6 @@ def pytest_configure(config):
     jax.config.update("jax_compilation_cache_dir", _CACHE)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-
-
-def tiny_config(root):
-    """The synthetic config shrunk to seconds per step on a CPU (96x96 canvas)."""
-    from configs_loader import load_config
-
-    c = load_config("synthetic")
-    d = c.data
-    d.root = str(root)
-    d.short_side = d.max_size = 96
-    d.canvas = (96, 96)
-    d.max_objects = 4
-    d.max_grasps = 16
-    d.synthetic.num_train = 8
-    d.synthetic.num_test = 4
-    d.synthetic.image_size = (96, 96)
-    d.synthetic.max_objects = 3
-    m = c.model
-    m.backbone.base_width = 8
-    m.rpn.hidden = 16
-    m.rpn.scales = (2, 4)
-    m.rpn.ratios = (0.5, 1.0, 2.0)
-    m.rpn.pre_nms_train = 64
-    m.rpn.post_nms_train = 32
-    m.rpn.pre_nms_test = 64
-    m.rpn.post_nms_test = 16
-    m.rpn.batch_per_image = 32
-    m.roi.batch_per_image = 16
-    m.grasp.head_width = 8
-    m.relation.max_objects = 3
-    m.relation.hidden = (16,)
-    m.relation.online_after_steps = 10**9
-    m.test.max_detections = 5
-    t = c.train
-    t.batch_size = 2
-    t.num_steps = 4
-    t.warmup_steps = 0
-    t.checkpoint_every = 2
-    t.log_every = 1
-    return c
 
 
 @pytest.fixture(scope="session")

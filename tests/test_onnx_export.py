@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import onnx
 import pytest
-from conftest import tiny_config
+from tiny_setup import tiny_config
 
 from mtgrasp_jax import onnx_export as ox
 from mtgrasp_jax.geometry.boxes import union_box

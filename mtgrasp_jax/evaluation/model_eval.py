@@ -56,12 +56,13 @@ def draw_prediction(image, pred, class_names, score_threshold=0.5) -> np.ndarray
 def evaluate_checkpoint(workdir, split: str | None = None, data_root: str | None = None,
                         out_dir=None, relation_score_threshold: float = 0.5,
                         reference_gt_counting: bool = False, num_pictures: int = 6,
-                        step: int | None = None, log=sys.stderr) -> dict:
+                        step: int | None = None, log=None) -> dict:
     from mtgrasp_jax.data.sources import load_records
     from mtgrasp_jax.data.vmrd import VMRDReader
     from mtgrasp_jax.inference import Predictor
     from mtgrasp_jax.viz import save_image
 
+    log = log or sys.stderr
     predictor = Predictor.from_workdir(workdir, step=step)
     config = predictor.config
     split = split or config.data.test_split

@@ -15,7 +15,7 @@ def test_two_device_mesh_matches_one_device(tiny_root):
         import json, sys
         sys.path.insert(0, {str(REPO / 'tests')!r})
         import jax, numpy as np
-        from conftest import tiny_config
+        from tiny_setup import tiny_config
         from mtgrasp_jax.data.sources import load_records
         from mtgrasp_jax.training.loop import make_train_iterator
         from mtgrasp_jax.training.step import (build_model, init_state, make_mesh,
