@@ -42,15 +42,15 @@ def get_config():
     m.grasp.anchor_size = 12.0
     m.relation.max_objects = 5
     m.relation.hidden = (256, 256)
-    m.relation.online_after_steps = 1500
+    m.relation.online_after_steps = 800
     m.test.max_detections = 20
 
     t = c.train
     t.batch_size = 4
-    t.num_steps = 6000
-    t.max_minutes = 30.0
+    t.num_steps = 4500
+    t.max_minutes = 30.0        # the budget on a 2-core CPU; stops (and saves) there
     t.lr = 0.02
-    t.lr_step = 4500
+    t.lr_step = 3500
     t.warmup_steps = 100
     t.grad_clip = 10.0
     t.checkpoint_every = 250

@@ -34,7 +34,7 @@ from mtgrasp_jax.model.heads import GraspHead, ObjectHead, RelationHead, RPNHead
 from mtgrasp_jax.model.resnet import ResNetC4, ResNetConv5Head, feature_size, normalise_image
 from mtgrasp_jax.ops.anchors import grasp_anchors, rpn_anchors
 from mtgrasp_jax.ops.nms import class_wise_nms, nms
-from mtgrasp_jax.ops.roi_align import roi_align
+from mtgrasp_jax.ops.roi_align import roi_align_per_image
 
 FEATURE_STRIDE = 16
 
@@ -114,9 +114,10 @@ class MultiTaskNet(nn.Module):
         (B * N, g, g, C), image-major."""
         b, n = boxes.shape[:2]
         r = self.cfg.roi
-        return roi_align(features, boxes.reshape(-1, 4), jnp.repeat(jnp.arange(b), n),
-                         output_size=r.pool_size, spatial_scale=1.0 / FEATURE_STRIDE,
-                         sampling_ratio=r.sampling_ratio, aligned=r.aligned)
+        pooled = roi_align_per_image(features, boxes, output_size=r.pool_size,
+                                     spatial_scale=1.0 / FEATURE_STRIDE,
+                                     sampling_ratio=r.sampling_ratio, aligned=r.aligned)
+        return pooled.reshape((b * n,) + pooled.shape[2:])
 
     def propose(self, rpn_logits, rpn_deltas, image_size, pre_nms, post_nms):
         """Proposals per image (no gradient): (B, post_nms, 4) boxes and (B, post_nms) valid."""
