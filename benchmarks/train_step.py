@@ -45,7 +45,24 @@ def _random_batch(cfg, rng):
     return b
 
 
-def measure(name: str, steps: int) -> dict:
+def _override(cfg, assignments):
+    """Apply ``a.b.c=value`` strings (value parsed as a Python literal when possible)."""
+    import ast
+
+    for item in assignments:
+        key, value = item.split("=", 1)
+        try:
+            value = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            pass
+        node = cfg
+        *parents, leaf = key.split(".")
+        for p in parents:
+            node = node[p]
+        node[leaf] = value
+
+
+def measure(name: str, steps: int, overrides=()) -> dict:
     import jax
     import numpy as np
 
@@ -60,6 +77,7 @@ def measure(name: str, steps: int) -> dict:
     cfg = load_config(name)
     if name != "synthetic":
         cfg.data.classes = "vmrd"
+    _override(cfg, overrides)
     model = build_model(cfg)
     t = time.perf_counter()
     state, tx = init_state(cfg, model)
@@ -83,22 +101,24 @@ def measure(name: str, steps: int) -> dict:
             "canvas": "x".join(map(str, cfg.data.canvas)),
             "backbone": str(cfg.model.backbone.depth), "init_s": init_s, "compile_s": compile_s,
             "step_s": step_s, "images_per_s": cfg.train.batch_size / step_s,
-            "peak_rss_gib": peak_rss_gib(), "loss": float(m["loss"])}
+            "peak_rss_gib": peak_rss_gib(), "loss": float(m["loss"]),
+            "overrides": list(overrides)}
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--configs", nargs="+", default=["synthetic", "vmrd"])
     ap.add_argument("--steps", type=int, default=5)
+    ap.add_argument("--set", nargs="*", default=[], help="config overrides a.b=value")
     ap.add_argument("--child", default=None)
     a = ap.parse_args()
     if a.child:
-        print("RESULT" + json.dumps(measure(a.child, a.steps)))
+        print("RESULT" + json.dumps(measure(a.child, a.steps, a.set)))
         return
     rows = []
     for name in a.configs:
-        proc = subprocess.run([sys.executable, __file__, "--child", name, "--steps", str(a.steps)],
-                              capture_output=True, text=True, cwd=REPO)
+        proc = subprocess.run([sys.executable, __file__, "--child", name, "--steps", str(a.steps),
+                               "--set", *a.set], capture_output=True, text=True, cwd=REPO)
         lines = [x for x in proc.stdout.splitlines() if x.startswith("RESULT")]
         if proc.returncode or not lines:
             print(proc.stderr[-3000:], file=sys.stderr)

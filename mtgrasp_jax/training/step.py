@@ -63,6 +63,14 @@ def init_state(config, model=None, key=None) -> tuple[TrainState, object]:
     variables = jax.jit(functools.partial(model.init, method=MultiTaskNet.train_outputs))(
         k_init, batch, k_fwd)
     params, frozen = variables["params"], variables.get("frozen", {})
+    if not config.model.backbone_weights and config.model.backbone.norm == "frozen_bn":
+        import logging
+
+        logging.getLogger(__name__).warning(
+            "model.backbone.norm='frozen_bn' without model.backbone_weights: the backbone starts "
+            "unnormalised (identity BatchNorm) and a deep ResNet trained from scratch this way "
+            "diverges; give --config.model.backbone_weights=FILE (the paper) or train from "
+            "scratch with --config.model.backbone.norm=group")
     if config.model.backbone_weights:
         if config.model.backbone.norm != "frozen_bn":
             raise ValueError("model.backbone_weights needs model.backbone.norm='frozen_bn' (the "
