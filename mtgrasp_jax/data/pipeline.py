@@ -38,15 +38,11 @@ def default_data_config() -> ml_collections.ConfigDict:
     grain worker processes; 0 = in process), ``num_threads`` (int, grain reader threads).
     For VMRD at the paper's setting use short_side 600, max_size 1000, canvas (608, 800).
     """
-    c = ml_collections.ConfigDict()
-    c.short_side = 320
-    c.max_size = 320
+    from mtgrasp_jax.defaults import paper_config
+
+    c = paper_config().data  # the one definition of the data keys and their paper values
+    c.short_side = c.max_size = 320
     c.canvas = (320, 320)
-    c.max_objects = 20
-    c.max_grasps = 100
-    c.augment_flip = True
-    c.augment_rot90 = True
-    c.augment_photometric = True
     c.num_workers = 0
     c.num_threads = 2
     return c
