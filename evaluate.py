@@ -49,16 +49,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def class_list(name: str) -> tuple[str, ...]:
-    if name == "synthetic":
-        from mtgrasp_jax.data.synthetic import SYNTHETIC_CLASSES
-
-        return tuple(SYNTHETIC_CLASSES)
-    from mtgrasp_jax.labels import VMRD_CLASSES
-
-    return VMRD_CLASSES
-
-
 def read_records(data_root: str, split: str, classes):
     from mtgrasp_jax.data.vmrd import VMRDReader
 
@@ -66,6 +56,7 @@ def read_records(data_root: str, split: str, classes):
 
 
 def score_predictions(args) -> int:
+    from mtgrasp_jax.data.sources import class_list_by_name
     from mtgrasp_jax.evaluation.predictions import PredictionFormatError
     from mtgrasp_jax.evaluation.report import (
         evaluate_prediction_file,
@@ -73,7 +64,7 @@ def score_predictions(args) -> int:
         write_json_atomic,
     )
 
-    classes = class_list(args.classes)
+    classes = class_list_by_name(args.classes)
     try:
         records = read_records(args.data_root, args.split, classes)
     except (OSError, ValueError) as e:

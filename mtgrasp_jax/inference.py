@@ -6,15 +6,13 @@
   ``test.max_detections`` detections after class-wise NMS (``test.nms_iou``), each with its
   top-``grasp.top_n`` grasps, and relation probabilities for ordered pairs among the first
   ``relation.max_objects`` detections with score > ``relation.score_threshold``, the two
-  directions of a pair averaged (``model.network.combine_directions``).
+  directions of a pair averaged (``labels.combine_directions``).
 * :class:`Predictor`: loads a training workdir (config + latest checkpoint), takes an RGB image
   of any size (resize + pad to the canvas), and returns ``runtime.detections.Detections``
   (NumPy arrays in ORIGINAL image pixels).
 """
 
 from __future__ import annotations
-
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -90,9 +88,6 @@ class Predictor:
 
 def load_image(path) -> np.ndarray:
     """(H, W, 3) uint8 RGB from an image file; a clear error if unreadable."""
-    import cv2
+    from mtgrasp_jax.data.record import read_rgb
 
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise ValueError(f"{Path(path)}: unreadable image")
-    return bgr[:, :, ::-1].copy()
+    return read_rgb(path)

@@ -1,6 +1,7 @@
 """Label conventions: the VMRD object classes and the relation class ids.
 
-This module is the one definition of both; everything else imports it. NumPy-free and JAX-free.
+This module is the one definition of both; everything else imports it.
+JAX-free; NumPy is imported only when an array function needs it.
 
 Object classes: index 0 is ``__background__``; VMRD's 31 classes follow in the order of the
 authors' code (SPEC section 2). A config may replace the list (``data.classes``), e.g. for the
@@ -36,3 +37,19 @@ RELATION_NAMES: tuple[str, ...] = ("parent", "child", "none")
 def mirror_relation(rel: int) -> int:
     """The label of (o2, o1) given the label of (o1, o2)."""
     return {PARENT: CHILD, CHILD: PARENT, NONE: NONE}[int(rel)]
+
+
+MIRROR_INDEX = (CHILD, PARENT, NONE)  # MIRROR_INDEX[r] == mirror_relation(r)
+
+
+def combine_directions(probs, xp=None):
+    """Average every ordered pair with its mirror: ``q[i, j] = (p[i, j] + mirror(p[j, i])) / 2``.
+
+    ``mirror`` swaps the PARENT and CHILD entries, so ``q[j, i] == mirror(q[i, j])`` exactly
+    (SPEC section 4: the two directions of a pair are averaged). probs: (..., N, N, 3) with any
+    leading batch dimensions; ``xp``: ``numpy`` (default) or ``jax.numpy``.
+    """
+    if xp is None:
+        import numpy as xp
+    p = xp.asarray(probs)
+    return 0.5 * (p + xp.swapaxes(p, -3, -2)[..., list(MIRROR_INDEX)])

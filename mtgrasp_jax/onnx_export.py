@@ -66,7 +66,7 @@ NumPy-importable from this package unless marked JAX; ``metadata.json`` holds ev
    (``geometry.boxes.union_box(b[i], b[j], xp=np)``), run ``relation_head`` with
    ``first = i``, ``second = j``; ``softmax`` the logits into a (D, D, 3) matrix and average
    both directions: ``P'(i, j) = (P(i, j) + mirror(P(j, i))) / 2`` with mirror swapping PARENT
-   and CHILD (``model.network.combine_directions``, a JAX module; ids PARENT=0, CHILD=1,
+   and CHILD (``labels.combine_directions``, a JAX module; ids PARENT=0, CHILD=1,
    NONE=2 in ``mtgrasp_jax.labels``).
 7. Divide boxes and grasp centres/sizes by ``scale`` for original-image pixels.
 

@@ -7,15 +7,15 @@ import jax
 import numpy as np
 
 from mtgrasp_jax.inference import Predictor, make_predict_fn, unpad
-from mtgrasp_jax.labels import CHILD, NONE, PARENT
-from mtgrasp_jax.model.network import combine_directions, ordered_pairs, pairs_to_matrix
+from mtgrasp_jax.labels import CHILD, NONE, PARENT, combine_directions
+from mtgrasp_jax.model.network import ordered_pairs, pairs_to_matrix
 from mtgrasp_jax.runtime.prediction import relation_matrix
 
 
 def test_combine_directions_matches_numpy_transcription():
     rng = np.random.default_rng(0)
     p = rng.dirichlet(np.ones(3), size=(2, 4, 4)).astype(np.float32)
-    got = np.asarray(combine_directions(p))
+    got = np.asarray(jax.jit(lambda x: combine_directions(x, xp=jax.numpy))(p))
     for b in range(2):
         for i in range(4):
             for j in range(4):

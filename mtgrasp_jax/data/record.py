@@ -63,9 +63,14 @@ class SceneRecord:
 
     def load_image(self) -> np.ndarray:
         """(H, W, 3) uint8 RGB. Raises ``ValueError`` naming the file if it cannot be read."""
-        import cv2
+        return read_rgb(self.image_path)
 
-        bgr = cv2.imread(self.image_path, cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise ValueError(f"{self.image_path}: unreadable image")
-        return bgr[:, :, ::-1].copy()
+
+def read_rgb(path) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of an image file; ``ValueError`` naming the file if unreadable."""
+    import cv2
+
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError(f"{path}: unreadable image")
+    return bgr[:, :, ::-1].copy()

@@ -22,18 +22,25 @@ class DataRootError(FileNotFoundError):
     pass
 
 
-def class_list(config) -> tuple[str, ...]:
-    """The class names (background first) named by ``config.data.classes``."""
-    if config.data.classes == "vmrd":
+CLASS_LISTS = ("vmrd", "synthetic")
+
+
+def class_list_by_name(name: str) -> tuple[str, ...]:
+    """The class names (background first) of the list called ``name``: 'vmrd' or 'synthetic'."""
+    if name == "vmrd":
         from mtgrasp_jax.labels import VMRD_CLASSES
 
         return VMRD_CLASSES
-    if config.data.classes == "synthetic":
+    if name == "synthetic":
         from mtgrasp_jax.data.synthetic import SYNTHETIC_CLASSES
 
-        return SYNTHETIC_CLASSES
-    raise ValueError(f"config.data.classes: expected 'vmrd' or 'synthetic', got "
-                     f"{config.data.classes!r}")
+        return tuple(SYNTHETIC_CLASSES)
+    raise ValueError(f"class list: expected one of {CLASS_LISTS}, got {name!r}")
+
+
+def class_list(config) -> tuple[str, ...]:
+    """The class names (background first) named by ``config.data.classes``."""
+    return class_list_by_name(config.data.classes)
 
 
 def dataset_root(config) -> Path:

@@ -371,11 +371,9 @@ _REL = {PARENT: "parent", CHILD: "child", NONE: "none"}
 
 
 def _class_list(name):
-    if name == "synthetic":
-        from mtgrasp_jax.data.synthetic import SYNTHETIC_CLASSES
+    from mtgrasp_jax.data.sources import class_list_by_name
 
-        return SYNTHETIC_CLASSES
-    return VMRD_CLASSES
+    return class_list_by_name(name)
 
 
 def _hist(counter, keys=None):

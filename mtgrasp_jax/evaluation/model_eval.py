@@ -10,7 +10,7 @@ format ``evaluate.py --predictions`` scores) and pictures of the first few image
 The top-1 grasp of a detection (for mAP with grasp) is its highest-scoring candidate; the
 pictures show the robot's choice (``runtime.grasp_selection``: of the top 3, the one closest to
 the box centre). The relation of a pair is the argmax of the two directions' averaged
-probabilities (``model.network.combine_directions``).
+probabilities (``labels.combine_directions``).
 """
 
 from __future__ import annotations

@@ -29,7 +29,7 @@ import numpy as np
 from mtgrasp_jax import targets as tgt
 from mtgrasp_jax.geometry import boxes as box_ops
 from mtgrasp_jax.geometry import grasps as grasp_ops
-from mtgrasp_jax.labels import CHILD, NONE, PARENT
+from mtgrasp_jax.labels import combine_directions
 from mtgrasp_jax.model.heads import GraspHead, ObjectHead, RelationHead, RPNHead
 from mtgrasp_jax.model.resnet import ResNetC4, ResNetConv5Head, feature_size, normalise_image
 from mtgrasp_jax.ops.anchors import grasp_anchors, rpn_anchors
@@ -53,17 +53,6 @@ def pairs_to_matrix(values, n: int, fill=0.0):
     shape = values.shape[:1] + (n, n) + values.shape[2:]
     out = jnp.full(shape, fill, values.dtype)
     return out.at[:, pi, pj].set(values)
-
-
-def combine_directions(probs):
-    """Average the two directions of every pair: (B, n, n, 3) -> (B, n, n, 3).
-
-    ``P'(i,j) = (P(i,j) + mirror(P(j,i))) / 2`` where mirror swaps PARENT and CHILD, so that
-    ``P'(i,j,PARENT) == P'(j,i,CHILD)`` (SPEC section 4: we average both directions).
-    """
-    t = jnp.swapaxes(probs, 1, 2)
-    mirrored = jnp.stack([t[..., CHILD], t[..., PARENT], t[..., NONE]], axis=-1)
-    return 0.5 * (probs + mirrored)
 
 
 class MultiTaskNet(nn.Module):
@@ -226,7 +215,7 @@ class MultiTaskNet(nn.Module):
             num_proposals=jnp.sum(prop_valid, axis=1),
         )
         if online_relations:
-            det_boxes, det_classes, _, det_valid = self._detections(
+            det_boxes, det_classes, _, det_valid, _ = self._detections(
                 rois, roi_t["roi_valid"], cls_logits, box_deltas, batch["image_size"],
                 max_output=d, score_threshold=c.relation.score_threshold)
             det_boxes = jax.lax.stop_gradient(det_boxes)
@@ -242,17 +231,11 @@ class MultiTaskNet(nn.Module):
     # ------------------------------------------------------------------ inference
     def _detections(self, rois, roi_valid, cls_logits, box_deltas, image_size, max_output,
                     score_threshold):
-        """Class-wise NMS of the RoIs' class-specific boxes.
+        """Class-wise NMS of the RoIs' class-specific boxes (canvas pixels).
 
         Returns boxes (B, D, 4), classes (B, D), scores (B, D), valid (B, D), sorted by score,
-        plus (as ``keep_idx`` through ``_detections_idx``) nothing else.
+        and keep_idx (B, D): the RoI each detection came from.
         """
-        boxes, classes, scores, valid, _ = self._detections_idx(
-            rois, roi_valid, cls_logits, box_deltas, image_size, max_output, score_threshold)
-        return boxes, classes, scores, valid
-
-    def _detections_idx(self, rois, roi_valid, cls_logits, box_deltas, image_size, max_output,
-                        score_threshold):
         c = self.cfg
         probs = jax.nn.softmax(cls_logits, axis=-1)
         boxes = box_ops.decode(box_deltas, rois[:, :, None, :], tuple(c.roi.box_stds), xp=jnp)
@@ -277,7 +260,7 @@ class MultiTaskNet(nn.Module):
             candidates from its RoI, by graspable probability;
           relations (B, D, D, 3): probabilities for ordered pairs of the first D =
             relation.max_objects detections with score > relation.score_threshold (both
-            directions averaged, ``combine_directions``); relation_valid (B, D, D).
+            directions averaged, ``labels.combine_directions``); relation_valid (B, D, D).
         """
         c = self.cfg
         feats = self.extract(images)
@@ -285,7 +268,7 @@ class MultiTaskNet(nn.Module):
         props, prop_valid = self.propose(rpn_logits, rpn_deltas, image_size,
                                          c.rpn.pre_nms_test, c.rpn.post_nms_test)
         pooled, cls_logits, box_deltas = self.object_outputs(feats, props)
-        boxes, classes, scores, valid, idx = self._detections_idx(
+        boxes, classes, scores, valid, idx = self._detections(
             props, prop_valid, cls_logits, box_deltas, image_size, c.test.max_detections,
             c.test.score_threshold)
 
@@ -302,7 +285,7 @@ class MultiTaskNet(nn.Module):
         d = c.relation.max_objects
         rel_valid_obj = valid[:, :d] & (scores[:, :d] > c.relation.score_threshold)
         rel_logits, pair_valid = self.relation_outputs(feats, boxes[:, :d], rel_valid_obj)
-        probs = combine_directions(pairs_to_matrix(jax.nn.softmax(rel_logits, -1), d))
+        probs = combine_directions(pairs_to_matrix(jax.nn.softmax(rel_logits, -1), d), xp=jnp)
         return dict(boxes=boxes, classes=classes, scores=scores, valid=valid,
                     grasps=grasps, grasp_scores=top_s, relations=probs,
                     relation_valid=pairs_to_matrix(pair_valid, d, fill=False))

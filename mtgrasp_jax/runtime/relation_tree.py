@@ -37,8 +37,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from mtgrasp_jax.labels import CHILD, NONE, NUM_RELATIONS, PARENT
+from mtgrasp_jax.labels import combine_directions as labels_combine_directions
 
-_MIRROR = np.array([CHILD, PARENT, NONE])  # _MIRROR[r] = mirror_relation(r), as an index array
 _TIE_ORDER = np.array([NONE, PARENT, CHILD])  # argmax over this order: ties go to NONE, PARENT
 
 
@@ -167,8 +167,7 @@ def combine_directions(relation_probs) -> np.ndarray:
     ``mirror`` swaps the PARENT and CHILD entries, so ``q[j, i] == mirror(q[i, j])`` exactly.
     Args: relation_probs (N, N, 3). Returns (N, N, 3); the diagonal is meaningless.
     """
-    p = np.asarray(relation_probs, dtype=np.float64)
-    return 0.5 * (p + np.swapaxes(p, 0, 1)[..., _MIRROR])
+    return labels_combine_directions(np.asarray(relation_probs, dtype=np.float64))
 
 
 def _argmax_rel(q) -> np.ndarray:
