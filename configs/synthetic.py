@@ -31,26 +31,34 @@ def get_config():
     b.conv5_blocks = 1
     m.rpn.hidden = 128
     m.rpn.scales = (4, 8, 16)
-    m.rpn.ratios = (0.5, 1.0, 2.0)
+    m.rpn.ratios = (0.25, 0.5, 1.0, 2.0, 4.0)   # bars are 3-6 times longer than wide
     m.rpn.pre_nms_train = 2000
     m.rpn.post_nms_train = 256
     m.rpn.pre_nms_test = 1000
     m.rpn.post_nms_test = 100
     m.roi.batch_per_image = 32
     m.roi.fg_fraction = 0.5
+    # Light RoI heads (not the paper's conv5 copies; see README "Architecture"): on this CPU
+    # they cost 0.27 s per step instead of 0.35 s and learn the shapes faster.
+    m.roi.head = "mlp"
+    m.roi.mlp_dims = (512, 512)
     m.grasp.head_width = 64
     m.grasp.anchor_size = 12.0
     m.relation.max_objects = 5
     m.relation.hidden = (256, 256)
-    m.relation.online_after_steps = 800
+    m.relation.head = "mlp"
+    m.relation.mlp_dims = (512,)
+    m.relation.box_masks = True
+    m.relation.pixel_size = 32       # the overlap-comparison branch (heads.PairPixelBranch)
+    m.relation.online_after_steps = 2400  # detections are good enough by then; earlier costs steps
     m.test.max_detections = 20
 
     t = c.train
     t.batch_size = 4
-    t.num_steps = 4500
+    t.num_steps = 4000          # about 30 minutes here (1.6-2.9 steps/s measured)
     t.max_minutes = 30.0        # the budget on a 2-core CPU; stops (and saves) there
     t.lr = 0.02
-    t.lr_step = 3500
+    t.lr_step = 3000
     t.warmup_steps = 100
     t.grad_clip = 10.0
     t.checkpoint_every = 250

@@ -73,6 +73,8 @@ def paper_config() -> ml_collections.ConfigDict:
     o.bg_iou_hi = 0.5
     o.bg_iou_lo = 0.0
     o.box_stds = (0.1, 0.1, 0.2, 0.2)
+    o.head = "conv5"                # RoI features: "conv5" (paper: layer4 copy + mean) or "mlp"
+    o.mlp_dims = (512, 512)         # widths of the "mlp" RoI head (flattened pooled C4 -> fc)
     m.grasp = g = ml_collections.ConfigDict()
     g.k = 4
     g.anchor_size = 12.0
@@ -83,6 +85,13 @@ def paper_config() -> ml_collections.ConfigDict:
     m.relation = rel = ml_collections.ConfigDict()
     rel.max_objects = 10            # relation slots (pairs: D(D-1)); VMRD has <= 5 objects
     rel.hidden = (2048, 2048)
+    rel.head = "conv5"              # o1 / o2 / union features: "conv5" (paper OP2L) or "mlp"
+    rel.mlp_dims = (512,)           # widths of each "mlp" branch
+    rel.box_masks = False           # tell the union branch where o1 and o2 lie (not in paper)
+    rel.pixel_size = 0              # > 0: compare the overlap's pixels with each object's, on
+    rel.pixel_widths = (16, 32)     # the union crop at this size (heads.PairPixelBranch; not
+    rel.pixel_embed = 32            # in the paper): conv widths, embedding channels,
+    rel.pixel_dims = (64,)          # fc widths
     rel.online_after_steps = 2500   # from this step on, also train on pairs of own detections
     rel.score_threshold = 0.5
     m.test = t = ml_collections.ConfigDict()

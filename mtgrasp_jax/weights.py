@@ -480,8 +480,8 @@ def apply_pretrained_to_network(
     ``backbone_cfg`` needs ``depth`` and ``style`` (item or attribute access); they must match
     the file's metadata. The ``backbone`` part goes to ``backbone_name``; the ``conv5`` part to
     every module in ``conv5_names`` (default: every top-level module whose only child is
-    ``layer4``, i.e. each ResNetConv5Head: the object head and the three relation branches).
-    Returns new ``(params, frozen)``; WeightsError on any mismatch.
+    ``layer4``, i.e. each ResNetConv5Head: the object head and the three relation branches;
+    none with "mlp" RoI heads). Returns new ``(params, frozen)``; WeightsError on any mismatch.
     """
     get = (
         (lambda k: backbone_cfg[k])
@@ -491,8 +491,8 @@ def apply_pretrained_to_network(
     converted, meta = load_backbone_weights(path)
     check_compatible(meta, depth=get("depth"), style=get("style"))
     names = list(conv5_names) if conv5_names is not None else conv5_module_names(params)
-    if not names:
-        raise WeightsError("the network has no conv5 head (no top-level module with 'layer4')")
+    # No conv5 head at all (``roi.head`` and ``relation.head`` both "mlp"): only the backbone
+    # part is used; the file's layer4 is left unused.
     v = {"params": params, "frozen": frozen}
     v = apply_pretrained(v, converted["backbone"], (backbone_name,))
     for n in names:

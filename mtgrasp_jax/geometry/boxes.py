@@ -107,3 +107,25 @@ def union_box(boxes_a, boxes_b, xp=np):
     return xp.concatenate(
         [xp.minimum(boxes_a[..., :2], boxes_b[..., :2]),
          xp.maximum(boxes_a[..., 2:], boxes_b[..., 2:])], axis=-1)
+
+
+def box_coverage_grid(boxes, frames, grid: int, xp=np):
+    """Share of each cell of a ``grid`` x ``grid`` partition of ``frames`` covered by ``boxes``.
+
+    boxes, frames: (..., 4) x1y1x2y2 in the same pixels. Returns (..., grid, grid) in [0, 1],
+    rows = y. Cells split the frame evenly (like RoIAlign's bins); the coverage of a cell is
+    exact: (x overlap / cell width) * (y overlap / cell height). A degenerate frame gives 0.
+    """
+    def axis(lo, hi, f_lo, f_hi):
+        t = xp.arange(grid + 1, dtype=xp.float32) / grid
+        edges = f_lo[..., None] + (f_hi - f_lo)[..., None] * t           # (..., grid + 1)
+        a, b = edges[..., :-1], edges[..., 1:]
+        overlap = xp.clip(xp.minimum(b, hi[..., None]) - xp.maximum(a, lo[..., None]), 0, None)
+        size = b - a
+        return xp.where(size > 0, overlap / xp.where(size > 0, size, 1), 0)
+
+    boxes = xp.asarray(boxes, xp.float32)
+    frames = xp.asarray(frames, xp.float32)
+    mx = axis(boxes[..., 0], boxes[..., 2], frames[..., 0], frames[..., 2])
+    my = axis(boxes[..., 1], boxes[..., 3], frames[..., 1], frames[..., 3])
+    return my[..., :, None] * mx[..., None, :]

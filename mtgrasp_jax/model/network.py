@@ -30,8 +30,21 @@ from mtgrasp_jax import targets as tgt
 from mtgrasp_jax.geometry import boxes as box_ops
 from mtgrasp_jax.geometry import grasps as grasp_ops
 from mtgrasp_jax.labels import combine_directions
-from mtgrasp_jax.model.heads import GraspHead, ObjectHead, RelationHead, RPNHead
-from mtgrasp_jax.model.resnet import ResNetC4, ResNetConv5Head, feature_size, normalise_image
+from mtgrasp_jax.model.heads import (
+    GraspHead,
+    ObjectHead,
+    PairPixelBranch,
+    RelationHead,
+    RoIMLP,
+    RPNHead,
+)
+from mtgrasp_jax.model.resnet import (
+    ResNetC4,
+    ResNetConv5Head,
+    feature_size,
+    normalise_image,
+    out_channels,
+)
 from mtgrasp_jax.ops.anchors import grasp_anchors, rpn_anchors
 from mtgrasp_jax.ops.nms import class_wise_nms, nms
 from mtgrasp_jax.ops.roi_align import roi_align_per_image
@@ -55,6 +68,24 @@ def pairs_to_matrix(values, n: int, fill=0.0):
     return out.at[:, pi, pj].set(values)
 
 
+ROI_HEADS = ("conv5", "mlp")
+
+
+def roi_head_kind(section) -> str:
+    """``roi.head`` / ``relation.head`` of a config section: "conv5" (the paper's C4 head: a
+    copy of ResNet layer4, then the spatial mean) or "mlp" (``heads.RoIMLP``)."""
+    kind = section.get("head", "conv5")
+    if kind not in ROI_HEADS:
+        raise ValueError(f"head must be one of {ROI_HEADS}, got {kind!r}")
+    return kind
+
+
+def out_channels_c4(backbone_cfg) -> int:
+    """C4 (backbone output) channels of a ``model.backbone`` config."""
+    width = backbone_cfg.base_width if backbone_cfg.get("stage_sizes") else None
+    return out_channels(backbone_cfg.depth, width)[0]
+
+
 class MultiTaskNet(nn.Module):
     """cfg: the ``model`` part of a config (a FrozenConfigDict); num_classes includes background;
     canvas: static (Hc, Wc)."""
@@ -75,10 +106,29 @@ class MultiTaskNet(nn.Module):
         head_kw.pop("stage_sizes", None)
         if bb.get("stage_sizes"):
             head_kw["num_blocks"] = bb.conv5_blocks
-        self.obj_conv5 = ResNetConv5Head(**head_kw)
-        self.rel_conv5_o1 = ResNetConv5Head(**head_kw)
-        self.rel_conv5_o2 = ResNetConv5Head(**head_kw)
-        self.rel_conv5_union = ResNetConv5Head(**head_kw)
+        roi_head = roi_head_kind(c.roi)
+        rel_head = roi_head_kind(c.relation)
+        if roi_head == "conv5":
+            self.obj_conv5 = ResNetConv5Head(**head_kw)
+        else:
+            self.obj_mlp = RoIMLP(dims=tuple(c.roi.mlp_dims))
+        if rel_head == "conv5":
+            self.rel_conv5_o1 = ResNetConv5Head(**head_kw)
+            self.rel_conv5_o2 = ResNetConv5Head(**head_kw)
+            self.rel_conv5_union = ResNetConv5Head(**head_kw)
+        else:
+            dims = tuple(c.relation.mlp_dims)
+            self.rel_mlp_o1 = RoIMLP(dims=dims)
+            self.rel_mlp_o2 = RoIMLP(dims=dims)
+            self.rel_mlp_union = RoIMLP(dims=dims)
+        if c.relation.get("pixel_size", 0):
+            self.rel_pixels = PairPixelBranch(widths=tuple(c.relation.pixel_widths),
+                                              embed=c.relation.pixel_embed,
+                                              dims=tuple(c.relation.pixel_dims))
+        if c.relation.get("box_masks", False) and rel_head == "conv5":
+            # 1x1 conv, zero-initialised: the net starts as the plain OP2L union branch.
+            self.rel_mask_proj = nn.Conv(out_channels_c4(bb), (1, 1),
+                                         kernel_init=nn.initializers.zeros)
         self.rpn = RPNHead(num_anchors=len(c.rpn.scales) * len(c.rpn.ratios),
                            hidden=c.rpn.hidden, dtype=dtype)
         self.object_head = ObjectHead(self.num_classes)
@@ -132,7 +182,7 @@ class MultiTaskNet(nn.Module):
         """rois (B, R, 4) -> pooled (B, R, g, g, C4), logits (B, R, C), deltas (B, R, C, 4)."""
         b, n = rois.shape[:2]
         pooled = self.pool(features, rois)
-        logits, deltas = self.object_head(self.obj_conv5(pooled))
+        logits, deltas = self.object_head(self.roi_vectors("obj", pooled))
         return (pooled.reshape((b, n) + pooled.shape[1:]), logits.reshape(b, n, -1),
                 deltas.reshape(b, n, self.num_classes, 4))
 
@@ -142,22 +192,79 @@ class MultiTaskNet(nn.Module):
         deltas, logits = self.grasp_head(pooled.reshape((b * f,) + pooled.shape[2:]))
         return deltas.reshape(b, f, -1, 5), logits.reshape(b, f, -1, 2)
 
-    def relation_outputs(self, features, boxes, valid):
+    def relation_outputs(self, features, boxes, valid, images=None):
         """OP2L on every ordered pair of the D object slots.
 
         boxes (B, D, 4), valid (B, D) -> logits (B, D(D-1), 3) on ``ordered_pairs(D)``,
-        pair_valid (B, D(D-1)).
+        pair_valid (B, D(D-1)). ``images`` (B, Hc, Wc, 3) RGB 0..255 are needed only with
+        the pixel branch (``relation.pixel_size > 0``).
         """
         b, d = boxes.shape[:2]
         pi, pj = ordered_pairs(d)
         pooled = self.pool(features, boxes)
-        f1 = jnp.mean(self.rel_conv5_o1(pooled), axis=(1, 2)).reshape(b, d, -1)
-        f2 = jnp.mean(self.rel_conv5_o2(pooled), axis=(1, 2)).reshape(b, d, -1)
+        f1 = self.roi_vectors("rel_o1", pooled).reshape(b, d, -1)
+        f2 = self.roi_vectors("rel_o2", pooled).reshape(b, d, -1)
         union = box_ops.union_box(boxes[:, pi], boxes[:, pj], xp=jnp)
-        fu = jnp.mean(self.rel_conv5_union(self.pool(features, union)), axis=(1, 2))
-        fu = fu.reshape(b, len(pi), -1)
+        pooled_u = self.pool(features, union)
+        if self.cfg.relation.get("box_masks", False):
+            pooled_u = self.add_box_masks(pooled_u, boxes[:, pi], boxes[:, pj], union)
+        fu = self.roi_vectors("rel_union", pooled_u).reshape(b, len(pi), -1)
+        if self.cfg.relation.get("pixel_size", 0):
+            fp = self.pair_pixel_vectors(images, boxes[:, pi], boxes[:, pj], union)
+            fu = jnp.concatenate([fu, fp], axis=-1)
         logits = self.relation_head(f1[:, pi], f2[:, pj], fu)
         return logits, valid[:, pi] & valid[:, pj]
+
+    def roi_vectors(self, branch: str, pooled):
+        """Pooled RoIs (R, g, g, C4) -> feature vectors (R, F) of one branch ("obj", "rel_o1",
+        "rel_o2", "rel_union"): its conv5 copy + spatial mean (the paper), or its ``RoIMLP``.
+        (A union branch with ``relation.box_masks`` and an MLP gets C4 + 2 channels.)"""
+        section = self.cfg.roi if branch == "obj" else self.cfg.relation
+        kind = roi_head_kind(section)
+        suffix = "" if branch == "obj" else branch[len("rel"):]
+        prefix = "obj" if branch == "obj" else "rel"
+        module = getattr(self, f"{prefix}_{kind}{suffix}")
+        if kind == "conv5":
+            return jnp.mean(module(pooled).astype(jnp.float32), axis=(1, 2))
+        return module(pooled)
+
+    def pair_pixel_vectors(self, images, boxes_1, boxes_2, union):
+        """The pixel branch (``heads.PairPixelBranch``): images (B, Hc, Wc, 3) RGB 0..255;
+        boxes_1, boxes_2, union (B, P, 4) canvas pixels -> (B, P, F).
+
+        The union box of the normalised image is RoIAligned at s x s (s =
+        ``relation.pixel_size``; spatial scale 1, sampling ratio 2, aligned) and the masks of
+        o1 and o2 (``box_coverage_grid``) are appended as channels 3 and 4.
+        """
+        if images is None:
+            raise ValueError("relation.pixel_size > 0 needs the images in relation_outputs")
+        s = int(self.cfg.relation.pixel_size)
+        b, p = union.shape[:2]
+        x = normalise_image(images, self.cfg.backbone.style, xp=jnp)
+        crops = roi_align_per_image(x, jax.lax.stop_gradient(union), output_size=s,
+                                    spatial_scale=1.0, sampling_ratio=2, aligned=True)
+        masks = jnp.stack([box_ops.box_coverage_grid(boxes_1, union, s, xp=jnp),
+                           box_ops.box_coverage_grid(boxes_2, union, s, xp=jnp)], axis=-1)
+        x = jnp.concatenate([crops, jax.lax.stop_gradient(masks)], axis=-1)
+        return self.rel_pixels(x.reshape((b * p, s, s, 5))).reshape(b, p, -1)
+
+    def add_box_masks(self, pooled_u, boxes_1, boxes_2, union):
+        """Mark where o1 and o2 lie in their union RoI (``relation.box_masks``).
+
+        pooled_u (B*P, g, g, C4); boxes_1, boxes_2, union (B, P, 4). The masks (B*P, g, g, 2)
+        are each box's exact coverage of the RoIAlign bins (``box_coverage_grid``): channel 0
+        is o1, channel 1 is o2, so the union branch sees which object is which (without them
+        the union features of (i, j) and (j, i) are identical). An MLP union branch gets them
+        as two extra channels; a conv5 one gets them through a zero-initialised 1x1 conv added
+        to its input (so pretrained conv5 weights keep their shapes).
+        """
+        g = pooled_u.shape[1]
+        m = jnp.stack([box_ops.box_coverage_grid(boxes_1, union, g, xp=jnp),
+                       box_ops.box_coverage_grid(boxes_2, union, g, xp=jnp)], axis=-1)
+        m = jax.lax.stop_gradient(m.reshape((-1, g, g, 2)))
+        if roi_head_kind(self.cfg.relation) == "conv5":
+            return pooled_u + self.rel_mask_proj(m).astype(pooled_u.dtype)
+        return jnp.concatenate([pooled_u, m.astype(pooled_u.dtype)], axis=-1)
 
     def grasp_rois(self, rois):
         """Oriented anchors of the RoIs (B, F, 4) -> (B, F, g*g*k, 5)."""
@@ -205,7 +312,7 @@ class MultiTaskNet(nn.Module):
                                              batch["object_valid"][:, :d])
         pi, pj = ordered_pairs(d)
         rel_logits, rel_valid = self.relation_outputs(
-            feats, batch["boxes"][:, :d], batch["object_valid"][:, :d])
+            feats, batch["boxes"][:, :d], batch["object_valid"][:, :d], batch["image"])
         out = dict(
             rpn_logits=rpn_logits, rpn_deltas=rpn_deltas, rpn_targets=rpn_t,
             cls_logits=cls_logits, box_deltas=box_deltas, roi_targets=roi_t,
@@ -222,7 +329,8 @@ class MultiTaskNet(nn.Module):
             labels, valid = tgt.relation_targets_for_detections(
                 det_boxes, det_classes, det_valid, batch["boxes"], batch["classes"],
                 batch["object_valid"], batch["relations"])
-            logits2, valid2 = self.relation_outputs(feats, det_boxes, det_valid)
+            logits2, valid2 = self.relation_outputs(feats, det_boxes, det_valid,
+                                                    batch["image"])
             out["rel_logits_online"] = logits2
             out["rel_labels_online"] = labels[:, pi, pj]
             out["rel_valid_online"] = valid2 & valid[:, pi, pj]
@@ -284,7 +392,8 @@ class MultiTaskNet(nn.Module):
 
         d = c.relation.max_objects
         rel_valid_obj = valid[:, :d] & (scores[:, :d] > c.relation.score_threshold)
-        rel_logits, pair_valid = self.relation_outputs(feats, boxes[:, :d], rel_valid_obj)
+        rel_logits, pair_valid = self.relation_outputs(feats, boxes[:, :d], rel_valid_obj,
+                                                       images)
         probs = combine_directions(pairs_to_matrix(jax.nn.softmax(rel_logits, -1), d), xp=jnp)
         return dict(boxes=boxes, classes=classes, scores=scores, valid=valid,
                     grasps=grasps, grasp_scores=top_s, relations=probs,

@@ -474,3 +474,28 @@ def test_apply_pretrained_to_network(tmp_path, sd18):
         W.apply_pretrained_to_network(
             shapes["params"], shapes["frozen"], p, {"depth": 18, "style": "torchvision"}
         )
+
+
+class _BackboneOnly(nn.Module):
+    """A network without conv5 heads (the "mlp" RoI heads): only the backbone is pretrained."""
+
+    @nn.compact
+    def __call__(self, x):
+        f = ResNetC4(18, "caffe", name="backbone")(x)
+        return nn.Dense(3, name="obj_mlp")(f.reshape(f.shape[0], -1))
+
+
+def test_apply_pretrained_to_network_without_conv5_heads(tmp_path, sd18):
+    conv = W.convert_state_dict(sd18, "resnet18", "caffe")
+    p = W.save_weights(conv, tmp_path / "b.npz", arch="resnet18", style="caffe")
+    shapes = jax.eval_shape(_BackboneOnly().init, jax.random.key(0), jnp.zeros((1, 32, 32, 3)))
+    assert W.conv5_module_names(shapes["params"]) == []
+    params, frozen = W.apply_pretrained_to_network(
+        shapes["params"], shapes["frozen"], p, {"depth": 18, "style": "caffe"}
+    )
+    np.testing.assert_array_equal(
+        np.asarray(params["backbone"]["stem"]["conv1"]["kernel"]),
+        sd18["conv1.weight"].transpose(2, 3, 1, 0),
+    )
+    # The head is left as it was (an abstract shape: not replaced by anything).
+    assert params["obj_mlp"]["kernel"] is shapes["params"]["obj_mlp"]["kernel"]

@@ -1,0 +1,182 @@
+"""The RoI head variants: "mlp" object / relation heads, box masks and the pixel branch.
+
+* ``geometry.boxes.box_coverage_grid`` against a supersampled rasterisation on random boxes
+  (and one hand-worked case);
+* the network with every variant on: the parameter tree has the modules the config asks for
+  (and no conv5 copy), a train step compiles once and gives finite losses, ``predict`` works;
+* the box masks make the union branch ordered: (i, j) and (j, i) get different union features;
+* the pixel branch reads only the pixels inside the union box;
+* pretrained weights load into a network without conv5 heads (backbone only).
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mtgrasp_jax.data.sources import load_records
+from mtgrasp_jax.geometry.boxes import box_coverage_grid, union_box
+from mtgrasp_jax.model.network import MultiTaskNet, roi_head_kind
+from mtgrasp_jax.training.loop import make_train_iterator
+from mtgrasp_jax.training.step import (
+    LOSS_TERMS,
+    build_model,
+    init_state,
+    make_mesh,
+    make_train_step,
+    place_state,
+    shard_batch,
+)
+
+
+def _coverage_by_supersampling(box, frame, grid, n=400):
+    """Reference: share of an n x n point lattice of each cell that falls inside the box."""
+    fx1, fy1, fx2, fy2 = frame
+    out = np.zeros((grid, grid))
+    for iy in range(grid):
+        for ix in range(grid):
+            cx1 = fx1 + (fx2 - fx1) * ix / grid
+            cx2 = fx1 + (fx2 - fx1) * (ix + 1) / grid
+            cy1 = fy1 + (fy2 - fy1) * iy / grid
+            cy2 = fy1 + (fy2 - fy1) * (iy + 1) / grid
+            xs = cx1 + (np.arange(n) + 0.5) / n * (cx2 - cx1)
+            ys = cy1 + (np.arange(n) + 0.5) / n * (cy2 - cy1)
+            inx = (xs >= box[0]) & (xs < box[2])
+            iny = (ys >= box[1]) & (ys < box[3])
+            out[iy, ix] = inx.mean() * iny.mean()
+    return out
+
+
+def test_box_coverage_grid_hand_worked():
+    # Frame 0..4 x 0..2 in a 2 x 2 grid: cells are 2 wide, 1 high. The box covers x 1..4,
+    # y 0.5..2: left cells half in x, top cells half in y.
+    got = box_coverage_grid(np.array([1.0, 0.5, 4.0, 2.0]), np.array([0.0, 0.0, 4.0, 2.0]), 2)
+    np.testing.assert_allclose(got, [[0.25, 0.5], [0.5, 1.0]], atol=1e-6)
+
+
+def test_box_coverage_grid_matches_supersampling_on_random_boxes():
+    rng = np.random.default_rng(3)
+    for _ in range(25):
+        a = np.sort(rng.uniform(0, 100, (2, 2)), axis=0)
+        b = np.sort(rng.uniform(0, 100, (2, 2)), axis=0)
+        box = np.array([a[0, 0], a[0, 1], a[1, 0], a[1, 1]])
+        other = np.array([b[0, 0], b[0, 1], b[1, 0], b[1, 1]])
+        frame = union_box(box, other)
+        if rng.uniform() < 0.3:  # a frame that does not contain the box
+            frame = other
+        grid = int(rng.integers(2, 9))
+        got = np.asarray(box_coverage_grid(box, frame, grid, xp=jnp))
+        want = _coverage_by_supersampling(box, frame, grid)
+        np.testing.assert_allclose(got, want, atol=5e-3)
+    # Batched shapes, and a degenerate frame gives zeros (no NaN).
+    boxes = rng.uniform(0, 50, (3, 5, 4))
+    assert box_coverage_grid(boxes, boxes, 4).shape == (3, 5, 4, 4)
+    z = box_coverage_grid(np.array([1.0, 1, 5, 5]), np.array([2.0, 2, 2, 6]), 3)
+    assert np.all(np.isfinite(z)) and np.all(z[:, :] == 0)
+
+
+@pytest.fixture()
+def variant(tiny):
+    """The tiny config with every head variant on (whatever the synthetic default is)."""
+    m = tiny.model
+    m.roi.head = "mlp"
+    m.roi.mlp_dims = (24, 16)
+    m.relation.head = "mlp"
+    m.relation.mlp_dims = (12,)
+    m.relation.box_masks = True
+    m.relation.pixel_size = 12
+    m.relation.pixel_widths = (4, 8)
+    m.relation.pixel_embed = 6
+    m.relation.pixel_dims = (10,)
+    return tiny
+
+
+def test_variant_modules_train_step_and_predict(variant):
+    model = build_model(variant)
+    state, tx = init_state(variant, model)
+    top = set(state.params)
+    assert {"obj_mlp", "rel_mlp_o1", "rel_mlp_o2", "rel_mlp_union", "rel_pixels"} <= top
+    assert not any("conv5" in k for k in top), top
+    assert state.params["obj_mlp"]["fc0"]["kernel"].shape[1] == 24
+    # The union MLP sees C4 + 2 mask channels per RoIAlign bin.
+    g = variant.model.roi.pool_size
+    c4 = state.params["backbone"]["layer3"]["block_0"]["conv1"]["kernel"].shape[-1]
+    assert state.params["rel_mlp_union"]["fc0"]["kernel"].shape[0] == g * g * (c4 + 2)
+    assert state.params["rel_pixels"]["conv0"]["kernel"].shape == (3, 3, 5, 4)
+
+    mesh = make_mesh(jax.devices()[:1])
+    state = place_state(state, mesh)
+    step = make_train_step(variant, model, tx, mesh)
+    it = make_train_iterator(variant, load_records(variant, "trainval"))
+    before = jax.device_get(state.params["rel_pixels"])
+    for _ in range(3):
+        state, metrics = step(state, shard_batch(next(it), mesh))
+        m = jax.device_get(metrics)
+        for k in ("loss", *LOSS_TERMS):
+            assert np.isfinite(m[k]), k
+    assert step._cache_size() == 1
+    after = jax.device_get(state.params["rel_pixels"])
+    assert not np.array_equal(before["conv0"]["kernel"], after["conv0"]["kernel"])
+
+    h, w = variant.data.canvas
+    img = np.random.default_rng(0).uniform(0, 255, (1, h, w, 3)).astype(np.float32)
+    out = jax.jit(lambda v, x, s: model.apply(v, x, s, method=MultiTaskNet.predict))(
+        {"params": state.params, "frozen": state.frozen}, img, np.array([[h, w]], np.int32))
+    d = variant.model.relation.max_objects
+    assert out["relations"].shape == (1, d, d, 3)
+    assert np.all(np.isfinite(np.asarray(out["relations"])))
+
+
+def test_box_masks_make_the_union_branch_ordered(variant):
+    model = build_model(variant)
+    state, _ = init_state(variant, model)
+    v = {"params": state.params, "frozen": state.frozen}
+    g = variant.model.roi.pool_size
+    rng = np.random.default_rng(1)
+    c4 = state.params["backbone"]["layer3"]["block_0"]["conv1"]["kernel"].shape[-1]
+    pooled = jnp.asarray(rng.normal(size=(1, g, g, c4)), jnp.float32)
+    b1 = jnp.array([[[10.0, 10, 40, 30]]])
+    b2 = jnp.array([[[30.0, 20, 60, 70]]])
+    u = union_box(b1, b2, xp=jnp)
+
+    def union_vec(m, pooled, x, y):
+        return m.roi_vectors("rel_union", m.add_box_masks(pooled, x, y, u))
+
+    ij = model.apply(v, pooled, b1, b2, method=union_vec)
+    ji = model.apply(v, pooled, b2, b1, method=union_vec)
+    assert float(jnp.max(jnp.abs(ij - ji))) > 1e-4
+
+
+def test_pixel_branch_reads_only_the_union_box(variant):
+    model = build_model(variant)
+    state, _ = init_state(variant, model)
+    v = {"params": state.params, "frozen": state.frozen}
+    h, w = variant.data.canvas
+    rng = np.random.default_rng(2)
+    img = rng.uniform(0, 255, (1, h, w, 3)).astype(np.float32)
+    b1 = jnp.array([[[10.0, 12, 40, 30]]])
+    b2 = jnp.array([[[30.0, 20, 50, 44]]])
+    u = union_box(b1, b2, xp=jnp)   # x 10..50, y 12..44
+
+    def fp(m, images):
+        return m.pair_pixel_vectors(images, b1, b2, u)
+
+    f = jax.jit(lambda v, x: model.apply(v, x, method=fp))
+    base = np.asarray(f(v, img))
+    outside = img.copy()
+    outside[0, 50:] = 0.0     # rows below the union (a bilinear sample reaches row y2 + 1)
+    outside[0, :, 56:] = 0.0  # columns right of it
+    np.testing.assert_array_equal(np.asarray(f(v, outside)), base)
+    inside = img.copy()
+    inside[0, 20:36, 20:40] = 255.0 - inside[0, 20:36, 20:40]
+    assert float(np.max(np.abs(np.asarray(f(v, inside)) - base))) > 1e-4
+    # (o1, o2) swapped: the masks swap, so the pair is ordered here too.
+    swapped = jax.jit(lambda v, x: model.apply(
+        v, x, method=lambda m, x: m.pair_pixel_vectors(x, b2, b1, u)))(v, img)
+    assert float(np.max(np.abs(np.asarray(swapped) - base))) > 1e-4
+
+
+def test_head_kind_is_checked(tiny):
+    tiny.model.roi.head = "fpn"
+    with pytest.raises(ValueError, match="one of"):
+        roi_head_kind(tiny.model.roi)
