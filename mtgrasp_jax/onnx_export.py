@@ -10,17 +10,32 @@ writes into FOLDER (each file atomically, ``metadata.json`` last):
   ``MultiTaskNet.extract`` (including the style's input normalisation) followed by
   ``MultiTaskNet.rpn``.
 * ``object_grasp_heads.onnx``: ``pooled`` (R, g, g, C4) (RoIAlign output, g = roi.pool_size,
-  dynamic R) -> ``cls_logits`` (R, C), ``box_deltas`` (R, C, 4) (``object_head(obj_conv5(.))``)
-  and ``grasp_deltas`` (R, g*g*k, 5), ``grasp_logits`` (R, g*g*k, 2) (``grasp_head``, ordered
-  (iy, ix, a); index 1 of the logits = graspable).
+  dynamic R) -> ``cls_logits`` (R, C), ``box_deltas`` (R, C, 4)
+  (``object_head(roi_vectors("obj", .))``: ``obj_conv5`` + spatial mean, or ``obj_mlp`` on the
+  NHWC RoI flattened (y, x, c) when ``roi.head = "mlp"``) and ``grasp_deltas`` (R, g*g*k, 5),
+  ``grasp_logits`` (R, g*g*k, 2) (``grasp_head``, ordered (iy, ix, a); index 1 of the logits =
+  graspable).
 * ``relation_head.onnx``: ``pooled_objects`` (D, g, g, C4) (RoIAlign of the D detections),
   ``pooled_unions`` (P, g, g, C4) (RoIAlign of the union boxes of the P pairs), ``first`` and
-  ``second`` (P,) int64 (indices of each pair's o1 and o2 into the D objects) ->
-  ``relation_logits`` (P, 3) (PARENT, CHILD, NONE of o1 w.r.t. o2). The o1 / o2 conv5 branches
-  run once per object and are gathered by ``first`` / ``second``, like
-  ``MultiTaskNet.relation_outputs``.
+  ``second`` (P,) int64 (indices of each pair's o1 and o2 into the D objects), and, only with
+  ``relation.box_masks``, ``union_masks`` (P, g, g, 2) float32 (the share of each RoIAlign bin
+  of the union box covered by o1's box, channel 0, and by o2's, channel 1; step 6), and, only
+  with the pixel branch (``relation.pixel_size = s > 0``), ``pair_pixels`` (P, s, s, 5) float32
+  (the normalised canvas RoIAligned over each pair's union box at s x s, channels 0-2, then the
+  coverage masks of o1 and o2 at s x s, channels 3 and 4; step 6) -> ``relation_logits``
+  (P, 3) (PARENT, CHILD, NONE of o1 w.r.t. o2). The o1 / o2 branches (conv5 + spatial mean, or
+  ``RoIMLP`` when ``relation.head = "mlp"``) run once per object and are gathered by
+  ``first`` / ``second``, like ``MultiTaskNet.relation_outputs``; the masks enter the union
+  branch as ``MultiTaskNet.add_box_masks`` does (two extra channels of an MLP branch's input,
+  or the 1x1 conv ``rel_mask_proj`` added to a conv5 branch's input); ``pair_pixels`` goes
+  through ``heads.PairPixelBranch`` (3x3 convs + ReLU, a 1x1 embedding, its means over the
+  overlap / o1-only / o2-only regions, an MLP), whose vector is concatenated after the union
+  branch's (``MultiTaskNet.pair_pixel_vectors``).
 * ``metadata.json``: class names, canvas, resize rule, anchor / RoI / decode / NMS parameters,
-  thresholds, relation ids, and each model's inputs and outputs.
+  thresholds, relation ids, the RoI / relation head kinds (``roi.head``, ``relation.head``,
+  ``relation.box_masks``), the pixel branch (``relation.pixel_size``, 0 = off, its
+  ``pixel_widths``, ``pixel_embed``, ``pixel_dims`` and ``pixel_roi_align``), and each model's
+  inputs and outputs.
 
 Graphs are opset 17 (IR version 8), float32, NCHW inside (Transpose at the NHWC inputs and
 outputs). FrozenBatchNorm is folded into the preceding convolution (per output channel
@@ -63,11 +78,24 @@ NumPy-importable from this package unless marked JAX; ``metadata.json`` holds ev
 6. Relations: the first ``relation.max_objects`` detections with score >
    ``relation.score_threshold``; for all ordered pairs (i, j), i != j (the order of
    ``model.network.ordered_pairs``), RoIAlign the detection boxes and the union boxes
-   (``geometry.boxes.union_box(b[i], b[j], xp=np)``), run ``relation_head`` with
-   ``first = i``, ``second = j``; ``softmax`` the logits into a (D, D, 3) matrix and average
-   both directions: ``P'(i, j) = (P(i, j) + mirror(P(j, i))) / 2`` with mirror swapping PARENT
-   and CHILD (``labels.combine_directions``, a JAX module; ids PARENT=0, CHILD=1,
-   NONE=2 in ``mtgrasp_jax.labels``).
+   (``union = geometry.boxes.union_box(b[i], b[j], xp=np)``); with ``relation.box_masks``
+   (``metadata.json``: ``relation.box_masks``) also ``union_masks = np.stack([
+   geometry.boxes.box_coverage_grid(b[i], union, g, xp=np),
+   geometry.boxes.box_coverage_grid(b[j], union, g, xp=np)], axis=-1)`` (P, g, g, 2), from the
+   same boxes the RoIAlign saw; with the pixel branch (``relation.pixel_size = s > 0``) also
+   ``pair_pixels`` (P, s, s, 5): ``x = mtgrasp_jax.model.resnet.normalise_image(canvas, style,
+   xp=np)`` (the canvas of step 1, ``style`` = ``backbone.style``; the module imports flax,
+   ``pixel_normalisation(style)`` there holds the constants), RoIAligned over ``union``
+   with torchvision semantics (``aligned=True``, ``spatial_scale=1``, ``sampling_ratio=2``,
+   output s x s: ``metadata.json`` ``relation.pixel_roi_align``; e.g.
+   ``torchvision.ops.roi_align`` on ``x`` transposed to NCHW, transposed back to NHWC;
+   ``mtgrasp_jax.ops.roi_align.roi_align`` is JAX) -> crops (P, s, s, 3), then
+   ``np.concatenate([crops, box_coverage_grid(b[i], union, s, xp=np)[..., None],
+   box_coverage_grid(b[j], union, s, xp=np)[..., None]], axis=-1)``; run ``relation_head``
+   with ``first = i``, ``second = j``; ``softmax`` the logits into a (D, D, 3) matrix and
+   average both directions: ``P'(i, j) = (P(i, j) + mirror(P(j, i))) / 2`` with mirror
+   swapping PARENT and CHILD (``labels.combine_directions``, a JAX module; ids PARENT=0,
+   CHILD=1, NONE=2 in ``mtgrasp_jax.labels``).
 7. Divide boxes and grasp centres/sizes by ``scale`` for original-image pixels.
 
 Library: :func:`build_models` (dict of ``onnx.ModelProto``), :func:`export_onnx` (a model and
@@ -277,6 +305,66 @@ def _dense(g: _Graph, x: str, params: dict, name: str) -> str:
                          g.const(params["bias"], f"{name}/B")], name)
 
 
+def _roi_mlp(g: _Graph, x: str, channels: int, grid: int, head, params: dict, name: str) -> str:
+    """``heads.RoIMLP`` on the NHWC RoIs ``x`` (R, g, g, channels): flatten row-major (y, x, c),
+    as the JAX reshape does (so NOT the NCHW layout used elsewhere in the graphs), then
+    Gemm + Relu per width of ``head.dims`` (the bound Flax module) -> (R, dims[-1])."""
+    size = grid * grid * channels
+    fan_in = int(np.shape(params["fc0"]["kernel"])[0])
+    if fan_in != size:
+        raise ValueError(f"{name}: fc0 takes {fan_in} inputs, the pooled RoIs flatten to "
+                         f"{grid}*{grid}*{channels} = {size}")
+    y = g.op("Reshape", [x, g.ints([-1, size], f"{name}/flat_shape")], f"{name}/flat")
+    for i in range(len(head.dims)):
+        y = g.op("Relu", [_dense(g, y, params[f"fc{i}"], f"{name}/fc{i}")], f"{name}/relu{i}")
+    return y
+
+
+def _pair_pixels(g: _Graph, x: str, head, params: dict, name: str) -> str:
+    """``heads.PairPixelBranch`` on the NHWC crops + masks ``x`` (P, s, s, 5) -> (P, dims[-1]).
+
+    NCHW inside: the masks are channels 3 (o1) and 4 (o2); the 3x3 convs (stride 1, pad 1,
+    ReLU) and the 1x1 ``embed`` see all five channels; each region mean is
+    ``ReduceSum(f * w, (2, 3)) / (ReduceSum(w, (2, 3)) + 1e-3)``; then the concat of the
+    heads' order and Gemm + Relu per width of ``head.dims`` (the bound Flax module)."""
+    x = _nhwc_to_nchw(g, x, f"{name}/nchw")
+    c_axis = g.ints([1], f"{name}/channel_axis")
+    m1 = g.op("Slice", [x, g.ints([3], f"{name}/m1_start"), g.ints([4], f"{name}/m1_end"),
+                        c_axis], f"{name}/m1")
+    m2 = g.op("Slice", [x, g.ints([4], f"{name}/m2_start"), g.ints([5], f"{name}/m2_end"),
+                        c_axis], f"{name}/m2")
+    f = x
+    for i in range(len(head.widths)):
+        p = params[f"conv{i}"]
+        f = g.op("Relu", [_conv(g, f, p["kernel"], p["bias"], 1, 1, f"{name}/conv{i}")],
+                 f"{name}/relu_conv{i}")
+    f = _conv(g, f, params["embed"]["kernel"], params["embed"]["bias"], 1, 0, f"{name}/embed")
+    one = g.const(1.0, f"{name}/one")
+    eps = g.const(1e-3, f"{name}/eps")
+    axes = g.ints([2, 3], f"{name}/hw_axes")
+
+    def region_mean(w, tag):
+        num = g.op("ReduceSum", [g.op("Mul", [f, w], f"{name}/{tag}/fw"), axes],
+                   f"{name}/{tag}/num", keepdims=0)
+        den = g.op("Add", [g.op("ReduceSum", [w, axes], f"{name}/{tag}/wsum", keepdims=0), eps],
+                   f"{name}/{tag}/den")
+        return g.op("Div", [num, den], f"{name}/{tag}/mean")
+
+    fi = region_mean(g.op("Mul", [m1, m2], f"{name}/w_overlap"), "overlap")
+    f1 = region_mean(g.op("Mul", [m1, g.op("Sub", [one, m2], f"{name}/not_m2")],
+                          f"{name}/w_o1"), "o1")
+    f2 = region_mean(g.op("Mul", [m2, g.op("Sub", [one, m1], f"{name}/not_m1")],
+                          f"{name}/w_o2"), "o2")
+    d1 = g.op("Sub", [fi, f1], f"{name}/d1")
+    d2 = g.op("Sub", [fi, f2], f"{name}/d2")
+    z = g.op("Concat", [d1, d2, g.op("Mul", [d1, d1], f"{name}/d1_sq"),
+                        g.op("Mul", [d2, d2], f"{name}/d2_sq"), fi, f1, f2],
+             f"{name}/concat", axis=1)
+    for i in range(len(head.dims)):
+        z = g.op("Relu", [_dense(g, z, params[f"fc{i}"], f"{name}/fc{i}")], f"{name}/relu{i}")
+    return z
+
+
 def _nhwc_to_nchw(g: _Graph, x: str, name: str) -> str:
     return g.op("Transpose", [x], name, perm=[0, 3, 1, 2])
 
@@ -369,7 +457,10 @@ def _c4_c5(model) -> tuple[int, int]:
 
 def build_object_grasp_heads(model, variables):
     """``pooled`` (R, g, g, C4) -> ``cls_logits``, ``box_deltas``, ``grasp_deltas``,
-    ``grasp_logits``."""
+    ``grasp_logits``; the object branch is ``obj_conv5`` + spatial mean or ``obj_mlp``
+    (``roi.head``)."""
+    from mtgrasp_jax.model.network import roi_head_kind
+
     m = _bound(model, variables)
     params, frozen = _split_vars(variables)
     gs = int(model.cfg.roi.pool_size)
@@ -379,8 +470,13 @@ def build_object_grasp_heads(model, variables):
     g = _Graph("object_grasp_heads")
     x = _nhwc_to_nchw(g, "pooled", "pooled_nchw")
 
-    y = _conv5(g, x, m.obj_conv5, params["obj_conv5"], frozen.get("obj_conv5", {}), "obj_conv5")
-    y = _spatial_mean(g, y, "object_head/mean")
+    kind = roi_head_kind(model.cfg.roi)
+    if kind == "conv5":
+        y = _conv5(g, x, m.obj_conv5, params["obj_conv5"], frozen.get("obj_conv5", {}),
+                   "obj_conv5")
+        y = _spatial_mean(g, y, "object_head/mean")
+    else:
+        y = _roi_mlp(g, "pooled", c4, gs, m.obj_mlp, params["obj_mlp"], "obj_mlp")
     ph = params["object_head"]
     cls = g.op("Identity", [_dense(g, y, ph["cls"], "object_head/cls")], "cls_logits")
     box = g.op("Reshape", [_dense(g, y, ph["box"], "object_head/box"),
@@ -407,45 +503,79 @@ def build_object_grasp_heads(model, variables):
         [_value_info("pooled", ["R", gs, gs, c4])],
         [_value_info(cls, ["R", nc]), _value_info(box, ["R", nc, 4]),
          _value_info(gd, ["R", n, 5]), _value_info(gl, ["R", n, 2])],
-        doc="object_head(obj_conv5(pooled)) and grasp_head(pooled) on RoIAligned C4 features.")
+        doc=f"object_head(roi_vectors('obj', pooled)) (obj_{kind}) and grasp_head(pooled) on "
+            "RoIAligned C4 features.")
 
 
 def build_relation_head(model, variables):
     """``pooled_objects`` (D, g, g, C4), ``pooled_unions`` (P, g, g, C4), ``first``,
-    ``second`` (P,) int64 -> ``relation_logits`` (P, 3)."""
+    ``second`` (P,) int64 [, ``union_masks`` (P, g, g, 2) with ``relation.box_masks``]
+    [, ``pair_pixels`` (P, s, s, 5) with ``relation.pixel_size = s > 0``] ->
+    ``relation_logits`` (P, 3). Branches: conv5 + spatial mean or ``RoIMLP``
+    (``relation.head``), and the pixel branch (``heads.PairPixelBranch``), whose vector is
+    concatenated after the union branch's."""
     from onnx import TensorProto
 
     from mtgrasp_jax.labels import NUM_RELATIONS
+    from mtgrasp_jax.model.network import roi_head_kind
 
     m = _bound(model, variables)
     params, frozen = _split_vars(variables)
     gs = int(model.cfg.roi.pool_size)
     c4, _ = _c4_c5(model)
+    kind = roi_head_kind(model.cfg.relation)
+    masks = bool(model.cfg.relation.get("box_masks", False))
+    s = int(model.cfg.relation.get("pixel_size", 0))
     g = _Graph("relation_head")
-    xo = _nhwc_to_nchw(g, "pooled_objects", "objects_nchw")
-    xu = _nhwc_to_nchw(g, "pooled_unions", "unions_nchw")
+    if kind == "conv5":
+        xo = _nhwc_to_nchw(g, "pooled_objects", "objects_nchw")
+        xu = _nhwc_to_nchw(g, "pooled_unions", "unions_nchw")
+        if masks:  # add_box_masks: pooled_u + rel_mask_proj(masks), a 1x1 conv
+            p = params["rel_mask_proj"]
+            proj = _conv(g, _nhwc_to_nchw(g, "union_masks", "masks_nchw"), p["kernel"],
+                         p["bias"], 1, 0, "rel_mask_proj")
+            xu = g.op("Add", [xu, proj], "unions_masked")
+    else:
+        xo, xu, cu = "pooled_objects", "pooled_unions", c4
+        if masks:  # add_box_masks: the masks are two extra channels (NHWC, last axis)
+            xu = g.op("Concat", [xu, "union_masks"], "unions_masked", axis=3)
+            cu = c4 + 2
     feats = []
-    for branch, x, idx in (("rel_conv5_o1", xo, "first"), ("rel_conv5_o2", xo, "second"),
-                           ("rel_conv5_union", xu, None)):
-        y = _conv5(g, x, getattr(m, branch), params[branch], frozen.get(branch, {}), branch)
-        y = _spatial_mean(g, y, f"{branch}/mean")
+    for suffix, x, idx in (("o1", xo, "first"), ("o2", xo, "second"), ("union", xu, None)):
+        branch = f"rel_{kind}_{suffix}"
+        if kind == "conv5":
+            y = _conv5(g, x, getattr(m, branch), params[branch], frozen.get(branch, {}), branch)
+            y = _spatial_mean(g, y, f"{branch}/mean")
+        else:
+            y = _roi_mlp(g, x, cu if idx is None else c4, gs, getattr(m, branch),
+                         params[branch], branch)
         if idx is not None:
             y = g.op("Gather", [y, idx], f"{branch}/gather", axis=0)
         feats.append(y)
+    if s > 0:  # relation_outputs: fu = concat([fu, fp]), so fp comes last
+        feats.append(_pair_pixels(g, "pair_pixels", m.rel_pixels, params["rel_pixels"],
+                                  "rel_pixels"))
     x = g.op("Concat", feats, "relation_head/concat", axis=1)
     pr = params["relation_head"]
     for i in range(len(m.relation_head.hidden)):
         x = g.op("Relu", [_dense(g, x, pr[f"fc{i}"], f"relation_head/fc{i}")],
                  f"relation_head/relu{i}")
     out = g.op("Identity", [_dense(g, x, pr["cls"], "relation_head/cls")], "relation_logits")
+    inputs = [_value_info("pooled_objects", ["D", gs, gs, c4]),
+              _value_info("pooled_unions", ["P", gs, gs, c4]),
+              _value_info("first", ["P"], TensorProto.INT64),
+              _value_info("second", ["P"], TensorProto.INT64)]
+    if masks:
+        inputs.append(_value_info("union_masks", ["P", gs, gs, 2]))
+    if s > 0:
+        inputs.append(_value_info("pair_pixels", ["P", s, s, 5]))
+    assert [i.name for i in inputs] == list(relation_input_names(model))
     return g.model(
-        [_value_info("pooled_objects", ["D", gs, gs, c4]),
-         _value_info("pooled_unions", ["P", gs, gs, c4]),
-         _value_info("first", ["P"], TensorProto.INT64),
-         _value_info("second", ["P"], TensorProto.INT64)],
-        [_value_info(out, ["P", NUM_RELATIONS])],
-        doc="OP2L relation head: o1 / o2 conv5 branches per object gathered by first / second, "
-            "union branch per pair, concat, MLP.")
+        inputs, [_value_info(out, ["P", NUM_RELATIONS])],
+        doc=f"OP2L relation head: o1 / o2 {kind} branches per object gathered by first / "
+            "second, union branch per pair" + (" (with the o1 / o2 box masks)" if masks else "")
+            + (", pixel branch per pair (union crop + masks)" if s > 0 else "")
+            + ", concat, MLP.")
 
 
 _BUILDERS = {"backbone_rpn": build_backbone_rpn, "object_grasp_heads": build_object_grasp_heads,
@@ -466,6 +596,28 @@ def build_models(model, variables, check: bool = True) -> dict:
 
 
 # --------------------------------------------------------------------------- reference / checks
+def _with_box_masks(m, pooled_u, masks):
+    """``MultiTaskNet.add_box_masks`` after its masks are computed: pooled_u (P, g, g, C4) and
+    masks (P, g, g, 2) -> the union branch's input, (P, g, g, C4) (conv5: + ``rel_mask_proj``)
+    or (P, g, g, C4 + 2) (mlp: concatenated). ``m`` is the bound module."""
+    import jax.numpy as jnp
+
+    from mtgrasp_jax.model.network import roi_head_kind
+
+    if roi_head_kind(m.cfg.relation) == "conv5":
+        return pooled_u + m.rel_mask_proj(masks).astype(pooled_u.dtype)
+    return jnp.concatenate([pooled_u, masks.astype(pooled_u.dtype)], axis=-1)
+
+
+def relation_input_names(model) -> tuple[str, ...]:
+    """The inputs of ``relation_head.onnx``, in order (``union_masks`` with box masks only,
+    ``pair_pixels`` with the pixel branch only)."""
+    rel = model.cfg.relation
+    names = ("pooled_objects", "pooled_unions", "first", "second")
+    names += ("union_masks",) if rel.get("box_masks", False) else ()
+    return names + (("pair_pixels",) if rel.get("pixel_size", 0) else ())
+
+
 def jax_reference(model, variables, name: str, feeds: dict) -> dict:
     """The Flax model's outputs for the inputs of ONNX graph ``name`` (dict of NumPy arrays)."""
     import jax
@@ -477,22 +629,27 @@ def jax_reference(model, variables, name: str, feeds: dict) -> dict:
         return dict(features=f.astype(jnp.float32), rpn_logits=logits, rpn_deltas=deltas)
 
     def heads(m, pooled):
-        cls, box = m.object_head(m.obj_conv5(pooled))
+        cls, box = m.object_head(m.roi_vectors("obj", pooled))
         gd, gl = m.grasp_head(pooled)
         return dict(cls_logits=cls, box_deltas=box, grasp_deltas=gd, grasp_logits=gl)
 
-    def relation(m, objects, unions, first, second):
-        f1 = jnp.mean(m.rel_conv5_o1(objects), axis=(1, 2))[first]
-        f2 = jnp.mean(m.rel_conv5_o2(objects), axis=(1, 2))[second]
-        fu = jnp.mean(m.rel_conv5_union(unions), axis=(1, 2))
+    def relation(m, pooled_objects, pooled_unions, first, second, union_masks=None,
+                 pair_pixels=None):
+        f1 = m.roi_vectors("rel_o1", pooled_objects)[first]
+        f2 = m.roi_vectors("rel_o2", pooled_objects)[second]
+        if union_masks is not None:
+            pooled_unions = _with_box_masks(m, pooled_unions, union_masks)
+        fu = m.roi_vectors("rel_union", pooled_unions)
+        if pair_pixels is not None:  # as relation_outputs: after the union branch's vector
+            fu = jnp.concatenate([fu, m.rel_pixels(pair_pixels)], axis=-1)
         return dict(relation_logits=m.relation_head(f1, f2, fu))
 
     fns = {"backbone_rpn": (backbone_rpn, ("image",)),
            "object_grasp_heads": (heads, ("pooled",)),
-           "relation_head": (relation, ("pooled_objects", "pooled_unions", "first", "second"))}
+           "relation_head": (relation, relation_input_names(model))}
     fn, names = fns[name]
-    args = [jnp.asarray(feeds[k]) for k in names]
-    out = jax.jit(lambda v, *a: model.apply(v, *a, method=fn))(variables, *args)
+    kwargs = {k: jnp.asarray(feeds[k]) for k in names}  # by name: the optional inputs vary
+    out = jax.jit(lambda v, kw: model.apply(v, method=fn, **kw))(variables, kwargs)
     return {k: np.asarray(v) for k, v in jax.device_get(out).items()}
 
 
@@ -507,7 +664,10 @@ def max_relative_difference(got: np.ndarray, want: np.ndarray) -> float:
 
 
 def random_feeds(model, name: str, rng: np.random.Generator, r: int = 3, d: int = 3) -> dict:
-    """Random inputs of graph ``name`` (a canvas in 0..255; pooled features ReLU-like)."""
+    """Random inputs of graph ``name`` (a canvas in 0..255; pooled features ReLU-like; box
+    masks uniform in [0, 1]; pixel crops N(0, 1), like a normalised image, with the coverage
+    masks of two random overlapping boxes in their union box)."""
+    from mtgrasp_jax.geometry.boxes import box_coverage_grid, union_box
     from mtgrasp_jax.model.network import ordered_pairs
 
     gs = int(model.cfg.roi.pool_size)
@@ -522,8 +682,21 @@ def random_feeds(model, name: str, rng: np.random.Generator, r: int = 3, d: int 
     if name == "object_grasp_heads":
         return {"pooled": pooled(r)}
     first, second = ordered_pairs(d)
-    return {"pooled_objects": pooled(d), "pooled_unions": pooled(len(first)),
-            "first": first.astype(np.int64), "second": second.astype(np.int64)}
+    feeds = {"pooled_objects": pooled(d), "pooled_unions": pooled(len(first)),
+             "first": first.astype(np.int64), "second": second.astype(np.int64)}
+    if "union_masks" in relation_input_names(model):
+        feeds["union_masks"] = rng.uniform(0, 1, (len(first), gs, gs, 2)).astype(np.float32)
+    if "pair_pixels" in relation_input_names(model):
+        p, s = len(first), int(model.cfg.relation.pixel_size)
+        xy = rng.uniform(0, 40, (p, 2, 2))
+        b = np.concatenate([xy, xy + rng.uniform(10, 40, (p, 2, 2))], -1)  # (P, 2, 4)
+        b1, b2 = b[:, 0], b[:, 1]
+        u = union_box(b1, b2, xp=np)
+        masks = np.stack([box_coverage_grid(b1, u, s, xp=np),
+                          box_coverage_grid(b2, u, s, xp=np)], axis=-1)
+        crops = rng.normal(0.0, 1.0, (p, s, s, 3))
+        feeds["pair_pixels"] = np.concatenate([crops, masks], -1).astype(np.float32)
+    return feeds
 
 
 def onnxruntime_session(proto):
@@ -573,7 +746,7 @@ def _io_spec(values) -> dict:
 
 def metadata(config, model, protos: dict, class_names) -> dict:
     from mtgrasp_jax.labels import RELATION_NAMES
-    from mtgrasp_jax.model.network import FEATURE_STRIDE
+    from mtgrasp_jax.model.network import FEATURE_STRIDE, roi_head_kind
 
     c = model.cfg
     bb = c.backbone
@@ -596,13 +769,22 @@ def metadata(config, model, protos: dict, class_names) -> dict:
                 "nms_iou": c.rpn.nms_iou, "min_size": c.rpn.min_size},
         "roi": {"pool_size": c.roi.pool_size, "spatial_scale": 1.0 / FEATURE_STRIDE,
                 "sampling_ratio": c.roi.sampling_ratio, "aligned": bool(c.roi.aligned),
-                "box_stds": list(c.roi.box_stds)},
+                "box_stds": list(c.roi.box_stds), "head": roi_head_kind(c.roi)},
         "test": {"nms_iou": c.test.nms_iou, "score_threshold": c.test.score_threshold,
                  "max_detections": c.test.max_detections},
         "grasp": {"k": c.grasp.k, "anchor_size": c.grasp.anchor_size, "std": c.grasp.std,
                   "top_n": c.grasp.top_n},
         "relation": {"max_objects": c.relation.max_objects,
-                     "score_threshold": c.relation.score_threshold},
+                     "score_threshold": c.relation.score_threshold,
+                     "head": roi_head_kind(c.relation),
+                     "box_masks": bool(c.relation.get("box_masks", False)),
+                     # the pixel branch (off at 0): its input crop size s and its layers
+                     "pixel_size": int(c.relation.get("pixel_size", 0)),
+                     "pixel_widths": list(c.relation.get("pixel_widths", ())),
+                     "pixel_embed": c.relation.get("pixel_embed", None),
+                     "pixel_dims": list(c.relation.get("pixel_dims", ())),
+                     "pixel_roi_align": {"spatial_scale": 1.0, "sampling_ratio": 2,
+                                         "aligned": True}},
         "relation_ids": {name: i for i, name in enumerate(RELATION_NAMES)},
         "models": {name: {"file": f"{name}.onnx", "inputs": _io_spec(p.graph.input),
                           "outputs": _io_spec(p.graph.output)}

@@ -2,9 +2,14 @@
 
 Random weights (every leaf drawn at random: He-scaled kernels, non-trivial FrozenBN statistics
 and GroupNorm affines, non-zero biases) on the tree of ``init_state``; both norms, both styles,
-basic and bottleneck blocks, a non-square canvas; the heads are also checked against the
-network's own composition (``object_outputs`` / ``relation_outputs`` on real RoIAlign outputs);
-the CLI on the trained tiny workdir, with a real image of the synthetic dataset.
+basic and bottleneck blocks, a non-square canvas, both RoI / relation head kinds (conv5, mlp)
+and the relation box masks (the MLP's extra channels and the conv5 path's 1x1 conv) and pixel
+branch (``relation.pixel_size > 0``, with MLP and conv5 relation branches, with and without box
+masks, torchvision and caffe input normalisation); the heads are also checked against the
+network's own composition (``object_outputs`` / ``relation_outputs`` on real RoIAlign outputs,
+box masks and pixel crops computed by NumPy (JAX for the RoIAlign) as the module docstring's
+recipe says); the CLI on the trained tiny workdir (the synthetic config's heads: MLP, box
+masks, pixel branch), with a real image of the synthetic dataset.
 
 Tolerance: max |onnx - jax| / max |jax| < TOL per output (measured: a few 1e-6 at most).
 """
@@ -19,9 +24,10 @@ import pytest
 from tiny_setup import tiny_config
 
 from mtgrasp_jax import onnx_export as ox
-from mtgrasp_jax.geometry.boxes import union_box
+from mtgrasp_jax.geometry.boxes import box_coverage_grid, union_box
 from mtgrasp_jax.model.network import ordered_pairs
-from mtgrasp_jax.model.resnet import max_pool_3x3_s2
+from mtgrasp_jax.model.resnet import max_pool_3x3_s2, normalise_image
+from mtgrasp_jax.ops.roi_align import roi_align
 from mtgrasp_jax.training.step import build_model, init_state
 
 TOL = 1e-4
@@ -54,25 +60,42 @@ def _random_variables(config, model, seed=0):
     return jax.tree_util.tree_map_with_path(fill, {"params": ref.params, "frozen": ref.frozen})
 
 
+MLP_HEADS = dict(roi_head="mlp", roi_mlp_dims=(24, 16), rel_head="mlp", rel_mlp_dims=(20,))
+PIXELS = dict(pixel_size=8, pixel_widths=(4,), pixel_embed=3, pixel_dims=(6,))
 VARIANTS = {
-    # (norm, style, depth, canvas)
-    "group-torchvision-basic": ("group", "torchvision", "tiny", (96, 96)),
-    "frozen_bn-caffe-bottleneck": ("frozen_bn", "caffe", "50", (96, 112)),
-    "group-torchvision-bottleneck": ("group", "torchvision", "50", (64, 80)),
-    "frozen_bn-torchvision-basic": ("frozen_bn", "torchvision", "tiny", (80, 64)),
+    # (norm, style, depth, canvas, head settings (default: conv5 heads, no box masks, no pixel
+    # branch; the synthetic config the tests start from has MLP heads, box masks and pixels))
+    "group-torchvision-basic": ("group", "torchvision", "tiny", (96, 96), {}),
+    "frozen_bn-caffe-bottleneck": ("frozen_bn", "caffe", "50", (96, 112), {}),
+    "group-torchvision-bottleneck": ("group", "torchvision", "50", (64, 80), {}),
+    "frozen_bn-torchvision-basic": ("frozen_bn", "torchvision", "tiny", (80, 64), {}),
+    "mlp-heads-box_masks-pixels": ("group", "torchvision", "tiny", (96, 80),
+                                   dict(MLP_HEADS, box_masks=True, **PIXELS)),
+    "conv5-box_masks": ("frozen_bn", "torchvision", "tiny", (80, 96), dict(box_masks=True)),
+    "conv5-caffe-pixels": ("frozen_bn", "caffe", "tiny", (64, 96), dict(PIXELS)),
 }
 
 
 @pytest.fixture(scope="module", params=list(VARIANTS))
 def variant(request, tmp_path_factory):
-    norm, style, depth, canvas = VARIANTS[request.param]
+    norm, style, depth, canvas, heads = VARIANTS[request.param]
     c = tiny_config(tmp_path_factory.mktemp("unused"))
     b = c.model.backbone
     b.norm, b.style, b.depth = norm, style, depth
     b.stage_sizes, b.base_width, b.conv5_blocks = (1, 1, 1), 8, 1
     c.data.canvas = canvas
+    roi, rel = c.model.roi, c.model.relation
+    roi.head = heads.get("roi_head", "conv5")
+    roi.mlp_dims = heads.get("roi_mlp_dims", roi.mlp_dims)
+    rel.head = heads.get("rel_head", "conv5")
+    rel.mlp_dims = heads.get("rel_mlp_dims", rel.mlp_dims)
+    rel.box_masks = heads.get("box_masks", False)
+    rel.pixel_size = heads.get("pixel_size", 0)  # explicit: the synthetic config has 32
+    for k in ("pixel_widths", "pixel_embed", "pixel_dims"):
+        setattr(rel, k, heads.get(k, getattr(rel, k)))
     model = build_model(c)
     variables = _random_variables(c, model, seed=len(request.param))
+    assert ("rel_pixels" in variables["params"]) == (rel.pixel_size > 0)
     if norm == "frozen_bn":
         assert jax.tree_util.tree_leaves(variables["frozen"])
     protos = ox.build_models(model, variables)  # onnx.checker(full_check=True) inside
@@ -80,11 +103,30 @@ def variant(request, tmp_path_factory):
 
 
 def test_graphs_match_jax_on_random_inputs(variant):
-    tag, _, model, variables, protos = variant
+    tag, config, model, variables, protos = variant
     diffs = ox.compare_with_onnxruntime(model, variables, protos, seed=1)
     assert set(diffs) == set(ox.MODEL_NAMES)
     for name, d in diffs.items():
         _record(f"{tag}/{name}", d)
+
+    # the exported head kinds: the graph's inputs and the metadata follow the config
+    rel = config.model.relation
+    inputs = [i.name for i in protos["relation_head"].graph.input]
+    assert inputs == list(ox.relation_input_names(model))
+    assert ("union_masks" in inputs) == rel.box_masks
+    assert ("pair_pixels" in inputs) == (rel.pixel_size > 0)
+    meta = ox.metadata(config, model, protos, [f"c{i}" for i in range(model.num_classes)])
+    assert meta["roi"]["head"] == config.model.roi.head
+    assert (meta["relation"]["head"], meta["relation"]["box_masks"]) == (rel.head, rel.box_masks)
+    assert meta["relation"]["pixel_size"] == rel.pixel_size
+    if rel.pixel_size:
+        s = rel.pixel_size
+        assert meta["models"]["relation_head"]["inputs"]["pair_pixels"]["shape"] == [
+            "P", s, s, 5]
+        assert (meta["relation"]["pixel_widths"], meta["relation"]["pixel_embed"],
+                meta["relation"]["pixel_dims"]) == (list(rel.pixel_widths), rel.pixel_embed,
+                                                    list(rel.pixel_dims))
+        json.dumps(meta)  # serialisable as export_onnx writes it
 
     # the batch dimension of backbone_rpn is dynamic: two images at once = one at a time
     sess = ox.onnxruntime_session(protos["backbone_rpn"])
@@ -111,7 +153,7 @@ def test_heads_match_the_network_composition(variant):
         pooled, logits, deltas = m.object_outputs(feats, boxes)
         g_deltas, g_logits = m.grasp_outputs(pooled)
         d = boxes.shape[1]
-        rel, _ = m.relation_outputs(feats, boxes, jnp.ones((1, d), bool))
+        rel, _ = m.relation_outputs(feats, boxes, jnp.ones((1, d), bool), image)
         pi, pj = ordered_pairs(d)
         unions = m.pool(feats, union_box(boxes[:, pi], boxes[:, pj], xp=jnp))
         return pooled[0], logits[0], deltas[0], g_deltas[0], g_logits[0], rel[0], unions
@@ -129,11 +171,38 @@ def test_heads_match_the_network_composition(variant):
                 {k: ox.max_relative_difference(got[k], want[k][:r]) for k in names})
 
     first, second = ordered_pairs(5)
+    feeds = {"pooled_objects": np.asarray(pooled), "pooled_unions": np.asarray(unions),
+             "first": first.astype(np.int64), "second": second.astype(np.int64)}
     relation = ox.onnxruntime_session(protos["relation_head"])
-    (got,) = relation.run(None, {"pooled_objects": np.asarray(pooled),
-                                 "pooled_unions": np.asarray(unions),
-                                 "first": first.astype(np.int64),
-                                 "second": second.astype(np.int64)})
+    rel_cfg = model.cfg.relation
+    b1, b2 = boxes[0, first], boxes[0, second]
+    union = union_box(b1, b2, xp=np)
+    if rel_cfg.box_masks:  # the module docstring's recipe, in NumPy
+        g = model.cfg.roi.pool_size
+        feeds["union_masks"] = np.stack([box_coverage_grid(b1, union, g, xp=np),
+                                         box_coverage_grid(b2, union, g, xp=np)], axis=-1)
+        assert feeds["union_masks"].shape == (20, g, g, 2)
+    s = rel_cfg.pixel_size
+    if s:  # the recipe again: normalised canvas (NumPy), RoIAlign (JAX here), NumPy masks
+        x = normalise_image(image, model.cfg.backbone.style, xp=np)
+        assert isinstance(x, np.ndarray) and x.dtype == np.float32
+        crops = np.asarray(roi_align(jnp.asarray(x), jnp.asarray(union),
+                                     jnp.zeros(len(first), jnp.int32), output_size=s,
+                                     spatial_scale=1.0, sampling_ratio=2, aligned=True))
+        feeds["pair_pixels"] = np.concatenate(
+            [crops, box_coverage_grid(b1, union, s, xp=np)[..., None],
+             box_coverage_grid(b2, union, s, xp=np)[..., None]], axis=-1).astype(np.float32)
+        assert feeds["pair_pixels"].shape == (20, s, s, 5)
+    # the box masks, the pixel crops and the pixel masks each reach the logits (a graph
+    # ignoring one would still fail the comparison)
+    blanks = [("union_masks", slice(None))] if rel_cfg.box_masks else []
+    blanks += [("pair_pixels", slice(0, 3)), ("pair_pixels", slice(3, 5))] if s else []
+    for k, ch in blanks:
+        blank = feeds[k].copy()
+        blank[..., ch] = 0.0
+        (blind,) = relation.run(None, dict(feeds, **{k: blank}))
+        assert ox.max_relative_difference(blind, rel) > 1e-3, (tag, k, ch)
+    (got,) = relation.run(None, feeds)
     assert got.shape == rel.shape == (20, 3)
     _record(f"{tag}/composition/relation",
             {"relation_logits": ox.max_relative_difference(got, rel)})
@@ -183,8 +252,13 @@ def test_cli_exports_a_trained_workdir(tiny_workdir, tiny_root, tmp_path, capsys
     assert meta["models"]["backbone_rpn"]["inputs"]["image"]["shape"] == ["N", 96, 96, 3]
     assert meta["models"]["object_grasp_heads"]["outputs"]["grasp_deltas"]["shape"] == [
         "R", 7 * 7 * 4, 5]
-    assert set(meta["models"]["relation_head"]["inputs"]) == {
-        "pooled_objects", "pooled_unions", "first", "second"}
+    # the synthetic config's relation head: MLP branches, box masks and the pixel branch
+    rel = meta["relation"]
+    assert (rel["head"], rel["box_masks"], rel["pixel_size"]) == ("mlp", True, 32)
+    inputs = meta["models"]["relation_head"]["inputs"]
+    assert list(inputs) == ["pooled_objects", "pooled_unions", "first", "second",
+                            "union_masks", "pair_pixels"]
+    assert inputs["pair_pixels"]["shape"] == ["P", 32, 32, 5]
     for name, d in meta["max_relative_difference"].items():
         _record(f"cli/{name}", d)
     for name in ox.MODEL_NAMES:
