@@ -44,6 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reference-gt-counting", action="store_true",
                    help="mAP with grasp: count a class's GT only in images with a detection of "
                         "that class (the authors' code)")
+    p.add_argument("--gt-box-relations", action="store_true",
+                   help="--ckpt: also run the relation head on the ground-truth boxes "
+                        "(a diagnostic of the relation head alone; metrics key gt_box_relations)")
     p.add_argument("--out", default=None,
                    help="metrics JSON path (default: metrics.json beside --predictions)")
     return p
@@ -102,7 +105,7 @@ def evaluate_model(args) -> int:
             args.ckpt, split=args.split, data_root=args.data_root,
             relation_score_threshold=args.relation_score_threshold,
             reference_gt_counting=args.reference_gt_counting, num_pictures=args.pictures,
-            step=args.step)
+            step=args.step, gt_box_relations=args.gt_box_relations)
     except (DataRootError, FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -51,6 +51,7 @@ class Predictor:
         self.variables = variables
         self.class_names = class_list(config)
         self.predict_fn = make_predict_fn(self.model)
+        self._relation_fn = None
 
     @classmethod
     def from_workdir(cls, workdir, step: int | None = None) -> Predictor:
@@ -80,10 +81,52 @@ class Predictor:
             d.short_side, d.max_size, tuple(d.canvas))
         return canvas, np.asarray(size, np.int32), float(scale)
 
+    def relations_on_boxes(self, image: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+        """The relation head on given boxes (original pixels, (N, 4)) -> (N, N) relation ids,
+        mirrored, diagonal NONE (like ``runtime.prediction.relation_matrix``).
+
+        At most ``relation.max_objects`` boxes (the network's relation slots); more raise.
+        """
+        from mtgrasp_jax.runtime.prediction import relation_labels
+
+        boxes = np.asarray(boxes, np.float32).reshape(-1, 4)
+        n, d = len(boxes), int(self.config.model.relation.max_objects)
+        if n > d:
+            raise ValueError(f"{n} boxes, but the relation head has {d} slots "
+                             "(model.relation.max_objects)")
+        if self._relation_fn is None:
+            self._relation_fn = make_relation_fn(self.model)
+        canvas, _, scale = self.prepare(image)
+        slots = np.zeros((1, d, 4), np.float32)
+        slots[0, :n] = boxes * scale
+        valid = np.zeros((1, d), bool)
+        valid[0, :n] = True
+        probs = np.asarray(self._relation_fn(self.variables, canvas[None], slots, valid))[0]
+        return relation_labels(probs[:n, :n])
+
     def __call__(self, image: np.ndarray) -> Detections:
         canvas, size, scale = self.prepare(image)
         out = jax.device_get(self.predict_fn(self.variables, canvas[None], size[None]))
         return unpad(out, 0, scale, self.class_names)
+
+
+def make_relation_fn(model: MultiTaskNet):
+    """The jitted relation head on given boxes: ``(variables, images, boxes, valid) ->``
+    (B, D, D, 3) probabilities, both directions averaged (``labels.combine_directions``).
+    images (B, Hc, Wc, 3) RGB 0..255; boxes (B, D, 4) canvas pixels; valid (B, D) bool."""
+    from mtgrasp_jax.labels import combine_directions
+    from mtgrasp_jax.model.network import pairs_to_matrix
+
+    def relations(variables, images, boxes, valid):
+        def fn(m, images, boxes, valid):
+            feats = m.extract(images.astype(jnp.float32))
+            logits, _ = m.relation_outputs(feats, boxes, valid, images.astype(jnp.float32))
+            d = boxes.shape[1]
+            return combine_directions(pairs_to_matrix(jax.nn.softmax(logits, -1), d), xp=jnp)
+
+        return model.apply(variables, images, boxes, valid, method=fn)
+
+    return jax.jit(relations)
 
 
 def load_image(path) -> np.ndarray:

@@ -83,10 +83,16 @@ def test_evaluate_cli_on_a_checkpoint(tiny, tiny_workdir, tmp_path, capsys):
     import evaluate
 
     shutil.copytree(tiny_workdir, tmp_path / "w")
-    assert evaluate.main(["--ckpt", str(tmp_path / "w"), "--pictures", "2"]) == 0
+    assert evaluate.main(["--ckpt", str(tmp_path / "w"), "--pictures", "2",
+                          "--gt-box-relations"]) == 0
     printed = capsys.readouterr().out
     assert "Table I" in printed and "Table II" in printed
+    assert "Relation head on the ground-truth boxes" in printed
     metrics = json.loads((tmp_path / "w" / "eval" / "metrics.json").read_text())
+    g = metrics["gt_box_relations"]
+    assert 0 <= g["pair_acc"] <= 100
+    assert g["num_images"] + g["skipped_images"] <= tiny.data.synthetic.num_test
+    assert sum(map(sum, g["confusion"])) == g["num_pairs"] > 0
     for key in ("det_map_voc07", "det_map_all_points", "map_with_grasp", "obj_recall",
                 "obj_precision", "image_acc", "image_acc_by_count", "num_images", "fps"):
         assert key in metrics, key

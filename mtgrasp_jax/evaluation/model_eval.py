@@ -53,10 +53,33 @@ def draw_prediction(image, pred, class_names, score_threshold=0.5) -> np.ndarray
     return hstack([scene, graph])
 
 
+def relations_on_gt_boxes(predictor, records, log=None) -> dict:
+    """``evaluation.relations.gt_box_relation_scores`` of the model's relation head run on each
+    image's ground-truth boxes (images with more objects than relation slots are skipped and
+    counted in ``skipped_images``)."""
+    from mtgrasp_jax.evaluation.relations import gt_box_relation_scores
+
+    d = int(predictor.config.model.relation.max_objects)
+    rels, skipped = {}, 0
+    for rec in records:
+        if rec.num_objects > d:
+            skipped += 1
+            continue
+        rels[rec.image_id] = predictor.relations_on_boxes(rec.load_image(), rec.boxes)
+    kept = [r for r in records if r.num_objects <= d]
+    out = gt_box_relation_scores(kept, rels)
+    out["skipped_images"] = skipped
+    if log is not None:
+        print(f"relations on ground-truth boxes: {out['pair_acc']:.1f}% of pairs, "
+              f"{out['image_acc']:.1f}% of images, on top {out['on_top_acc']:.1f}%", file=log)
+    return out
+
+
 def evaluate_checkpoint(workdir, split: str | None = None, data_root: str | None = None,
                         out_dir=None, relation_score_threshold: float = 0.5,
                         reference_gt_counting: bool = False, num_pictures: int = 6,
-                        step: int | None = None, log=None) -> dict:
+                        step: int | None = None, gt_box_relations: bool = False,
+                        log=None) -> dict:
     from mtgrasp_jax.data.sources import load_records
     from mtgrasp_jax.data.vmrd import VMRDReader
     from mtgrasp_jax.inference import Predictor
@@ -97,6 +120,8 @@ def evaluate_checkpoint(workdir, split: str | None = None, data_root: str | None
     metrics = evaluate_predictions(records, preds, predictor.class_names,
                                    relation_score_threshold, reference_gt_counting)
     metrics["fps"] = len(records) / max(seconds, 1e-9)
+    if gt_box_relations:
+        metrics["gt_box_relations"] = relations_on_gt_boxes(predictor, records, log)
     metrics["checkpoint"] = str(Path(workdir).absolute())
     metrics["split"] = split
     save_predictions(out_dir / "predictions.json", preds, predictor.class_names)

@@ -118,3 +118,55 @@ def relation_metrics(records: Sequence[SceneRecord],
         "rel_num_gt_pairs": gt_sum,
         "num_accurate_images": accurate,
     }
+
+
+def gt_box_relation_scores(records: Sequence[SceneRecord],
+                           relations: Mapping[str, np.ndarray]) -> dict:
+    """The relation head alone: its labels for the ground-truth boxes, against the GT.
+
+    A diagnostic beside Table II (which needs the detector too). ``relations[image_id]`` is the
+    (N, N) label matrix the model gives the image's N GT boxes (mirrored, as
+    ``runtime.prediction.relation_matrix`` makes it); an image missing from the mapping has no
+    pair right. Over all unordered GT pairs {i, j}:
+
+    * ``pair_acc``: share of pairs whose label is right;
+    * ``on_top_acc``: among the pairs with a relation (PARENT or CHILD), share labelled with
+      the right direction (which object lies on top);
+    * ``image_acc``: share of images (with >= 2 objects) whose pairs are all right;
+    * ``confusion``: 3x3 counts, rows GT label, columns predicted (PARENT, CHILD, NONE) of the
+      pair (i, j), i < j;
+    * ``num_pairs``, ``num_images``.
+
+    Percentages; a zero denominator gives 0.0.
+    """
+    conf = np.zeros((3, 3), np.int64)
+    right_images = images = 0
+    for rec in records:
+        n = rec.num_objects
+        if n < 2:
+            continue
+        images += 1
+        pred = relations.get(rec.image_id)
+        i, j = np.triu_indices(n, 1)
+        gt = np.asarray(rec.relations)[i, j]
+        got = (np.asarray(pred)[i, j] if pred is not None
+               else np.full(len(i), -1, np.int64))
+        for g, p in zip(gt, got, strict=True):
+            if p >= 0:
+                conf[g, p] += 1
+        right_images += bool(np.all(gt == got))
+    total = int(conf.sum()) + sum(
+        rec.num_objects * (rec.num_objects - 1) // 2 for rec in records
+        if rec.num_objects >= 2 and rec.image_id not in relations)
+    related = conf[:2].sum() + sum(
+        int(np.sum(np.asarray(rec.relations)[np.triu_indices(rec.num_objects, 1)] < 2))
+        for rec in records if rec.num_objects >= 2 and rec.image_id not in relations)
+    ratio = lambda a, b: 100.0 * a / b if b > 0 else 0.0  # noqa: E731
+    return {
+        "pair_acc": ratio(int(np.trace(conf)), total),
+        "on_top_acc": ratio(int(conf[0, 0] + conf[1, 1]), int(related)),
+        "image_acc": ratio(right_images, images),
+        "confusion": conf.tolist(),
+        "num_pairs": int(total),
+        "num_images": images,
+    }

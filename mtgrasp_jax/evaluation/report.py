@@ -105,6 +105,11 @@ def format_report(metrics: dict, setting: str = "this run", per_class: bool = Tr
     parts.append(f"{metrics['num_images']} images; relations on detections with score > "
                  f"{s.get('relation_score_threshold', 0.5)}; GT counted for mAP with grasp in: "
                  f"{counting}")
+    g = metrics.get("gt_box_relations")
+    if g:
+        parts.append(f"Relation head on the ground-truth boxes: {g['pair_acc']:.1f}% of "
+                     f"{g['num_pairs']} pairs, {g['image_acc']:.1f}% of {g['num_images']} "
+                     f"images right; direction of related pairs {g['on_top_acc']:.1f}%")
     return "\n\n".join(parts)
 
 

@@ -34,13 +34,19 @@ def unpad(out: dict, index: int, scale: float, class_names) -> Detections:
         score_threshold=-np.inf, image_scale=scale)
 
 
-def relation_matrix(det: Detections) -> np.ndarray:
-    """(N, N) relation ids: for each unordered pair the argmax of (i, j)'s probabilities, and
-    its mirror at (j, i) (exactly mirrored even on ties); diagonal NONE."""
-    n = len(det)
+def relation_labels(probs: np.ndarray) -> np.ndarray:
+    """(N, N, 3) pair probabilities -> (N, N) relation ids: for each unordered pair the argmax
+    of (i, j)'s probabilities, and its mirror at (j, i) (exactly mirrored even on ties);
+    diagonal NONE."""
+    n = probs.shape[0]
     rel = np.full((n, n), NONE, np.int32)
     i, j = np.triu_indices(n, 1)
-    r = np.argmax(det.relation_probs[i, j], axis=-1)
+    r = np.argmax(probs[i, j], axis=-1)
     rel[i, j] = r
     rel[j, i] = [mirror_relation(x) for x in r]
     return rel
+
+
+def relation_matrix(det: Detections) -> np.ndarray:
+    """(N, N) relation ids of the detections (``relation_labels`` of their probabilities)."""
+    return relation_labels(det.relation_probs)
