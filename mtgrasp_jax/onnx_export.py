@@ -448,11 +448,10 @@ def build_backbone_rpn(model, variables):
 
 
 def _c4_c5(model) -> tuple[int, int]:
-    """(C4, C5) as the network builds them (base_width only with custom stage_sizes)."""
-    from mtgrasp_jax.model.resnet import out_channels
+    """(C4, C5) as the network builds them (``model.network.backbone_channels``)."""
+    from mtgrasp_jax.model.network import backbone_channels
 
-    bb = model.cfg.backbone
-    return out_channels(bb.depth, bb.base_width if bb.get("stage_sizes") else None)
+    return backbone_channels(model.cfg.backbone)
 
 
 def build_object_grasp_heads(model, variables):

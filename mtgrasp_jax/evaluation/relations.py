@@ -33,6 +33,7 @@ import numpy as np
 from mtgrasp_jax.data.record import SceneRecord
 from mtgrasp_jax.evaluation.predictions import ImagePrediction
 from mtgrasp_jax.geometry.boxes import pairwise_iou
+from mtgrasp_jax.labels import NONE
 
 IOU_THRESHOLD = 0.5
 PAPER_COUNTS = (2, 3, 4, 5)
@@ -140,27 +141,22 @@ def gt_box_relation_scores(records: Sequence[SceneRecord],
     Percentages; a zero denominator gives 0.0.
     """
     conf = np.zeros((3, 3), np.int64)
-    right_images = images = 0
+    right_images = images = total = related = 0
     for rec in records:
         n = rec.num_objects
         if n < 2:
             continue
         images += 1
-        pred = relations.get(rec.image_id)
         i, j = np.triu_indices(n, 1)
         gt = np.asarray(rec.relations)[i, j]
-        got = (np.asarray(pred)[i, j] if pred is not None
-               else np.full(len(i), -1, np.int64))
-        for g, p in zip(gt, got, strict=True):
-            if p >= 0:
-                conf[g, p] += 1
+        total += len(gt)
+        related += int(np.sum(gt != NONE))
+        pred = relations.get(rec.image_id)
+        if pred is None:  # no pair right
+            continue
+        got = np.asarray(pred)[i, j]
+        np.add.at(conf, (gt, got), 1)
         right_images += bool(np.all(gt == got))
-    total = int(conf.sum()) + sum(
-        rec.num_objects * (rec.num_objects - 1) // 2 for rec in records
-        if rec.num_objects >= 2 and rec.image_id not in relations)
-    related = conf[:2].sum() + sum(
-        int(np.sum(np.asarray(rec.relations)[np.triu_indices(rec.num_objects, 1)] < 2))
-        for rec in records if rec.num_objects >= 2 and rec.image_id not in relations)
     ratio = lambda a, b: 100.0 * a / b if b > 0 else 0.0  # noqa: E731
     return {
         "pair_acc": ratio(int(np.trace(conf)), total),

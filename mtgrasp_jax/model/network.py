@@ -80,10 +80,11 @@ def roi_head_kind(section) -> str:
     return kind
 
 
-def out_channels_c4(backbone_cfg) -> int:
-    """C4 (backbone output) channels of a ``model.backbone`` config."""
+def backbone_channels(backbone_cfg) -> tuple[int, int]:
+    """(C4, C5) of a ``model.backbone`` config, as the network builds them (``base_width``
+    counts only with custom ``stage_sizes``)."""
     width = backbone_cfg.base_width if backbone_cfg.get("stage_sizes") else None
-    return out_channels(backbone_cfg.depth, width)[0]
+    return out_channels(backbone_cfg.depth, width)
 
 
 class MultiTaskNet(nn.Module):
@@ -127,7 +128,7 @@ class MultiTaskNet(nn.Module):
                                               dims=tuple(c.relation.pixel_dims))
         if c.relation.get("box_masks", False) and rel_head == "conv5":
             # 1x1 conv, zero-initialised: the net starts as the plain OP2L union branch.
-            self.rel_mask_proj = nn.Conv(out_channels_c4(bb), (1, 1),
+            self.rel_mask_proj = nn.Conv(backbone_channels(bb)[0], (1, 1),
                                          kernel_init=nn.initializers.zeros)
         self.rpn = RPNHead(num_anchors=len(c.rpn.scales) * len(c.rpn.ratios),
                            hidden=c.rpn.hidden, dtype=dtype)
