@@ -92,12 +92,16 @@ def paper_config() -> ml_collections.ConfigDict:
     rel.pixel_widths = (16, 32)     # the union crop at this size (heads.PairPixelBranch; not
     rel.pixel_embed = 32            # in the paper): conv widths, embedding channels,
     rel.pixel_dims = (64,)          # fc widths
+    rel.region_stats = False        # the same comparison on the union RoI's C4 features
+    rel.region_embed = 32           # (heads.RegionStatsBranch; not in the paper): 1x1 conv
+    rel.region_dims = (64,)         # channels, fc widths
     rel.online_after_steps = 2500   # from this step on, also train on pairs of own detections
     rel.score_threshold = 0.5
     m.test = t = ml_collections.ConfigDict()
     t.nms_iou = 0.3
     t.score_threshold = 0.01
     t.max_detections = 100
+    t.refine_boxes = False          # a second object-head pass on its own boxes (not in paper)
 
     c.loss = lo = ml_collections.ConfigDict()
     lo.grasp_weight = 1.0           # lambda
@@ -112,7 +116,8 @@ def paper_config() -> ml_collections.ConfigDict:
     tr.lr = 1e-3
     tr.momentum = 0.9
     tr.weight_decay = 5e-4
-    tr.lr_step = 20000              # divide the lr by 10 every lr_step steps
+    tr.lr_schedule = "step"         # the paper; "cosine": one decay to 0 at num_steps
+    tr.lr_step = 20000              # "step": divide the lr by lr_gamma every lr_step steps
     tr.lr_gamma = 0.1
     tr.warmup_steps = 0
     tr.grad_clip = 0.0              # 0: off

@@ -18,24 +18,26 @@ writes into FOLDER (each file atomically, ``metadata.json`` last):
 * ``relation_head.onnx``: ``pooled_objects`` (D, g, g, C4) (RoIAlign of the D detections),
   ``pooled_unions`` (P, g, g, C4) (RoIAlign of the union boxes of the P pairs), ``first`` and
   ``second`` (P,) int64 (indices of each pair's o1 and o2 into the D objects), and, only with
-  ``relation.box_masks``, ``union_masks`` (P, g, g, 2) float32 (the share of each RoIAlign bin
-  of the union box covered by o1's box, channel 0, and by o2's, channel 1; step 6), and, only
-  with the pixel branch (``relation.pixel_size = s > 0``), ``pair_pixels`` (P, s, s, 5) float32
-  (the normalised canvas RoIAligned over each pair's union box at s x s, channels 0-2, then the
-  coverage masks of o1 and o2 at s x s, channels 3 and 4; step 6) -> ``relation_logits``
-  (P, 3) (PARENT, CHILD, NONE of o1 w.r.t. o2). The o1 / o2 branches (conv5 + spatial mean, or
-  ``RoIMLP`` when ``relation.head = "mlp"``) run once per object and are gathered by
-  ``first`` / ``second``, like ``MultiTaskNet.relation_outputs``; the masks enter the union
-  branch as ``MultiTaskNet.add_box_masks`` does (two extra channels of an MLP branch's input,
-  or the 1x1 conv ``rel_mask_proj`` added to a conv5 branch's input); ``pair_pixels`` goes
-  through ``heads.PairPixelBranch`` (3x3 convs + ReLU, a 1x1 embedding, its means over the
-  overlap / o1-only / o2-only regions, an MLP), whose vector is concatenated after the union
-  branch's (``MultiTaskNet.pair_pixel_vectors``).
+  ``relation.box_masks`` or ``relation.region_stats``, ``union_masks`` (P, g, g, 2) float32 (the
+  share of each RoIAlign bin of the union box covered by o1's box, channel 0, and by o2's, channel
+  1; step 6), and, only with the pixel branch (``relation.pixel_size = s > 0``), ``pair_pixels`` (P,
+  s, s, 5) float32 (the normalised canvas RoIAligned over each pair's union box at s x s, channels
+  0-2, then the coverage masks of o1 and o2 at s x s, channels 3 and 4; step 6) ->
+  ``relation_logits`` (P, 3) (PARENT, CHILD, NONE of o1 w.r.t. o2). The o1 / o2 branches (conv5 +
+  spatial mean, or ``RoIMLP`` when ``relation.head = "mlp"``) run once per object and are gathered
+  by ``first`` / ``second``, like ``MultiTaskNet.relation_outputs``; the masks enter the union
+  branch as ``MultiTaskNet.add_box_masks`` does (two extra channels of an MLP branch's input, or the
+  1x1 conv ``rel_mask_proj`` added to a conv5 branch's input); ``pair_pixels`` goes through
+  ``heads.PairPixelBranch`` (3x3 convs + ReLU, a 1x1 embedding, its means over the overlap / o1-only
+  / o2-only regions, an MLP), whose vector is concatenated after the union branch's
+  (``MultiTaskNet.pair_pixel_vectors``). With ``relation.region_stats`` the raw ``pooled_unions``
+  and ``union_masks`` also go through ``heads.RegionStatsBranch`` (1x1 embedding, the same region
+  means, an MLP), concatenated between the union branch's vector and the pixel branch's.
 * ``metadata.json``: class names, canvas, resize rule, anchor / RoI / decode / NMS parameters,
   thresholds, relation ids, the RoI / relation head kinds (``roi.head``, ``relation.head``,
-  ``relation.box_masks``), the pixel branch (``relation.pixel_size``, 0 = off, its
-  ``pixel_widths``, ``pixel_embed``, ``pixel_dims`` and ``pixel_roi_align``), and each model's
-  inputs and outputs.
+  ``relation.box_masks``, ``relation.region_stats``), the pixel branch
+  (``relation.pixel_size``, 0 = off, its ``pixel_widths``, ``pixel_embed``, ``pixel_dims``
+  and ``pixel_roi_align``), and each model's inputs and outputs.
 
 Graphs are opset 17 (IR version 8), float32, NCHW inside (Transpose at the NHWC inputs and
 outputs). FrozenBatchNorm is folded into the preceding convolution (per output channel
@@ -64,7 +66,12 @@ NumPy-importable from this package unless marked JAX; ``metadata.json`` holds ev
    ``spatial_scale=1/16``, ``sampling_ratio=2``, output g x g; e.g.
    ``torchvision.ops.roi_align`` on the features transposed to NCHW, transposed back to
    NHWC; ``mtgrasp_jax.ops.roi_align.roi_align`` is JAX) -> ``pooled``; run
-   ``object_grasp_heads``.
+   ``object_grasp_heads``. With ``test.refine_boxes`` (``metadata.json``), a second pass
+   (``MultiTaskNet._refine``): each proposal moves to its decoded, clipped box (step 4's
+   decode) of its best foreground class (argmax of ``softmax(cls_logits)[:, 1:]``, + 1);
+   RoIAlign those boxes and run ``object_grasp_heads`` again; from here on the rois are the
+   moved boxes, the grasp and box outputs are the second pass's, and the class probabilities
+   are the mean of the two passes' softmax.
 4. Detections: ``softmax(cls_logits)``; class-specific boxes ``geometry.boxes.decode(
    box_deltas, rois[:, None, :], stds=(0.1, 0.1, 0.2, 0.2), xp=np)`` (``roi.box_stds``), clip
    as above; class-wise NMS (``test.nms_iou``, classes >= 1, score > ``test.score_threshold``,
@@ -79,7 +86,7 @@ NumPy-importable from this package unless marked JAX; ``metadata.json`` holds ev
    ``relation.score_threshold``; for all ordered pairs (i, j), i != j (the order of
    ``model.network.ordered_pairs``), RoIAlign the detection boxes and the union boxes
    (``union = geometry.boxes.union_box(b[i], b[j], xp=np)``); with ``relation.box_masks``
-   (``metadata.json``: ``relation.box_masks``) also ``union_masks = np.stack([
+   or ``relation.region_stats`` (``metadata.json``) also ``union_masks = np.stack([
    geometry.boxes.box_coverage_grid(b[i], union, g, xp=np),
    geometry.boxes.box_coverage_grid(b[j], union, g, xp=np)], axis=-1)`` (P, g, g, 2), from the
    same boxes the RoIAlign saw; with the pixel branch (``relation.pixel_size = s > 0``) also
@@ -324,9 +331,8 @@ def _pair_pixels(g: _Graph, x: str, head, params: dict, name: str) -> str:
     """``heads.PairPixelBranch`` on the NHWC crops + masks ``x`` (P, s, s, 5) -> (P, dims[-1]).
 
     NCHW inside: the masks are channels 3 (o1) and 4 (o2); the 3x3 convs (stride 1, pad 1,
-    ReLU) and the 1x1 ``embed`` see all five channels; each region mean is
-    ``ReduceSum(f * w, (2, 3)) / (ReduceSum(w, (2, 3)) + 1e-3)``; then the concat of the
-    heads' order and Gemm + Relu per width of ``head.dims`` (the bound Flax module)."""
+    ReLU) and the 1x1 ``embed`` see all five channels; then ``_region_comparison`` and
+    Gemm + Relu per width of ``head.dims`` (the bound Flax module)."""
     x = _nhwc_to_nchw(g, x, f"{name}/nchw")
     c_axis = g.ints([1], f"{name}/channel_axis")
     m1 = g.op("Slice", [x, g.ints([3], f"{name}/m1_start"), g.ints([4], f"{name}/m1_end"),
@@ -339,6 +345,15 @@ def _pair_pixels(g: _Graph, x: str, head, params: dict, name: str) -> str:
         f = g.op("Relu", [_conv(g, f, p["kernel"], p["bias"], 1, 1, f"{name}/conv{i}")],
                  f"{name}/relu_conv{i}")
     f = _conv(g, f, params["embed"]["kernel"], params["embed"]["bias"], 1, 0, f"{name}/embed")
+    z = _region_comparison(g, f, m1, m2, name)
+    for i in range(len(head.dims)):
+        z = g.op("Relu", [_dense(g, z, params[f"fc{i}"], f"{name}/fc{i}")], f"{name}/relu{i}")
+    return z
+
+
+def _region_comparison(g: _Graph, f: str, m1: str, m2: str, name: str) -> str:
+    """``heads.region_comparison`` in NCHW: f (P, E, s, s), m1, m2 (P, 1, s, s) -> (P, 7E).
+    Each region mean is ``ReduceSum(f * w, (2, 3)) / (ReduceSum(w, (2, 3)) + 1e-3)``."""
     one = g.const(1.0, f"{name}/one")
     eps = g.const(1e-3, f"{name}/eps")
     axes = g.ints([2, 3], f"{name}/hw_axes")
@@ -357,9 +372,24 @@ def _pair_pixels(g: _Graph, x: str, head, params: dict, name: str) -> str:
                           f"{name}/w_o2"), "o2")
     d1 = g.op("Sub", [fi, f1], f"{name}/d1")
     d2 = g.op("Sub", [fi, f2], f"{name}/d2")
-    z = g.op("Concat", [d1, d2, g.op("Mul", [d1, d1], f"{name}/d1_sq"),
-                        g.op("Mul", [d2, d2], f"{name}/d2_sq"), fi, f1, f2],
-             f"{name}/concat", axis=1)
+    return g.op("Concat", [d1, d2, g.op("Mul", [d1, d1], f"{name}/d1_sq"),
+                           g.op("Mul", [d2, d2], f"{name}/d2_sq"), fi, f1, f2],
+                f"{name}/concat", axis=1)
+
+
+def _region_stats(g: _Graph, pooled: str, masks: str, head, params: dict, name: str) -> str:
+    """``heads.RegionStatsBranch`` on the NHWC union RoIs ``pooled`` (P, g, g, C4) and
+    ``masks`` (P, g, g, 2) -> (P, dims[-1]): 1x1 ``embed`` conv, ``_region_comparison``,
+    Gemm + Relu per width of ``head.dims``."""
+    f = _conv(g, _nhwc_to_nchw(g, pooled, f"{name}/nchw"), params["embed"]["kernel"],
+              params["embed"]["bias"], 1, 0, f"{name}/embed")
+    m = _nhwc_to_nchw(g, masks, f"{name}/masks_nchw")
+    c_axis = g.ints([1], f"{name}/channel_axis")
+    m1 = g.op("Slice", [m, g.ints([0], f"{name}/m1_start"), g.ints([1], f"{name}/m1_end"),
+                        c_axis], f"{name}/m1")
+    m2 = g.op("Slice", [m, g.ints([1], f"{name}/m2_start"), g.ints([2], f"{name}/m2_end"),
+                        c_axis], f"{name}/m2")
+    z = _region_comparison(g, f, m1, m2, name)
     for i in range(len(head.dims)):
         z = g.op("Relu", [_dense(g, z, params[f"fc{i}"], f"{name}/fc{i}")], f"{name}/relu{i}")
     return z
@@ -508,7 +538,8 @@ def build_object_grasp_heads(model, variables):
 
 def build_relation_head(model, variables):
     """``pooled_objects`` (D, g, g, C4), ``pooled_unions`` (P, g, g, C4), ``first``,
-    ``second`` (P,) int64 [, ``union_masks`` (P, g, g, 2) with ``relation.box_masks``]
+    ``second`` (P,) int64 [, ``union_masks`` (P, g, g, 2) with ``relation.box_masks`` or
+    ``relation.region_stats``]
     [, ``pair_pixels`` (P, s, s, 5) with ``relation.pixel_size = s > 0``] ->
     ``relation_logits`` (P, 3). Branches: conv5 + spatial mean or ``RoIMLP``
     (``relation.head``), and the pixel branch (``heads.PairPixelBranch``), whose vector is
@@ -524,6 +555,7 @@ def build_relation_head(model, variables):
     c4, _ = _c4_c5(model)
     kind = roi_head_kind(model.cfg.relation)
     masks = bool(model.cfg.relation.get("box_masks", False))
+    region = bool(model.cfg.relation.get("region_stats", False))
     s = int(model.cfg.relation.get("pixel_size", 0))
     g = _Graph("relation_head")
     if kind == "conv5":
@@ -551,7 +583,10 @@ def build_relation_head(model, variables):
         if idx is not None:
             y = g.op("Gather", [y, idx], f"{branch}/gather", axis=0)
         feats.append(y)
-    if s > 0:  # relation_outputs: fu = concat([fu, fp]), so fp comes last
+    if region:  # relation_outputs: fu = concat([fu, region, fp]), on the raw union RoIs
+        feats.append(_region_stats(g, "pooled_unions", "union_masks", m.rel_region,
+                                   params["rel_region"], "rel_region"))
+    if s > 0:  # relation_outputs: fu = concat([fu, region, fp]), so fp comes last
         feats.append(_pair_pixels(g, "pair_pixels", m.rel_pixels, params["rel_pixels"],
                                   "rel_pixels"))
     x = g.op("Concat", feats, "relation_head/concat", axis=1)
@@ -564,7 +599,7 @@ def build_relation_head(model, variables):
               _value_info("pooled_unions", ["P", gs, gs, c4]),
               _value_info("first", ["P"], TensorProto.INT64),
               _value_info("second", ["P"], TensorProto.INT64)]
-    if masks:
+    if masks or region:
         inputs.append(_value_info("union_masks", ["P", gs, gs, 2]))
     if s > 0:
         inputs.append(_value_info("pair_pixels", ["P", s, s, 5]))
@@ -573,6 +608,7 @@ def build_relation_head(model, variables):
         inputs, [_value_info(out, ["P", NUM_RELATIONS])],
         doc=f"OP2L relation head: o1 / o2 {kind} branches per object gathered by first / "
             "second, union branch per pair" + (" (with the o1 / o2 box masks)" if masks else "")
+            + (", region statistics per pair (union RoI + masks)" if region else "")
             + (", pixel branch per pair (union crop + masks)" if s > 0 else "")
             + ", concat, MLP.")
 
@@ -609,11 +645,12 @@ def _with_box_masks(m, pooled_u, masks):
 
 
 def relation_input_names(model) -> tuple[str, ...]:
-    """The inputs of ``relation_head.onnx``, in order (``union_masks`` with box masks only,
-    ``pair_pixels`` with the pixel branch only)."""
+    """The inputs of ``relation_head.onnx``, in order (``union_masks`` with box masks or
+    region statistics only, ``pair_pixels`` with the pixel branch only)."""
     rel = model.cfg.relation
     names = ("pooled_objects", "pooled_unions", "first", "second")
-    names += ("union_masks",) if rel.get("box_masks", False) else ()
+    with_masks = rel.get("box_masks", False) or rel.get("region_stats", False)
+    names += ("union_masks",) if with_masks else ()
     return names + (("pair_pixels",) if rel.get("pixel_size", 0) else ())
 
 
@@ -636,9 +673,14 @@ def jax_reference(model, variables, name: str, feeds: dict) -> dict:
                  pair_pixels=None):
         f1 = m.roi_vectors("rel_o1", pooled_objects)[first]
         f2 = m.roi_vectors("rel_o2", pooled_objects)[second]
-        if union_masks is not None:
+        region = None
+        if m.cfg.relation.get("region_stats", False):
+            region = m.rel_region(pooled_unions, union_masks)
+        if m.cfg.relation.get("box_masks", False):
             pooled_unions = _with_box_masks(m, pooled_unions, union_masks)
         fu = m.roi_vectors("rel_union", pooled_unions)
+        if region is not None:
+            fu = jnp.concatenate([fu, region], axis=-1)
         if pair_pixels is not None:  # as relation_outputs: after the union branch's vector
             fu = jnp.concatenate([fu, m.rel_pixels(pair_pixels)], axis=-1)
         return dict(relation_logits=m.relation_head(f1, f2, fu))
@@ -770,13 +812,15 @@ def metadata(config, model, protos: dict, class_names) -> dict:
                 "sampling_ratio": c.roi.sampling_ratio, "aligned": bool(c.roi.aligned),
                 "box_stds": list(c.roi.box_stds), "head": roi_head_kind(c.roi)},
         "test": {"nms_iou": c.test.nms_iou, "score_threshold": c.test.score_threshold,
-                 "max_detections": c.test.max_detections},
+                 "max_detections": c.test.max_detections,
+                 "refine_boxes": bool(c.test.get("refine_boxes", False))},
         "grasp": {"k": c.grasp.k, "anchor_size": c.grasp.anchor_size, "std": c.grasp.std,
                   "top_n": c.grasp.top_n},
         "relation": {"max_objects": c.relation.max_objects,
                      "score_threshold": c.relation.score_threshold,
                      "head": roi_head_kind(c.relation),
                      "box_masks": bool(c.relation.get("box_masks", False)),
+                     "region_stats": bool(c.relation.get("region_stats", False)),
                      # the pixel branch (off at 0): its input crop size s and its layers
                      "pixel_size": int(c.relation.get("pixel_size", 0)),
                      "pixel_widths": list(c.relation.get("pixel_widths", ())),

@@ -126,3 +126,70 @@ def test_relation_matrix_is_mirrored_even_on_ties():
         for j in range(i + 1, n):
             assert rel[i, j] == np.argmax(probs[i, j])
             assert rel[j, i] == mirror[rel[i, j]]
+
+
+def test_refine_boxes_is_a_second_head_pass_with_averaged_probabilities(tiny_workdir):
+    """test.refine_boxes: predict equals the composition written out here (NumPy for the
+    refinement: best foreground class, its decoded and clipped box, the mean of the two
+    passes' probabilities), and it changes the detections."""
+    import copy
+
+    from mtgrasp_jax.geometry.boxes import decode
+    from mtgrasp_jax.model.network import MultiTaskNet
+    from mtgrasp_jax.training.step import build_model
+
+    predictor = Predictor.from_workdir(tiny_workdir)
+    config = copy.deepcopy(predictor.config)
+    config.model.test.refine_boxes = True
+    model = build_model(config)
+    v = predictor.variables
+    rng = np.random.default_rng(3)
+    canvas, size, _ = predictor.prepare(rng.integers(0, 255, (96, 96, 3), dtype=np.uint8))
+    images, sizes = canvas[None], size[None]
+
+    def first_pass(m, images, sizes):
+        feats = m.extract(images)
+        rpn_logits, rpn_deltas = m.rpn(feats)
+        props, valid = m.propose(rpn_logits, rpn_deltas, sizes, m.cfg.rpn.pre_nms_test,
+                                 m.cfg.rpn.post_nms_test)
+        _, logits, deltas = m.object_outputs(feats, props)
+        return feats, props, valid, logits, deltas
+
+    feats, props, valid, logits, deltas = jax.device_get(
+        model.apply(v, images, sizes, method=first_pass))
+    p1 = np.exp(logits - logits.max(-1, keepdims=True))
+    p1 /= p1.sum(-1, keepdims=True)
+    best = p1[..., 1:].argmax(-1) + 1
+    d = np.take_along_axis(deltas, best[..., None, None], axis=2)[:, :, 0]
+    boxes = decode(d, props, tuple(config.model.roi.box_stds), xp=np)
+    h, w = float(sizes[0, 0]), float(sizes[0, 1])
+    boxes = np.stack([np.clip(boxes[..., 0], 0, w), np.clip(boxes[..., 1], 0, h),
+                      np.clip(boxes[..., 2], 0, w), np.clip(boxes[..., 3], 0, h)], -1)
+
+    def second_pass(m, feats, boxes):
+        _, logits, deltas = m.object_outputs(feats, boxes)
+        return logits, deltas
+
+    logits2, deltas2 = jax.device_get(model.apply(v, feats, boxes.astype(np.float32),
+                                                  method=second_pass))
+    p2 = np.exp(logits2 - logits2.max(-1, keepdims=True))
+    p2 /= p2.sum(-1, keepdims=True)
+    mean = 0.5 * (p1 + p2)
+
+    def detections(m, rois, valid, logits, deltas, sizes):
+        return m._detections(rois, valid, logits, deltas, sizes, m.cfg.test.max_detections,
+                             m.cfg.test.score_threshold)
+
+    want = jax.device_get(model.apply(v, boxes.astype(np.float32), valid,
+                                      np.log(mean).astype(np.float32), deltas2, sizes,
+                                      method=detections))
+    got = jax.device_get(jax.jit(lambda v, x, s: model.apply(
+        v, x, s, method=MultiTaskNet.predict))(v, images, sizes))
+    np.testing.assert_array_equal(got["valid"], want[3])
+    ok = want[3]
+    assert ok.any()
+    np.testing.assert_array_equal(got["classes"][ok], want[1][ok])
+    np.testing.assert_allclose(got["scores"][ok], want[2][ok], rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(got["boxes"][ok], want[0][ok], rtol=1e-4, atol=1e-3)
+    plain = jax.device_get(make_predict_fn(predictor.model)(v, images, sizes))
+    assert not np.allclose(plain["scores"][ok], got["scores"][ok])

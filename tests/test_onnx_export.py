@@ -5,7 +5,8 @@ and GroupNorm affines, non-zero biases) on the tree of ``init_state``; both norm
 basic and bottleneck blocks, a non-square canvas, both RoI / relation head kinds (conv5, mlp)
 and the relation box masks (the MLP's extra channels and the conv5 path's 1x1 conv) and pixel
 branch (``relation.pixel_size > 0``, with MLP and conv5 relation branches, with and without box
-masks, torchvision and caffe input normalisation); the heads are also checked against the
+masks, torchvision and caffe input normalisation) and the region statistics
+(``relation.region_stats``, with and without box masks); the heads are also checked against the
 network's own composition (``object_outputs`` / ``relation_outputs`` on real RoIAlign outputs,
 box masks and pixel crops computed by NumPy (JAX for the RoIAlign) as the module docstring's
 recipe says); the CLI on the trained tiny workdir (the synthetic config's heads: MLP, box
@@ -62,6 +63,7 @@ def _random_variables(config, model, seed=0):
 
 MLP_HEADS = dict(roi_head="mlp", roi_mlp_dims=(24, 16), rel_head="mlp", rel_mlp_dims=(20,))
 PIXELS = dict(pixel_size=8, pixel_widths=(4,), pixel_embed=3, pixel_dims=(6,))
+REGION = dict(region_stats=True, region_embed=4, region_dims=(5,))
 VARIANTS = {
     # (norm, style, depth, canvas, head settings (default: conv5 heads, no box masks, no pixel
     # branch; the synthetic config the tests start from has MLP heads, box masks and pixels))
@@ -69,10 +71,11 @@ VARIANTS = {
     "frozen_bn-caffe-bottleneck": ("frozen_bn", "caffe", "50", (96, 112), {}),
     "group-torchvision-bottleneck": ("group", "torchvision", "50", (64, 80), {}),
     "frozen_bn-torchvision-basic": ("frozen_bn", "torchvision", "tiny", (80, 64), {}),
-    "mlp-heads-box_masks-pixels": ("group", "torchvision", "tiny", (96, 80),
-                                   dict(MLP_HEADS, box_masks=True, **PIXELS)),
+    "mlp-heads-box_masks-pixels-region": ("group", "torchvision", "tiny", (96, 80),
+                                          dict(MLP_HEADS, box_masks=True, **PIXELS, **REGION)),
     "conv5-box_masks": ("frozen_bn", "torchvision", "tiny", (80, 96), dict(box_masks=True)),
     "conv5-caffe-pixels": ("frozen_bn", "caffe", "tiny", (64, 96), dict(PIXELS)),
+    "conv5-region": ("group", "torchvision", "tiny", (80, 80), dict(REGION)),
 }
 
 
@@ -91,11 +94,13 @@ def variant(request, tmp_path_factory):
     rel.mlp_dims = heads.get("rel_mlp_dims", rel.mlp_dims)
     rel.box_masks = heads.get("box_masks", False)
     rel.pixel_size = heads.get("pixel_size", 0)  # explicit: the synthetic config has 32
-    for k in ("pixel_widths", "pixel_embed", "pixel_dims"):
+    rel.region_stats = heads.get("region_stats", False)
+    for k in ("pixel_widths", "pixel_embed", "pixel_dims", "region_embed", "region_dims"):
         setattr(rel, k, heads.get(k, getattr(rel, k)))
     model = build_model(c)
     variables = _random_variables(c, model, seed=len(request.param))
     assert ("rel_pixels" in variables["params"]) == (rel.pixel_size > 0)
+    assert ("rel_region" in variables["params"]) == rel.region_stats
     if norm == "frozen_bn":
         assert jax.tree_util.tree_leaves(variables["frozen"])
     protos = ox.build_models(model, variables)  # onnx.checker(full_check=True) inside
@@ -113,12 +118,13 @@ def test_graphs_match_jax_on_random_inputs(variant):
     rel = config.model.relation
     inputs = [i.name for i in protos["relation_head"].graph.input]
     assert inputs == list(ox.relation_input_names(model))
-    assert ("union_masks" in inputs) == rel.box_masks
+    assert ("union_masks" in inputs) == (rel.box_masks or rel.region_stats)
     assert ("pair_pixels" in inputs) == (rel.pixel_size > 0)
     meta = ox.metadata(config, model, protos, [f"c{i}" for i in range(model.num_classes)])
     assert meta["roi"]["head"] == config.model.roi.head
     assert (meta["relation"]["head"], meta["relation"]["box_masks"]) == (rel.head, rel.box_masks)
     assert meta["relation"]["pixel_size"] == rel.pixel_size
+    assert meta["relation"]["region_stats"] == rel.region_stats
     if rel.pixel_size:
         s = rel.pixel_size
         assert meta["models"]["relation_head"]["inputs"]["pair_pixels"]["shape"] == [
@@ -177,7 +183,8 @@ def test_heads_match_the_network_composition(variant):
     rel_cfg = model.cfg.relation
     b1, b2 = boxes[0, first], boxes[0, second]
     union = union_box(b1, b2, xp=np)
-    if rel_cfg.box_masks:  # the module docstring's recipe, in NumPy
+    with_masks = rel_cfg.box_masks or rel_cfg.region_stats
+    if with_masks:  # the module docstring's recipe, in NumPy
         g = model.cfg.roi.pool_size
         feeds["union_masks"] = np.stack([box_coverage_grid(b1, union, g, xp=np),
                                          box_coverage_grid(b2, union, g, xp=np)], axis=-1)
@@ -195,7 +202,7 @@ def test_heads_match_the_network_composition(variant):
         assert feeds["pair_pixels"].shape == (20, s, s, 5)
     # the box masks, the pixel crops and the pixel masks each reach the logits (a graph
     # ignoring one would still fail the comparison)
-    blanks = [("union_masks", slice(None))] if rel_cfg.box_masks else []
+    blanks = [("union_masks", slice(None))] if with_masks else []
     blanks += [("pair_pixels", slice(0, 3)), ("pair_pixels", slice(3, 5))] if s else []
     for k, ch in blanks:
         blank = feeds[k].copy()
@@ -252,13 +259,21 @@ def test_cli_exports_a_trained_workdir(tiny_workdir, tiny_root, tmp_path, capsys
     assert meta["models"]["backbone_rpn"]["inputs"]["image"]["shape"] == ["N", 96, 96, 3]
     assert meta["models"]["object_grasp_heads"]["outputs"]["grasp_deltas"]["shape"] == [
         "R", 7 * 7 * 4, 5]
-    # the synthetic config's relation head: MLP branches, box masks and the pixel branch
+    # the synthetic config's relation head (MLP branches, box masks, the pixel branch) and
+    # test options, as the workdir's config has them
+    from mtgrasp_jax.training.checkpoint import load_config
+
+    cfg = load_config(tiny_workdir).model
+    s = cfg.relation.pixel_size
+    assert s > 0 and cfg.relation.box_masks
     rel = meta["relation"]
-    assert (rel["head"], rel["box_masks"], rel["pixel_size"]) == ("mlp", True, 32)
+    assert (rel["head"], rel["box_masks"], rel["region_stats"], rel["pixel_size"]) == (
+        "mlp", True, cfg.relation.region_stats, s)
+    assert meta["test"]["refine_boxes"] == cfg.test.refine_boxes
     inputs = meta["models"]["relation_head"]["inputs"]
     assert list(inputs) == ["pooled_objects", "pooled_unions", "first", "second",
                             "union_masks", "pair_pixels"]
-    assert inputs["pair_pixels"]["shape"] == ["P", 32, 32, 5]
+    assert inputs["pair_pixels"]["shape"] == ["P", s, s, 5]
     for name, d in meta["max_relative_difference"].items():
         _record(f"cli/{name}", d)
     for name in ox.MODEL_NAMES:

@@ -35,6 +35,7 @@ def tiny_config(root):
     t = c.train
     t.batch_size = 2
     t.num_steps = 4
+    t.lr_schedule = "step"   # a cosine over 4 steps would stop tests that run more steps
     t.warmup_steps = 0
     t.checkpoint_every = 2
     t.log_every = 1

@@ -89,14 +89,46 @@ class PairPixelBranch(nn.Module):
         for i, w in enumerate(self.widths):
             f = nn.relu(nn.Conv(w, (3, 3), padding=1, kernel_init=he, name=f"conv{i}")(f))
         f = nn.Conv(self.embed, (1, 1), kernel_init=he, name="embed")(f)
+        z = region_comparison(f, m1, m2)
+        for i, h in enumerate(self.dims):
+            z = nn.relu(nn.Dense(h, kernel_init=he, name=f"fc{i}")(z))
+        return z
 
-        def region_mean(w):
-            return jnp.sum(f * w, axis=(1, 2)) / (jnp.sum(w, axis=(1, 2)) + 1e-3)
 
-        fi = region_mean(m1 * m2)
-        f1 = region_mean(m1 * (1.0 - m2))
-        f2 = region_mean(m2 * (1.0 - m1))
-        z = jnp.concatenate([fi - f1, fi - f2, (fi - f1) ** 2, (fi - f2) ** 2, fi, f1, f2], -1)
+def region_comparison(f, m1, m2):
+    """The region statistics of ``PairPixelBranch`` and ``RegionStatsBranch``.
+
+    f (P, s, s, E) an embedding of the union box; m1, m2 (P, s, s, 1) the coverage of o1 and
+    o2. The means of f over the overlap (m1 * m2), o1 only (m1 * (1 - m2)) and o2 only
+    (m2 * (1 - m1)): fi, f1, f2 -> (P, 7E) = [fi - f1, fi - f2, (fi - f1)^2, (fi - f2)^2,
+    fi, f1, f2]. An empty region has mean 0.
+    """
+    def region_mean(w):
+        return jnp.sum(f * w, axis=(1, 2)) / (jnp.sum(w, axis=(1, 2)) + 1e-3)
+
+    fi = region_mean(m1 * m2)
+    f1 = region_mean(m1 * (1.0 - m2))
+    f2 = region_mean(m2 * (1.0 - m1))
+    return jnp.concatenate([fi - f1, fi - f2, (fi - f1) ** 2, (fi - f2) ** 2, fi, f1, f2], -1)
+
+
+class RegionStatsBranch(nn.Module):
+    """The same region comparison on the union RoI's pooled C4 features (not pixels).
+
+    Input: pooled (P, g, g, C4) and the box masks (P, g, g, 2) (o1, o2) -> a 1x1 conv to
+    ``embed`` channels, ``region_comparison``, Dense + ReLU per ``dims`` -> (P, dims[-1]).
+    Not in the paper (``model.relation.region_stats``); it reuses the union RoI the relation
+    head pools anyway, so it costs a few small matmuls per pair.
+    """
+
+    embed: int = 32
+    dims: Sequence[int] = (64,)
+
+    @nn.compact
+    def __call__(self, pooled, masks):
+        he = nn.initializers.he_normal()
+        f = nn.Conv(self.embed, (1, 1), kernel_init=he, name="embed")(pooled.astype(jnp.float32))
+        z = region_comparison(f, masks[..., 0:1], masks[..., 1:2])
         for i, h in enumerate(self.dims):
             z = nn.relu(nn.Dense(h, kernel_init=he, name=f"fc{i}")(z))
         return z

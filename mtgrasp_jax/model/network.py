@@ -34,6 +34,7 @@ from mtgrasp_jax.model.heads import (
     GraspHead,
     ObjectHead,
     PairPixelBranch,
+    RegionStatsBranch,
     RelationHead,
     RoIMLP,
     RPNHead,
@@ -126,6 +127,9 @@ class MultiTaskNet(nn.Module):
             self.rel_pixels = PairPixelBranch(widths=tuple(c.relation.pixel_widths),
                                               embed=c.relation.pixel_embed,
                                               dims=tuple(c.relation.pixel_dims))
+        if c.relation.get("region_stats", False):
+            self.rel_region = RegionStatsBranch(embed=c.relation.region_embed,
+                                                dims=tuple(c.relation.region_dims))
         if c.relation.get("box_masks", False) and rel_head == "conv5":
             # 1x1 conv, zero-initialised: the net starts as the plain OP2L union branch.
             self.rel_mask_proj = nn.Conv(backbone_channels(bb)[0], (1, 1),
@@ -207,9 +211,15 @@ class MultiTaskNet(nn.Module):
         f2 = self.roi_vectors("rel_o2", pooled).reshape(b, d, -1)
         union = box_ops.union_box(boxes[:, pi], boxes[:, pj], xp=jnp)
         pooled_u = self.pool(features, union)
+        region = None
+        if self.cfg.relation.get("region_stats", False):
+            masks = self.union_masks(boxes[:, pi], boxes[:, pj], union, pooled_u.shape[1])
+            region = self.rel_region(pooled_u, masks).reshape(b, len(pi), -1)
         if self.cfg.relation.get("box_masks", False):
             pooled_u = self.add_box_masks(pooled_u, boxes[:, pi], boxes[:, pj], union)
         fu = self.roi_vectors("rel_union", pooled_u).reshape(b, len(pi), -1)
+        if region is not None:
+            fu = jnp.concatenate([fu, region], axis=-1)
         if self.cfg.relation.get("pixel_size", 0):
             fp = self.pair_pixel_vectors(images, boxes[:, pi], boxes[:, pj], union)
             fu = jnp.concatenate([fu, fp], axis=-1)
@@ -259,13 +269,18 @@ class MultiTaskNet(nn.Module):
         as two extra channels; a conv5 one gets them through a zero-initialised 1x1 conv added
         to its input (so pretrained conv5 weights keep their shapes).
         """
-        g = pooled_u.shape[1]
-        m = jnp.stack([box_ops.box_coverage_grid(boxes_1, union, g, xp=jnp),
-                       box_ops.box_coverage_grid(boxes_2, union, g, xp=jnp)], axis=-1)
-        m = jax.lax.stop_gradient(m.reshape((-1, g, g, 2)))
+        m = self.union_masks(boxes_1, boxes_2, union, pooled_u.shape[1])
         if roi_head_kind(self.cfg.relation) == "conv5":
             return pooled_u + self.rel_mask_proj(m).astype(pooled_u.dtype)
         return jnp.concatenate([pooled_u, m.astype(pooled_u.dtype)], axis=-1)
+
+    @staticmethod
+    def union_masks(boxes_1, boxes_2, union, g):
+        """(B, P, 4) boxes of o1, o2 and their union -> (B*P, g, g, 2): each box's exact
+        coverage of the union RoI's g x g bins (channel 0 o1, 1 o2), no gradient."""
+        m = jnp.stack([box_ops.box_coverage_grid(boxes_1, union, g, xp=jnp),
+                       box_ops.box_coverage_grid(boxes_2, union, g, xp=jnp)], axis=-1)
+        return jax.lax.stop_gradient(m.reshape((-1, g, g, 2)))
 
     def grasp_rois(self, rois):
         """Oriented anchors of the RoIs (B, F, 4) -> (B, F, g*g*k, 5)."""
@@ -358,6 +373,26 @@ class MultiTaskNet(nn.Module):
 
         return jax.vmap(one)(boxes, probs, roi_valid)
 
+    def _refine(self, feats, rois, cls_logits, box_deltas, image_size):
+        """One more pass of the object head on its own regressed boxes (``test.refine_boxes``;
+        not in the paper; iterative box regression as in Cascade R-CNN's ablations).
+
+        rois (B, R, 4) -> each RoI moves to its box of its best foreground class (decoded,
+        clipped), is pooled again and classified again; the class probabilities of the two
+        passes are averaged. Returns the new rois (B, R, 4), pooled (B, R, g, g, C4), logits
+        (B, R, C) (log of the averaged probabilities) and the second pass's deltas (B, R, C, 4).
+        """
+        c = self.cfg
+        probs = jax.nn.softmax(cls_logits, axis=-1)
+        best = jnp.argmax(probs[..., 1:], axis=-1) + 1
+        deltas = jnp.take_along_axis(box_deltas, best[..., None, None], axis=2)[:, :, 0]
+        boxes = box_ops.decode(deltas, rois, tuple(c.roi.box_stds), xp=jnp)
+        hw = image_size.astype(jnp.float32)[:, None, :]
+        boxes = box_ops.clip_to_image(boxes, hw[..., 0], hw[..., 1], xp=jnp)
+        pooled, logits2, deltas2 = self.object_outputs(feats, boxes)
+        mean = 0.5 * (probs + jax.nn.softmax(logits2, axis=-1))
+        return boxes, pooled, jnp.log(jnp.maximum(mean, 1e-30)), deltas2
+
     def predict(self, images, image_size):
         """Inference on a fixed canvas.
 
@@ -377,6 +412,9 @@ class MultiTaskNet(nn.Module):
         props, prop_valid = self.propose(rpn_logits, rpn_deltas, image_size,
                                          c.rpn.pre_nms_test, c.rpn.post_nms_test)
         pooled, cls_logits, box_deltas = self.object_outputs(feats, props)
+        if c.test.get("refine_boxes", False):
+            props, pooled, cls_logits, box_deltas = self._refine(
+                feats, props, cls_logits, box_deltas, image_size)
         boxes, classes, scores, valid, idx = self._detections(
             props, prop_valid, cls_logits, box_deltas, image_size, c.test.max_detections,
             c.test.score_threshold)

@@ -1,8 +1,11 @@
 """SGD with momentum (the paper; ``train.optimizer='adamw'`` for from-scratch models), a step
 schedule, weight decay on kernels only, and frozen stages.
 
-* lr: ``lr * gamma ** floor(step / lr_step)`` (the paper divides by 10 every 20000 steps), after an
-  optional linear warm-up over ``warmup_steps``;
+* lr (``train.lr_schedule``): ``"step"`` (the paper): ``lr * gamma ** floor(step / lr_step)``
+  (divided by 10 every 20000 steps); ``"cosine"``: ``lr * 0.5 * (1 + cos(pi * t))`` with
+  ``t = (step - warmup_steps) / (num_steps - warmup_steps)``, reaching 0 at ``num_steps`` (for
+  short, fixed budgets, where the whole run is one decay); either after an optional linear
+  warm-up from ``0.1 * lr`` over ``warmup_steps``;
 * weight decay (added to the gradient before momentum, as PyTorch's SGD): on conv and dense
   kernels only; never on biases (BatchNorm statistics and affine terms are in the ``frozen``
   collection and never reach the optimizer);
@@ -17,8 +20,23 @@ import optax
 
 
 def learning_rate_schedule(train_cfg):
-    steps = optax.exponential_decay(train_cfg.lr, transition_steps=train_cfg.lr_step,
-                                    decay_rate=train_cfg.lr_gamma, staircase=True)
+    """step (int array) -> learning rate, as the module docstring says."""
+    kind = train_cfg.get("lr_schedule", "step")
+    if kind == "step":
+        steps = optax.exponential_decay(train_cfg.lr, transition_steps=train_cfg.lr_step,
+                                        decay_rate=train_cfg.lr_gamma, staircase=True)
+    elif kind == "cosine":
+        warm_steps = max(int(train_cfg.warmup_steps), 0)
+        span = int(train_cfg.num_steps) - warm_steps
+        if span <= 0:
+            raise ValueError(f"train.lr_schedule='cosine' needs num_steps ({train_cfg.num_steps})"
+                             f" > warmup_steps ({train_cfg.warmup_steps})")
+        cosine = optax.cosine_decay_schedule(train_cfg.lr, decay_steps=span)
+
+        def steps(step):
+            return cosine(jax.numpy.maximum(step - warm_steps, 0))
+    else:
+        raise ValueError(f"train.lr_schedule: expected 'step' or 'cosine', got {kind!r}")
     if train_cfg.warmup_steps <= 0:
         return steps
     warm = optax.linear_schedule(train_cfg.lr * 0.1, train_cfg.lr, train_cfg.warmup_steps)

@@ -16,6 +16,7 @@ import pytest
 
 from mtgrasp_jax.data.sources import load_records
 from mtgrasp_jax.geometry.boxes import box_coverage_grid, union_box
+from mtgrasp_jax.model.heads import region_comparison
 from mtgrasp_jax.model.network import MultiTaskNet, roi_head_kind
 from mtgrasp_jax.training.loop import make_train_iterator
 from mtgrasp_jax.training.step import (
@@ -88,6 +89,9 @@ def variant(tiny):
     m.relation.pixel_widths = (4, 8)
     m.relation.pixel_embed = 6
     m.relation.pixel_dims = (10,)
+    m.relation.region_stats = True
+    m.relation.region_embed = 5
+    m.relation.region_dims = (7,)
     return tiny
 
 
@@ -95,7 +99,8 @@ def test_variant_modules_train_step_and_predict(variant):
     model = build_model(variant)
     state, tx = init_state(variant, model)
     top = set(state.params)
-    assert {"obj_mlp", "rel_mlp_o1", "rel_mlp_o2", "rel_mlp_union", "rel_pixels"} <= top
+    assert {"obj_mlp", "rel_mlp_o1", "rel_mlp_o2", "rel_mlp_union", "rel_pixels",
+            "rel_region"} <= top
     assert not any("conv5" in k for k in top), top
     assert state.params["obj_mlp"]["fc0"]["kernel"].shape[1] == 24
     # The union MLP sees C4 + 2 mask channels per RoIAlign bin.
@@ -103,12 +108,16 @@ def test_variant_modules_train_step_and_predict(variant):
     c4 = state.params["backbone"]["layer3"]["block_0"]["conv1"]["kernel"].shape[-1]
     assert state.params["rel_mlp_union"]["fc0"]["kernel"].shape[0] == g * g * (c4 + 2)
     assert state.params["rel_pixels"]["conv0"]["kernel"].shape == (3, 3, 5, 4)
+    assert state.params["rel_region"]["embed"]["kernel"].shape == (1, 1, c4, 5)
+    # The relation classifier sees o1, o2, union (+ pixel 10 + region 7) features.
+    assert state.params["relation_head"]["fc0"]["kernel"].shape[0] == 12 * 3 + 10 + 7
 
     mesh = make_mesh(jax.devices()[:1])
     state = place_state(state, mesh)
     step = make_train_step(variant, model, tx, mesh)
     it = make_train_iterator(variant, load_records(variant, "trainval"))
     before = jax.device_get(state.params["rel_pixels"])
+    before_region = jax.device_get(state.params["rel_region"])
     for _ in range(3):
         state, metrics = step(state, shard_batch(next(it), mesh))
         m = jax.device_get(metrics)
@@ -117,6 +126,8 @@ def test_variant_modules_train_step_and_predict(variant):
     assert step._cache_size() == 1
     after = jax.device_get(state.params["rel_pixels"])
     assert not np.array_equal(before["conv0"]["kernel"], after["conv0"]["kernel"])
+    after_region = jax.device_get(state.params["rel_region"])
+    assert not np.array_equal(before_region["embed"]["kernel"], after_region["embed"]["kernel"])
 
     h, w = variant.data.canvas
     img = np.random.default_rng(0).uniform(0, 255, (1, h, w, 3)).astype(np.float32)
@@ -174,6 +185,47 @@ def test_pixel_branch_reads_only_the_union_box(variant):
     swapped = jax.jit(lambda v, x: model.apply(
         v, x, method=lambda m, x: m.pair_pixel_vectors(x, b2, b1, u)))(v, img)
     assert float(np.max(np.abs(np.asarray(swapped) - base))) > 1e-4
+
+
+def test_region_comparison_matches_numpy_on_random_inputs():
+    rng = np.random.default_rng(3)
+    f = rng.normal(size=(6, 5, 5, 4))
+    m1 = rng.uniform(size=(6, 5, 5, 1)) * (rng.uniform(size=(6, 5, 5, 1)) > 0.3)
+    m2 = rng.uniform(size=(6, 5, 5, 1)) * (rng.uniform(size=(6, 5, 5, 1)) > 0.3)
+    m2[0] = 0.0   # an empty o2 (and overlap) region: mean 0, no NaN
+    got = np.asarray(region_comparison(jnp.asarray(f), jnp.asarray(m1), jnp.asarray(m2)))
+    want = []
+    for p in range(6):
+        means = []
+        for w in (m1[p] * m2[p], m1[p] * (1 - m2[p]), m2[p] * (1 - m1[p])):
+            means.append(sum(f[p, y, x] * w[y, x, 0] for y in range(5) for x in range(5))
+                         / (w.sum() + 1e-3))
+        fi, f1, f2 = means
+        want.append(np.concatenate([fi - f1, fi - f2, (fi - f1) ** 2, (fi - f2) ** 2,
+                                    fi, f1, f2]))
+    np.testing.assert_allclose(got, np.array(want), rtol=1e-5, atol=1e-6)
+    assert np.all(got[0, 16:20] == 0.0) and np.all(got[0, 24:28] == 0.0)   # fi, f2 of p 0
+    assert np.all(np.isfinite(got))
+
+
+def test_region_stats_branch_is_ordered(variant):
+    model = build_model(variant)
+    state, _ = init_state(variant, model)
+    v = {"params": state.params, "frozen": state.frozen}
+    g = variant.model.roi.pool_size
+    c4 = state.params["backbone"]["layer3"]["block_0"]["conv1"]["kernel"].shape[-1]
+    pooled = jnp.asarray(np.random.default_rng(4).normal(size=(1, g, g, c4)), jnp.float32)
+    b1 = jnp.array([[[10.0, 10, 40, 30]]])
+    b2 = jnp.array([[[30.0, 20, 60, 70]]])
+    u = union_box(b1, b2, xp=jnp)
+
+    def region_vec(m, x, y):
+        return m.rel_region(pooled, m.union_masks(x, y, u, g))
+
+    ij = model.apply(v, b1, b2, method=region_vec)
+    ji = model.apply(v, b2, b1, method=region_vec)
+    assert ij.shape == (1, 7)
+    assert float(jnp.max(jnp.abs(ij - ji))) > 1e-4
 
 
 def test_head_kind_is_checked(tiny):
