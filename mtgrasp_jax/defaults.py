@@ -75,6 +75,8 @@ def paper_config() -> ml_collections.ConfigDict:
     o.box_stds = (0.1, 0.1, 0.2, 0.2)
     o.head = "conv5"                # RoI features: "conv5" (paper: layer4 copy + mean) or "mlp"
     o.mlp_dims = (512, 512)         # widths of the "mlp" RoI head (flattened pooled C4 -> fc)
+    o.context_scale = 0.0           # > 0 ("mlp" only): also pool the box scaled by this (not
+                                    # in the paper: the object head sees the surroundings)
     m.grasp = g = ml_collections.ConfigDict()
     g.k = 4
     g.anchor_size = 12.0

@@ -14,7 +14,9 @@ writes into FOLDER (each file atomically, ``metadata.json`` last):
   (``object_head(roi_vectors("obj", .))``: ``obj_conv5`` + spatial mean, or ``obj_mlp`` on the
   NHWC RoI flattened (y, x, c) when ``roi.head = "mlp"``) and ``grasp_deltas`` (R, g*g*k, 5),
   ``grasp_logits`` (R, g*g*k, 2) (``grasp_head``, ordered (iy, ix, a); index 1 of the logits =
-  graspable).
+  graspable). With ``roi.context_scale = k > 0`` a second input ``pooled_context`` (R, g, g,
+  C4): the RoIAlign of each RoI scaled by k about its centre (step 3); the object branch sees
+  the channel concatenation (pooled, pooled_context), the grasp head ``pooled`` alone.
 * ``relation_head.onnx``: ``pooled_objects`` (D, g, g, C4) (RoIAlign of the D detections),
   ``pooled_unions`` (P, g, g, C4) (RoIAlign of the union boxes of the P pairs), ``first`` and
   ``second`` (P,) int64 (indices of each pair's o1 and o2 into the D objects), and, only with
@@ -65,7 +67,9 @@ NumPy-importable from this package unless marked JAX; ``metadata.json`` holds ev
 3. RoIAlign of the proposals on ``features`` with torchvision semantics (``aligned=False``,
    ``spatial_scale=1/16``, ``sampling_ratio=2``, output g x g; e.g.
    ``torchvision.ops.roi_align`` on the features transposed to NCHW, transposed back to
-   NHWC; ``mtgrasp_jax.ops.roi_align.roi_align`` is JAX) -> ``pooled``; run
+   NHWC; ``mtgrasp_jax.ops.roi_align.roi_align`` is JAX) -> ``pooled``; with
+   ``roi.context_scale = k > 0`` (``metadata.json``) also ``pooled_context``, the same
+   RoIAlign of ``geometry.boxes.scale_about_centre(rois, k, xp=np)`` (not clipped); run
    ``object_grasp_heads``. With ``test.refine_boxes`` (``metadata.json``), a second pass
    (``MultiTaskNet._refine``): each proposal moves to its decoded, clipped box (step 4's
    decode) of its best foreground class (argmax of ``softmax(cls_logits)[:, 1:]``, + 1);
@@ -485,9 +489,10 @@ def _c4_c5(model) -> tuple[int, int]:
 
 
 def build_object_grasp_heads(model, variables):
-    """``pooled`` (R, g, g, C4) -> ``cls_logits``, ``box_deltas``, ``grasp_deltas``,
+    """``pooled`` (R, g, g, C4) [, ``pooled_context`` (R, g, g, C4) with
+    ``roi.context_scale``] -> ``cls_logits``, ``box_deltas``, ``grasp_deltas``,
     ``grasp_logits``; the object branch is ``obj_conv5`` + spatial mean or ``obj_mlp``
-    (``roi.head``)."""
+    (``roi.head``; with context, on the channel concatenation of the two)."""
     from mtgrasp_jax.model.network import roi_head_kind
 
     m = _bound(model, variables)
@@ -498,12 +503,16 @@ def build_object_grasp_heads(model, variables):
     k = m.grasp_head.k
     g = _Graph("object_grasp_heads")
     x = _nhwc_to_nchw(g, "pooled", "pooled_nchw")
+    context = bool(model.cfg.roi.get("context_scale", 0.0))
 
     kind = roi_head_kind(model.cfg.roi)
     if kind == "conv5":
         y = _conv5(g, x, m.obj_conv5, params["obj_conv5"], frozen.get("obj_conv5", {}),
                    "obj_conv5")
         y = _spatial_mean(g, y, "object_head/mean")
+    elif context:  # object_outputs: concat([pooled, pooled_context]) on the channel axis
+        xc = g.op("Concat", ["pooled", "pooled_context"], "pooled_with_context", axis=3)
+        y = _roi_mlp(g, xc, 2 * c4, gs, m.obj_mlp, params["obj_mlp"], "obj_mlp")
     else:
         y = _roi_mlp(g, "pooled", c4, gs, m.obj_mlp, params["obj_mlp"], "obj_mlp")
     ph = params["object_head"]
@@ -528,8 +537,12 @@ def build_object_grasp_heads(model, variables):
                           g.ints([0, n, 5], "grasp_head/reg_shape")], "grasp_deltas")
     gl = g.op("Reshape", [_nchw_to_nhwc(g, gcl, "grasp_head/cls_nhwc"),
                           g.ints([0, n, 2], "grasp_head/cls_shape")], "grasp_logits")
+    inputs = [_value_info("pooled", ["R", gs, gs, c4])]
+    if context:
+        inputs.append(_value_info("pooled_context", ["R", gs, gs, c4]))
+    assert [i.name for i in inputs] == list(heads_input_names(model))
     return g.model(
-        [_value_info("pooled", ["R", gs, gs, c4])],
+        inputs,
         [_value_info(cls, ["R", nc]), _value_info(box, ["R", nc, 4]),
          _value_info(gd, ["R", n, 5]), _value_info(gl, ["R", n, 2])],
         doc=f"object_head(roi_vectors('obj', pooled)) (obj_{kind}) and grasp_head(pooled) on "
@@ -644,6 +657,13 @@ def _with_box_masks(m, pooled_u, masks):
     return jnp.concatenate([pooled_u, masks.astype(pooled_u.dtype)], axis=-1)
 
 
+def heads_input_names(model) -> tuple[str, ...]:
+    """The inputs of ``object_grasp_heads.onnx``, in order (``pooled_context`` only with
+    ``roi.context_scale > 0``)."""
+    ctx = ("pooled_context",) if model.cfg.roi.get("context_scale", 0.0) else ()
+    return ("pooled",) + ctx
+
+
 def relation_input_names(model) -> tuple[str, ...]:
     """The inputs of ``relation_head.onnx``, in order (``union_masks`` with box masks or
     region statistics only, ``pair_pixels`` with the pixel branch only)."""
@@ -664,8 +684,9 @@ def jax_reference(model, variables, name: str, feeds: dict) -> dict:
         logits, deltas = m.rpn(f)
         return dict(features=f.astype(jnp.float32), rpn_logits=logits, rpn_deltas=deltas)
 
-    def heads(m, pooled):
-        cls, box = m.object_head(m.roi_vectors("obj", pooled))
+    def heads(m, pooled, pooled_context=None):
+        x = pooled if pooled_context is None else jnp.concatenate([pooled, pooled_context], -1)
+        cls, box = m.object_head(m.roi_vectors("obj", x))
         gd, gl = m.grasp_head(pooled)
         return dict(cls_logits=cls, box_deltas=box, grasp_deltas=gd, grasp_logits=gl)
 
@@ -686,7 +707,7 @@ def jax_reference(model, variables, name: str, feeds: dict) -> dict:
         return dict(relation_logits=m.relation_head(f1, f2, fu))
 
     fns = {"backbone_rpn": (backbone_rpn, ("image",)),
-           "object_grasp_heads": (heads, ("pooled",)),
+           "object_grasp_heads": (heads, heads_input_names(model)),
            "relation_head": (relation, relation_input_names(model))}
     fn, names = fns[name]
     kwargs = {k: jnp.asarray(feeds[k]) for k in names}  # by name: the optional inputs vary
@@ -721,7 +742,7 @@ def random_feeds(model, name: str, rng: np.random.Generator, r: int = 3, d: int 
         hc, wc = model.canvas
         return {"image": rng.uniform(0, 255, (1, hc, wc, 3)).astype(np.float32)}
     if name == "object_grasp_heads":
-        return {"pooled": pooled(r)}
+        return {k: pooled(r) for k in heads_input_names(model)}
     first, second = ordered_pairs(d)
     feeds = {"pooled_objects": pooled(d), "pooled_unions": pooled(len(first)),
              "first": first.astype(np.int64), "second": second.astype(np.int64)}
@@ -810,7 +831,8 @@ def metadata(config, model, protos: dict, class_names) -> dict:
                 "nms_iou": c.rpn.nms_iou, "min_size": c.rpn.min_size},
         "roi": {"pool_size": c.roi.pool_size, "spatial_scale": 1.0 / FEATURE_STRIDE,
                 "sampling_ratio": c.roi.sampling_ratio, "aligned": bool(c.roi.aligned),
-                "box_stds": list(c.roi.box_stds), "head": roi_head_kind(c.roi)},
+                "box_stds": list(c.roi.box_stds), "head": roi_head_kind(c.roi),
+                "context_scale": float(c.roi.get("context_scale", 0.0))},
         "test": {"nms_iou": c.test.nms_iou, "score_threshold": c.test.score_threshold,
                  "max_detections": c.test.max_detections,
                  "refine_boxes": bool(c.test.get("refine_boxes", False))},

@@ -25,7 +25,7 @@ import pytest
 from tiny_setup import tiny_config
 
 from mtgrasp_jax import onnx_export as ox
-from mtgrasp_jax.geometry.boxes import box_coverage_grid, union_box
+from mtgrasp_jax.geometry.boxes import box_coverage_grid, scale_about_centre, union_box
 from mtgrasp_jax.model.network import ordered_pairs
 from mtgrasp_jax.model.resnet import max_pool_3x3_s2, normalise_image
 from mtgrasp_jax.ops.roi_align import roi_align
@@ -71,8 +71,9 @@ VARIANTS = {
     "frozen_bn-caffe-bottleneck": ("frozen_bn", "caffe", "50", (96, 112), {}),
     "group-torchvision-bottleneck": ("group", "torchvision", "50", (64, 80), {}),
     "frozen_bn-torchvision-basic": ("frozen_bn", "torchvision", "tiny", (80, 64), {}),
-    "mlp-heads-box_masks-pixels-region": ("group", "torchvision", "tiny", (96, 80),
-                                          dict(MLP_HEADS, box_masks=True, **PIXELS, **REGION)),
+    "mlp-heads-box_masks-pixels-region-context": (
+        "group", "torchvision", "tiny", (96, 80),
+        dict(MLP_HEADS, box_masks=True, context_scale=1.7, **PIXELS, **REGION)),
     "conv5-box_masks": ("frozen_bn", "torchvision", "tiny", (80, 96), dict(box_masks=True)),
     "conv5-caffe-pixels": ("frozen_bn", "caffe", "tiny", (64, 96), dict(PIXELS)),
     "conv5-region": ("group", "torchvision", "tiny", (80, 80), dict(REGION)),
@@ -90,6 +91,7 @@ def variant(request, tmp_path_factory):
     roi, rel = c.model.roi, c.model.relation
     roi.head = heads.get("roi_head", "conv5")
     roi.mlp_dims = heads.get("roi_mlp_dims", roi.mlp_dims)
+    roi.context_scale = heads.get("context_scale", 0.0)  # explicit: the synthetic config's 2
     rel.head = heads.get("rel_head", "conv5")
     rel.mlp_dims = heads.get("rel_mlp_dims", rel.mlp_dims)
     rel.box_masks = heads.get("box_masks", False)
@@ -122,6 +124,10 @@ def test_graphs_match_jax_on_random_inputs(variant):
     assert ("pair_pixels" in inputs) == (rel.pixel_size > 0)
     meta = ox.metadata(config, model, protos, [f"c{i}" for i in range(model.num_classes)])
     assert meta["roi"]["head"] == config.model.roi.head
+    assert meta["roi"]["context_scale"] == config.model.roi.context_scale
+    heads_inputs = [i.name for i in protos["object_grasp_heads"].graph.input]
+    assert heads_inputs == ["pooled"] + (["pooled_context"] if config.model.roi.context_scale
+                                         else [])
     assert (meta["relation"]["head"], meta["relation"]["box_masks"]) == (rel.head, rel.box_masks)
     assert meta["relation"]["pixel_size"] == rel.pixel_size
     assert meta["relation"]["region_stats"] == rel.region_stats
@@ -148,6 +154,7 @@ def test_graphs_match_jax_on_random_inputs(variant):
 def test_heads_match_the_network_composition(variant):
     """Pooled features from the network's own RoIAlign; dynamic R; relation pairs gathered."""
     tag, _, model, variables, protos = variant
+    context = model.cfg.roi.context_scale
     rng = np.random.default_rng(2)
     hc, wc = model.canvas
     image = rng.uniform(0, 255, (1, hc, wc, 3)).astype(np.float32)
@@ -162,9 +169,11 @@ def test_heads_match_the_network_composition(variant):
         rel, _ = m.relation_outputs(feats, boxes, jnp.ones((1, d), bool), image)
         pi, pj = ordered_pairs(d)
         unions = m.pool(feats, union_box(boxes[:, pi], boxes[:, pj], xp=jnp))
-        return pooled[0], logits[0], deltas[0], g_deltas[0], g_logits[0], rel[0], unions
+        # the recipe's context RoIs (NumPy-importable scaling, the network's RoIAlign)
+        ctx = m.pool(feats, scale_about_centre(boxes, context, xp=jnp)) if context else unions
+        return pooled[0], logits[0], deltas[0], g_deltas[0], g_logits[0], rel[0], unions, ctx
 
-    pooled, logits, deltas, g_deltas, g_logits, rel, unions = jax.device_get(
+    pooled, logits, deltas, g_deltas, g_logits, rel, unions, ctx = jax.device_get(
         jax.jit(lambda v, i, b: model.apply(v, i, b, method=net))(variables, image, boxes))
 
     heads = ox.onnxruntime_session(protos["object_grasp_heads"])
@@ -172,7 +181,16 @@ def test_heads_match_the_network_composition(variant):
     want = dict(cls_logits=logits, box_deltas=deltas, grasp_deltas=g_deltas,
                 grasp_logits=g_logits)
     for r in (5, 1):  # the same session at two values of the dynamic R
-        got = dict(zip(names, heads.run(names, {"pooled": np.asarray(pooled[:r])}), strict=True))
+        feeds = {"pooled": np.asarray(pooled[:r])}
+        if context:
+            feeds["pooled_context"] = np.asarray(ctx[:r])
+        assert [i.name for i in heads.get_inputs()] == list(feeds)
+        got = dict(zip(names, heads.run(names, feeds), strict=True))
+        if context:  # the context RoIs reach the class logits (not the grasp head)
+            blind = dict(zip(names, heads.run(names, dict(
+                feeds, pooled_context=np.zeros_like(feeds["pooled_context"]))), strict=True))
+            assert ox.max_relative_difference(blind["cls_logits"], got["cls_logits"]) > 1e-3
+            np.testing.assert_array_equal(blind["grasp_deltas"], got["grasp_deltas"])
         _record(f"{tag}/composition/heads_R{r}",
                 {k: ox.max_relative_difference(got[k], want[k][:r]) for k in names})
 

@@ -109,6 +109,14 @@ def union_box(boxes_a, boxes_b, xp=np):
          xp.maximum(boxes_a[..., 2:], boxes_b[..., 2:])], axis=-1)
 
 
+def scale_about_centre(boxes, scale: float, xp=np):
+    """x1y1x2y2 boxes (..., 4) with width and height times ``scale``, same centre (not
+    clipped). The object head's context RoIs (``roi.context_scale``)."""
+    c = 0.5 * (boxes[..., :2] + boxes[..., 2:])
+    half = 0.5 * scale * (boxes[..., 2:] - boxes[..., :2])
+    return xp.concatenate([c - half, c + half], axis=-1)
+
+
 def box_coverage_grid(boxes, frames, grid: int, xp=np):
     """Share of each cell of a ``grid`` x ``grid`` partition of ``frames`` covered by ``boxes``.
 

@@ -110,6 +110,9 @@ class MultiTaskNet(nn.Module):
             head_kw["num_blocks"] = bb.conv5_blocks
         roi_head = roi_head_kind(c.roi)
         rel_head = roi_head_kind(c.relation)
+        if c.roi.get("context_scale", 0.0) and roi_head != "mlp":
+            raise ValueError("roi.context_scale > 0 needs roi.head = 'mlp' (the conv5 head "
+                             f"takes C4 channels), got roi.head = {roi_head!r}")
         if roi_head == "conv5":
             self.obj_conv5 = ResNetConv5Head(**head_kw)
         else:
@@ -184,10 +187,21 @@ class MultiTaskNet(nn.Module):
         return props, keep
 
     def object_outputs(self, features, rois):
-        """rois (B, R, 4) -> pooled (B, R, g, g, C4), logits (B, R, C), deltas (B, R, C, 4)."""
+        """rois (B, R, 4) -> pooled (B, R, g, g, C4), logits (B, R, C), deltas (B, R, C, 4).
+
+        With ``roi.context_scale = k > 0`` (an "mlp" object head only) the head also sees the
+        RoI's surroundings: the box scaled by k about its centre
+        (``geometry.boxes.scale_about_centre``) is pooled too and concatenated on the channel
+        axis, (R, g, g, 2 C4); ``pooled`` (for the grasp head) stays the box's.
+        """
         b, n = rois.shape[:2]
         pooled = self.pool(features, rois)
-        logits, deltas = self.object_head(self.roi_vectors("obj", pooled))
+        x = pooled
+        k = self.cfg.roi.get("context_scale", 0.0)
+        if k:
+            context = self.pool(features, box_ops.scale_about_centre(rois, k, xp=jnp))
+            x = jnp.concatenate([pooled, context], axis=-1)
+        logits, deltas = self.object_head(self.roi_vectors("obj", x))
         return (pooled.reshape((b, n) + pooled.shape[1:]), logits.reshape(b, n, -1),
                 deltas.reshape(b, n, self.num_classes, 4))
 

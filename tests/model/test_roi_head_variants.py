@@ -82,6 +82,7 @@ def variant(tiny):
     m = tiny.model
     m.roi.head = "mlp"
     m.roi.mlp_dims = (24, 16)
+    m.roi.context_scale = 2.0
     m.relation.head = "mlp"
     m.relation.mlp_dims = (12,)
     m.relation.box_masks = True
@@ -107,6 +108,8 @@ def test_variant_modules_train_step_and_predict(variant):
     g = variant.model.roi.pool_size
     c4 = state.params["backbone"]["layer3"]["block_0"]["conv1"]["kernel"].shape[-1]
     assert state.params["rel_mlp_union"]["fc0"]["kernel"].shape[0] == g * g * (c4 + 2)
+    # The object MLP sees the box and its context RoI: 2 C4 channels per bin.
+    assert state.params["obj_mlp"]["fc0"]["kernel"].shape[0] == g * g * 2 * c4
     assert state.params["rel_pixels"]["conv0"]["kernel"].shape == (3, 3, 5, 4)
     assert state.params["rel_region"]["embed"]["kernel"].shape == (1, 1, c4, 5)
     # The relation classifier sees o1, o2, union (+ pixel 10 + region 7) features.
@@ -226,6 +229,39 @@ def test_region_stats_branch_is_ordered(variant):
     ji = model.apply(v, b2, b1, method=region_vec)
     assert ij.shape == (1, 7)
     assert float(jnp.max(jnp.abs(ij - ji))) > 1e-4
+
+
+def test_object_head_reads_the_context_but_grasps_do_not(variant):
+    """roi.context_scale = 2: features outside a RoI but inside its doubled box change the
+    class logits; the pooled RoI (the grasp head's input) does not change."""
+    model = build_model(variant)
+    state, _ = init_state(variant, model)
+    v = {"params": state.params, "frozen": state.frozen}
+    c4 = state.params["backbone"]["layer3"]["block_0"]["conv1"]["kernel"].shape[-1]
+    rng = np.random.default_rng(6)
+    feats = rng.normal(size=(1, 12, 12, c4)).astype(np.float32)
+    roi = jnp.array([[[64.0, 64.0, 128.0, 128.0]]])   # feature cells 4-8; doubled: 2-10
+
+    def outputs(m, f):
+        return m.object_outputs(f, roi)
+
+    pooled, logits, _ = model.apply(v, feats, method=outputs)
+    ring = feats.copy()
+    ring[0, 2:3, 2:10] += 5.0   # inside the context box, outside the RoI (and its samples)
+    pooled2, logits2, _ = model.apply(v, ring, method=outputs)
+    np.testing.assert_array_equal(np.asarray(pooled2), np.asarray(pooled))
+    assert float(jnp.max(jnp.abs(logits2 - logits))) > 1e-4
+    far = feats.copy()
+    far[0, 11, :] += 5.0        # outside the context box
+    _, logits3, _ = model.apply(v, far, method=outputs)
+    np.testing.assert_allclose(np.asarray(logits3), np.asarray(logits), rtol=1e-6, atol=1e-6)
+
+
+def test_context_needs_the_mlp_object_head(tiny):
+    tiny.model.roi.head = "conv5"
+    tiny.model.roi.context_scale = 1.5
+    with pytest.raises(ValueError, match="context_scale > 0 needs roi.head = 'mlp'"):
+        init_state(tiny, build_model(tiny))
 
 
 def test_head_kind_is_checked(tiny):
