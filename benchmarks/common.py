@@ -57,6 +57,23 @@ def print_table(rows: list[dict], columns: list[str]) -> None:
         print("| " + " | ".join(cells) + " |")
 
 
+def merge_rows(name: str, rows: list[dict], key=("config", "overrides")) -> list[dict]:
+    """``rows`` plus the rows of the existing ``results/<name>.json`` that were not measured
+    again (same ``key`` fields), so ``--configs synthetic`` keeps the other configs' rows. Each
+    row carries the date it was measured (``measured``)."""
+    import time
+
+    stamp = time.strftime("%Y-%m-%d")
+    rows = [dict(r, measured=r.get("measured", stamp)) for r in rows]
+    path = RESULTS / f"{name}.json"
+    if not path.exists():
+        return rows
+    ident = [tuple(str(r.get(k)) for k in key) for r in rows]
+    old = json.loads(path.read_text()).get("rows", [])
+    kept = [r for r in old if tuple(str(r.get(k)) for k in key) not in ident]
+    return rows + kept
+
+
 def write_json(name: str, payload: dict) -> Path:
     RESULTS.mkdir(parents=True, exist_ok=True)
     path = RESULTS / f"{name}.json"

@@ -19,7 +19,7 @@ import sys
 import time
 
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parent))
-from common import REPO, load_config, peak_rss_gib, print_table, time_it, write_json  # noqa: E402
+from common import REPO, load_config, merge_rows, peak_rss_gib, print_table, time_it, write_json  # noqa: E402
 
 IMAGE_SIZE = {"synthetic": (320, 320), "vmrd": (756, 1008), "vmrd_hires": (756, 1008)}
 
@@ -78,7 +78,7 @@ def main():
         print_table(rows[-1:], list(rows[-1]))
     print_table(rows, ["config", "backbone", "canvas", "compile_s", "latency_s", "fps",
                        "gflop", "gflop_per_s", "peak_rss_gib"])
-    write_json("inference", {"rows": rows})
+    write_json("inference", {"rows": merge_rows("inference", rows)})
 
 
 if __name__ == "__main__":

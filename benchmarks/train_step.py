@@ -16,7 +16,7 @@ import sys
 import time
 
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parent))
-from common import REPO, load_config, peak_rss_gib, print_table, write_json  # noqa: E402
+from common import REPO, load_config, merge_rows, peak_rss_gib, print_table, write_json  # noqa: E402
 
 
 def _random_batch(cfg, rng):
@@ -126,7 +126,7 @@ def main():
         rows.append(json.loads(lines[0][len("RESULT"):]))
     print_table(rows, ["config", "backbone", "canvas", "batch", "compile_s", "step_s",
                        "images_per_s", "peak_rss_gib"])
-    write_json("train_step", {"rows": rows})
+    write_json("train_step", {"rows": merge_rows("train_step", rows)})
 
 
 if __name__ == "__main__":

@@ -45,7 +45,6 @@ def get_config():
     # they cost 0.27 s per step instead of 0.35 s and learn the shapes faster.
     m.roi.head = "mlp"
     m.roi.mlp_dims = (512, 512)
-    m.roi.context_scale = 2.0   # an L-shape's arm or a cross's is a bar unless one sees around it
     m.grasp.head_width = 64
     m.grasp.anchor_size = 12.0
     m.relation.max_objects = 5

@@ -191,5 +191,6 @@ def test_refine_boxes_is_a_second_head_pass_with_averaged_probabilities(tiny_wor
     np.testing.assert_array_equal(got["classes"][ok], want[1][ok])
     np.testing.assert_allclose(got["scores"][ok], want[2][ok], rtol=1e-4, atol=1e-6)
     np.testing.assert_allclose(got["boxes"][ok], want[0][ok], rtol=1e-4, atol=1e-3)
-    plain = jax.device_get(make_predict_fn(predictor.model)(v, images, sizes))
+    config.model.test.refine_boxes = False
+    plain = jax.device_get(make_predict_fn(build_model(config))(v, images, sizes))
     assert not np.allclose(plain["scores"][ok], got["scores"][ok])
