@@ -41,6 +41,7 @@ def get_config():
     m.rpn.post_nms_test = 100
     m.roi.batch_per_image = 32
     m.roi.fg_fraction = 0.5
+    m.roi.bg_iou_lo = 0.1      # negatives overlap an object (part boxes: "bar" on an L's arm)
     # Light RoI heads (not the paper's conv5 copies; see README "Architecture"): on this CPU
     # they cost 0.27 s per step instead of 0.35 s and learn the shapes faster.
     m.roi.head = "mlp"
@@ -54,7 +55,7 @@ def get_config():
     m.relation.box_masks = True
     m.relation.pixel_size = 24       # the overlap-comparison branch (heads.PairPixelBranch)
     m.relation.region_stats = True   # the same comparison on the union RoI's C4 features
-    m.relation.online_after_steps = 2600  # detections are good enough by then; earlier costs steps
+    m.relation.online_after_steps = 3400  # detections are good enough by then; earlier costs steps
     m.test.max_detections = 20
     m.test.refine_boxes = True       # a second object-head pass on its own boxes
 
