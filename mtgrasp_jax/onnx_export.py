@@ -338,11 +338,7 @@ def _pair_pixels(g: _Graph, x: str, head, params: dict, name: str) -> str:
     ReLU) and the 1x1 ``embed`` see all five channels; then ``_region_comparison`` and
     Gemm + Relu per width of ``head.dims`` (the bound Flax module)."""
     x = _nhwc_to_nchw(g, x, f"{name}/nchw")
-    c_axis = g.ints([1], f"{name}/channel_axis")
-    m1 = g.op("Slice", [x, g.ints([3], f"{name}/m1_start"), g.ints([4], f"{name}/m1_end"),
-                        c_axis], f"{name}/m1")
-    m2 = g.op("Slice", [x, g.ints([4], f"{name}/m2_start"), g.ints([5], f"{name}/m2_end"),
-                        c_axis], f"{name}/m2")
+    m1, m2 = _mask_channels(g, x, 3, name)
     f = x
     for i in range(len(head.widths)):
         p = params[f"conv{i}"]
@@ -353,6 +349,14 @@ def _pair_pixels(g: _Graph, x: str, head, params: dict, name: str) -> str:
     for i in range(len(head.dims)):
         z = g.op("Relu", [_dense(g, z, params[f"fc{i}"], f"{name}/fc{i}")], f"{name}/relu{i}")
     return z
+
+
+def _mask_channels(g: _Graph, x: str, first: int, name: str) -> tuple[str, str]:
+    """NCHW ``x`` -> its channels ``first`` (o1's mask) and ``first + 1`` (o2's), (P, 1, s, s)."""
+    c_axis = g.ints([1], f"{name}/channel_axis")
+    return tuple(g.op("Slice", [x, g.ints([first + i], f"{name}/m{i + 1}_start"),
+                                g.ints([first + i + 1], f"{name}/m{i + 1}_end"), c_axis],
+                      f"{name}/m{i + 1}") for i in range(2))
 
 
 def _region_comparison(g: _Graph, f: str, m1: str, m2: str, name: str) -> str:
@@ -388,11 +392,7 @@ def _region_stats(g: _Graph, pooled: str, masks: str, head, params: dict, name: 
     f = _conv(g, _nhwc_to_nchw(g, pooled, f"{name}/nchw"), params["embed"]["kernel"],
               params["embed"]["bias"], 1, 0, f"{name}/embed")
     m = _nhwc_to_nchw(g, masks, f"{name}/masks_nchw")
-    c_axis = g.ints([1], f"{name}/channel_axis")
-    m1 = g.op("Slice", [m, g.ints([0], f"{name}/m1_start"), g.ints([1], f"{name}/m1_end"),
-                        c_axis], f"{name}/m1")
-    m2 = g.op("Slice", [m, g.ints([1], f"{name}/m2_start"), g.ints([2], f"{name}/m2_end"),
-                        c_axis], f"{name}/m2")
+    m1, m2 = _mask_channels(g, m, 0, name)
     z = _region_comparison(g, f, m1, m2, name)
     for i in range(len(head.dims)):
         z = g.op("Relu", [_dense(g, z, params[f"fc{i}"], f"{name}/fc{i}")], f"{name}/relu{i}")
@@ -644,19 +644,6 @@ def build_models(model, variables, check: bool = True) -> dict:
 
 
 # --------------------------------------------------------------------------- reference / checks
-def _with_box_masks(m, pooled_u, masks):
-    """``MultiTaskNet.add_box_masks`` after its masks are computed: pooled_u (P, g, g, C4) and
-    masks (P, g, g, 2) -> the union branch's input, (P, g, g, C4) (conv5: + ``rel_mask_proj``)
-    or (P, g, g, C4 + 2) (mlp: concatenated). ``m`` is the bound module."""
-    import jax.numpy as jnp
-
-    from mtgrasp_jax.model.network import roi_head_kind
-
-    if roi_head_kind(m.cfg.relation) == "conv5":
-        return pooled_u + m.rel_mask_proj(masks).astype(pooled_u.dtype)
-    return jnp.concatenate([pooled_u, masks.astype(pooled_u.dtype)], axis=-1)
-
-
 def heads_input_names(model) -> tuple[str, ...]:
     """The inputs of ``object_grasp_heads.onnx``, in order (``pooled_context`` only with
     ``roi.context_scale > 0``)."""
@@ -698,7 +685,7 @@ def jax_reference(model, variables, name: str, feeds: dict) -> dict:
         if m.cfg.relation.get("region_stats", False):
             region = m.rel_region(pooled_unions, union_masks)
         if m.cfg.relation.get("box_masks", False):
-            pooled_unions = _with_box_masks(m, pooled_unions, union_masks)
+            pooled_unions = m.union_input_with_masks(pooled_unions, union_masks)
         fu = m.roi_vectors("rel_union", pooled_unions)
         if region is not None:
             fu = jnp.concatenate([fu, region], axis=-1)

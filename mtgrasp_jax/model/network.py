@@ -225,12 +225,14 @@ class MultiTaskNet(nn.Module):
         f2 = self.roi_vectors("rel_o2", pooled).reshape(b, d, -1)
         union = box_ops.union_box(boxes[:, pi], boxes[:, pj], xp=jnp)
         pooled_u = self.pool(features, union)
+        rel = self.cfg.relation
         region = None
-        if self.cfg.relation.get("region_stats", False):
+        if rel.get("region_stats", False) or rel.get("box_masks", False):
             masks = self.union_masks(boxes[:, pi], boxes[:, pj], union, pooled_u.shape[1])
+        if rel.get("region_stats", False):
             region = self.rel_region(pooled_u, masks).reshape(b, len(pi), -1)
-        if self.cfg.relation.get("box_masks", False):
-            pooled_u = self.add_box_masks(pooled_u, boxes[:, pi], boxes[:, pj], union)
+        if rel.get("box_masks", False):
+            pooled_u = self.union_input_with_masks(pooled_u, masks)
         fu = self.roi_vectors("rel_union", pooled_u).reshape(b, len(pi), -1)
         if region is not None:
             fu = jnp.concatenate([fu, region], axis=-1)
@@ -283,10 +285,15 @@ class MultiTaskNet(nn.Module):
         as two extra channels; a conv5 one gets them through a zero-initialised 1x1 conv added
         to its input (so pretrained conv5 weights keep their shapes).
         """
-        m = self.union_masks(boxes_1, boxes_2, union, pooled_u.shape[1])
+        return self.union_input_with_masks(
+            pooled_u, self.union_masks(boxes_1, boxes_2, union, pooled_u.shape[1]))
+
+    def union_input_with_masks(self, pooled_u, masks):
+        """pooled_u (B*P, g, g, C4) and ``union_masks`` (B*P, g, g, 2) -> the union branch's
+        input: (.., C4) + ``rel_mask_proj(masks)`` (conv5) or (.., C4 + 2) concatenated (mlp)."""
         if roi_head_kind(self.cfg.relation) == "conv5":
-            return pooled_u + self.rel_mask_proj(m).astype(pooled_u.dtype)
-        return jnp.concatenate([pooled_u, m.astype(pooled_u.dtype)], axis=-1)
+            return pooled_u + self.rel_mask_proj(masks).astype(pooled_u.dtype)
+        return jnp.concatenate([pooled_u, masks.astype(pooled_u.dtype)], axis=-1)
 
     @staticmethod
     def union_masks(boxes_1, boxes_2, union, g):
@@ -367,6 +374,14 @@ class MultiTaskNet(nn.Module):
         return out
 
     # ------------------------------------------------------------------ inference
+    def _class_boxes(self, rois, box_deltas, image_size):
+        """rois (B, R, 4), deltas (B, R, C, 4) -> class-specific boxes (B, R, C, 4), decoded
+        with ``roi.box_stds`` and clipped to each image's valid size."""
+        boxes = box_ops.decode(box_deltas, rois[:, :, None, :], tuple(self.cfg.roi.box_stds),
+                               xp=jnp)
+        hw = image_size.astype(jnp.float32)[:, None, None, :]
+        return box_ops.clip_to_image(boxes, hw[..., 0], hw[..., 1], xp=jnp)
+
     def _detections(self, rois, roi_valid, cls_logits, box_deltas, image_size, max_output,
                     score_threshold):
         """Class-wise NMS of the RoIs' class-specific boxes (canvas pixels).
@@ -376,9 +391,7 @@ class MultiTaskNet(nn.Module):
         """
         c = self.cfg
         probs = jax.nn.softmax(cls_logits, axis=-1)
-        boxes = box_ops.decode(box_deltas, rois[:, :, None, :], tuple(c.roi.box_stds), xp=jnp)
-        hw = image_size.astype(jnp.float32)[:, None, None, :]
-        boxes = box_ops.clip_to_image(boxes, hw[..., 0], hw[..., 1], xp=jnp)
+        boxes = self._class_boxes(rois, box_deltas, image_size)
 
         def one(b, s, v):
             idx, cls, score, keep = class_wise_nms(
@@ -396,13 +409,10 @@ class MultiTaskNet(nn.Module):
         passes are averaged. Returns the new rois (B, R, 4), pooled (B, R, g, g, C4), logits
         (B, R, C) (log of the averaged probabilities) and the second pass's deltas (B, R, C, 4).
         """
-        c = self.cfg
         probs = jax.nn.softmax(cls_logits, axis=-1)
         best = jnp.argmax(probs[..., 1:], axis=-1) + 1
-        deltas = jnp.take_along_axis(box_deltas, best[..., None, None], axis=2)[:, :, 0]
-        boxes = box_ops.decode(deltas, rois, tuple(c.roi.box_stds), xp=jnp)
-        hw = image_size.astype(jnp.float32)[:, None, :]
-        boxes = box_ops.clip_to_image(boxes, hw[..., 0], hw[..., 1], xp=jnp)
+        boxes = self._class_boxes(rois, box_deltas, image_size)
+        boxes = jnp.take_along_axis(boxes, best[..., None, None], axis=2)[:, :, 0]
         pooled, logits2, deltas2 = self.object_outputs(feats, boxes)
         mean = 0.5 * (probs + jax.nn.softmax(logits2, axis=-1))
         return boxes, pooled, jnp.log(jnp.maximum(mean, 1e-30)), deltas2
