@@ -48,6 +48,8 @@ def paper_config() -> ml_collections.ConfigDict:
     b.stage_sizes = ()              # only for custom small backbones
     b.base_width = 64
     b.conv5_blocks = 3
+    b.feature_stride = 16           # C4 stride; 8: layer3 keeps its input resolution (not in
+                                    # the paper: finer RoI features for small objects)
     m.rpn = r = ml_collections.ConfigDict()
     r.base_size = 16
     r.scales = (8, 16, 32)

@@ -57,15 +57,16 @@ NumPy-importable from this package unless marked JAX; ``metadata.json`` holds ev
    max(h, w), Hc / h, Wc / w)`` and place it top-left in a zero canvas:
    ``mtgrasp_jax.data.augment.resize_and_pad`` (what ``Predictor.prepare`` calls; it also
    gives the valid size (rh, rw) inside the canvas); run ``backbone_rpn``.
-2. Proposals: ``anchors = mtgrasp_jax.ops.anchors.rpn_anchors(h, w, stride=16, base_size,
-   scales, ratios)`` (ordered (y, x, a) like the outputs); ``boxes =
+2. Proposals: ``anchors = mtgrasp_jax.ops.anchors.rpn_anchors(h, w, stride=feature_stride,
+   base_size, scales, ratios)`` (``metadata.json``: 16, or 8 with ``backbone.feature_stride``;
+   ordered (y, x, a) like the outputs); ``boxes =
    mtgrasp_jax.geometry.boxes.decode(rpn_deltas[0], anchors, xp=np)``;
    ``geometry.boxes.clip_to_image(boxes, rh, rw, xp=np)`` with the valid (resized) image size;
    drop boxes with a side below ``rpn.min_size``; take the ``rpn.pre_nms_test`` best by logit,
    NMS at ``rpn.nms_iou``, keep ``rpn.post_nms_test`` (``mtgrasp_jax.ops.nms.nms`` is JAX;
    ``torchvision.ops.nms`` is the same greedy NMS: IoU ``>`` threshold suppresses).
 3. RoIAlign of the proposals on ``features`` with torchvision semantics (``aligned=False``,
-   ``spatial_scale=1/16``, ``sampling_ratio=2``, output g x g; e.g.
+   ``spatial_scale=1/feature_stride``, ``sampling_ratio=2``, output g x g; e.g.
    ``torchvision.ops.roi_align`` on the features transposed to NCHW, transposed back to
    NHWC; ``mtgrasp_jax.ops.roi_align.roi_align`` is JAX) -> ``pooled``; with
    ``roi.context_scale = k > 0`` (``metadata.json``) also ``pooled_context``, the same
@@ -428,7 +429,12 @@ def _bound(model, variables):
 # --------------------------------------------------------------------------- the three graphs
 def build_backbone_rpn(model, variables):
     """``image`` (N, Hc, Wc, 3) RGB 0..255 -> ``features``, ``rpn_logits``, ``rpn_deltas``."""
-    from mtgrasp_jax.model.resnet import arch_spec, feature_size, pixel_normalisation
+    from mtgrasp_jax.model.resnet import (
+        arch_spec,
+        feature_size,
+        layer_strides,
+        pixel_normalisation,
+    )
 
     m = _bound(model, variables)
     params, frozen = _split_vars(variables)
@@ -455,7 +461,8 @@ def build_backbone_rpn(model, variables):
                    "backbone/stem")
     ph, pw = ((v + 2 * 3 - 7) // 2 + 1 for v in (hc, wc))
     x = _max_pool_3x3_s2(g, x, ph, pw, bb.stem_pool, "backbone/stem/pool")
-    for i, stride in enumerate((1, 2, 2)):
+    stride_c4 = bb.feature_stride
+    for i, stride in enumerate(layer_strides(stride_c4)):
         name = f"layer{i + 1}"
         x = _stage(g, x, kind, pbb[name], fbb.get(name, {}), sizes[i], stride, s1x1, bb.norm,
                    f"backbone/{name}")
@@ -467,7 +474,7 @@ def build_backbone_rpn(model, variables):
     y = g.op("Relu", [y], "rpn/relu")
     cls = _conv(g, y, rpn["cls"]["kernel"], rpn["cls"]["bias"], 1, 0, "rpn/cls")
     box = _conv(g, y, rpn["box"]["kernel"], rpn["box"]["bias"], 1, 0, "rpn/box")
-    h, w = feature_size(hc, bb.stem_pool), feature_size(wc, bb.stem_pool)
+    h, w = (feature_size(v, bb.stem_pool, stride_c4) for v in (hc, wc))
     logits = g.op("Reshape", [_nchw_to_nhwc(g, cls, "rpn/cls_nhwc"),
                               g.ints([0, h * w * a], "rpn/cls_shape")], "rpn_logits")
     deltas = g.op("Reshape", [_nchw_to_nhwc(g, box, "rpn/box_nhwc"),
@@ -795,7 +802,7 @@ def _io_spec(values) -> dict:
 
 def metadata(config, model, protos: dict, class_names) -> dict:
     from mtgrasp_jax.labels import RELATION_NAMES
-    from mtgrasp_jax.model.network import FEATURE_STRIDE, roi_head_kind
+    from mtgrasp_jax.model.network import feature_stride, roi_head_kind
 
     c = model.cfg
     bb = c.backbone
@@ -811,12 +818,12 @@ def metadata(config, model, protos: dict, class_names) -> dict:
                  "by scale = min(short_side / min(h, w), max_size / max(h, w), Hc / h, Wc / w) "
                  "and placed top-left in a zero canvas",
         "backbone": {"depth": str(bb.depth), "style": bb.style, "norm": bb.norm},
-        "feature_stride": FEATURE_STRIDE,
+        "feature_stride": feature_stride(bb),
         "rpn": {"base_size": c.rpn.base_size, "scales": list(c.rpn.scales),
                 "ratios": list(c.rpn.ratios), "num_anchors": len(c.rpn.scales) * len(c.rpn.ratios),
                 "pre_nms": c.rpn.pre_nms_test, "post_nms": c.rpn.post_nms_test,
                 "nms_iou": c.rpn.nms_iou, "min_size": c.rpn.min_size},
-        "roi": {"pool_size": c.roi.pool_size, "spatial_scale": 1.0 / FEATURE_STRIDE,
+        "roi": {"pool_size": c.roi.pool_size, "spatial_scale": 1.0 / feature_stride(bb),
                 "sampling_ratio": c.roi.sampling_ratio, "aligned": bool(c.roi.aligned),
                 "box_stds": list(c.roi.box_stds), "head": roi_head_kind(c.roi),
                 "context_scale": float(c.roi.get("context_scale", 0.0))},

@@ -77,6 +77,8 @@ VARIANTS = {
     "conv5-box_masks": ("frozen_bn", "torchvision", "tiny", (80, 96), dict(box_masks=True)),
     "conv5-caffe-pixels": ("frozen_bn", "caffe", "tiny", (64, 96), dict(PIXELS)),
     "conv5-region": ("group", "torchvision", "tiny", (80, 80), dict(REGION)),
+    "stride8-mlp-heads": ("group", "torchvision", "tiny", (96, 80),
+                          dict(MLP_HEADS, feature_stride=8)),
 }
 
 
@@ -87,6 +89,7 @@ def variant(request, tmp_path_factory):
     b = c.model.backbone
     b.norm, b.style, b.depth = norm, style, depth
     b.stage_sizes, b.base_width, b.conv5_blocks = (1, 1, 1), 8, 1
+    b.feature_stride = heads.get("feature_stride", 16)
     c.data.canvas = canvas
     roi, rel = c.model.roi, c.model.relation
     roi.head = heads.get("roi_head", "conv5")
@@ -125,6 +128,11 @@ def test_graphs_match_jax_on_random_inputs(variant):
     meta = ox.metadata(config, model, protos, [f"c{i}" for i in range(model.num_classes)])
     assert meta["roi"]["head"] == config.model.roi.head
     assert meta["roi"]["context_scale"] == config.model.roi.context_scale
+    stride = config.model.backbone.feature_stride
+    assert meta["feature_stride"] == stride and meta["roi"]["spatial_scale"] == 1 / stride
+    hc, wc = model.canvas
+    assert meta["models"]["backbone_rpn"]["outputs"]["features"]["shape"][1:3] == [
+        hc // stride, wc // stride]
     heads_inputs = [i.name for i in protos["object_grasp_heads"].graph.input]
     assert heads_inputs == ["pooled"] + (["pooled_context"] if config.model.roi.context_scale
                                          else [])

@@ -43,6 +43,7 @@ from mtgrasp_jax.model.resnet import (
     ResNetC4,
     ResNetConv5Head,
     feature_size,
+    layer_strides,
     normalise_image,
     out_channels,
 )
@@ -50,7 +51,14 @@ from mtgrasp_jax.ops.anchors import grasp_anchors, rpn_anchors
 from mtgrasp_jax.ops.nms import class_wise_nms, nms
 from mtgrasp_jax.ops.roi_align import roi_align_per_image
 
-FEATURE_STRIDE = 16
+FEATURE_STRIDE = 16  # the paper's; ``model.backbone.feature_stride`` may make it 8
+
+
+def feature_stride(backbone_cfg) -> int:
+    """Input pixels per C4 cell of a ``model.backbone`` config section: 16 or 8."""
+    stride = int(backbone_cfg.get("feature_stride", FEATURE_STRIDE))
+    layer_strides(stride)  # validates
+    return stride
 
 
 def ordered_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -103,7 +111,8 @@ class MultiTaskNet(nn.Module):
         kw = dict(depth=bb.depth, style=bb.style, dtype=dtype, norm=bb.norm)
         if bb.get("stage_sizes"):
             kw.update(stage_sizes=tuple(bb.stage_sizes), base_width=bb.base_width)
-        self.backbone = ResNetC4(frozen_stages=tuple(bb.frozen_stages), **kw)
+        self.backbone = ResNetC4(frozen_stages=tuple(bb.frozen_stages),
+                                 feature_stride=feature_stride(bb), **kw)
         head_kw = dict(kw)
         head_kw.pop("stage_sizes", None)
         if bb.get("stage_sizes"):
@@ -146,13 +155,14 @@ class MultiTaskNet(nn.Module):
     # ------------------------------------------------------------------ shared pieces
     def anchors(self) -> np.ndarray:
         """(h*w*A, 4) RPN anchors of the canvas (a NumPy constant)."""
-        h, w = feature_size(self.canvas[0]), feature_size(self.canvas[1])
+        stride = feature_stride(self.cfg.backbone)
+        h, w = (feature_size(n, feature_stride=stride) for n in self.canvas)
         r = self.cfg.rpn
-        return rpn_anchors(h, w, stride=FEATURE_STRIDE, base_size=r.base_size,
+        return rpn_anchors(h, w, stride=stride, base_size=r.base_size,
                            scales=tuple(r.scales), ratios=tuple(r.ratios))
 
     def extract(self, images):
-        """(B, Hc, Wc, 3) RGB 0..255 -> (B, Hc/16, Wc/16, C4) features."""
+        """(B, Hc, Wc, 3) RGB 0..255 -> (B, Hc/s, Wc/s, C4) features, s = ``feature_stride``."""
         x = normalise_image(images, self.cfg.backbone.style, xp=jnp)
         return self.backbone(x.astype(jnp.dtype(self.cfg.dtype)))
 
@@ -162,7 +172,7 @@ class MultiTaskNet(nn.Module):
         b, n = boxes.shape[:2]
         r = self.cfg.roi
         pooled = roi_align_per_image(features, boxes, output_size=r.pool_size,
-                                     spatial_scale=1.0 / FEATURE_STRIDE,
+                                     spatial_scale=1.0 / feature_stride(self.cfg.backbone),
                                      sampling_ratio=r.sampling_ratio, aligned=r.aligned)
         return pooled.reshape((b * n,) + pooled.shape[2:])
 

@@ -354,7 +354,8 @@ def _check_frozen(frozen_stages: Sequence[str]) -> tuple[str, ...]:
 
 
 class ResNetC4(nn.Module):
-    """ResNet up to conv4 (stem, layer1 stride 1, layer2 stride 2, layer3 stride 2): stride 16.
+    """ResNet up to conv4 (stem, layer1 stride 1, layer2 stride 2, layer3 stride 2): stride 16
+    (or 8, ``feature_stride``).
 
     Input (N, H, W, 3), already normalised (see :func:`normalise_image`); output
     (N, H/16, W/16, C4) in ``dtype`` with C4 = ``out_channels(depth)[0]`` (1024 for 50/101,
@@ -372,6 +373,8 @@ class ResNetC4(nn.Module):
       base_width: override the width of layer1 (doubles per stage; also the stem width).
       stem_pool: 'pytorch' (pad 1, default) or 'caffe' (pad 0, ceil mode), see
         :func:`max_pool_3x3_s2`.
+      feature_stride: 16 (the paper) or 8: layer3 without its stride (:func:`layer_strides`),
+        output (N, H/8, W/8, C4), the same variables.
     """
 
     depth: int | str = 101
@@ -382,6 +385,7 @@ class ResNetC4(nn.Module):
     base_width: int | None = None
     stem_pool: str = "pytorch"
     norm: str = "frozen_bn"
+    feature_stride: int = 16
 
     @nn.compact
     def __call__(self, x):
@@ -395,7 +399,7 @@ class ResNetC4(nn.Module):
                  name="stem")(x)
         if "stem" in frozen:
             x = jax.lax.stop_gradient(x)
-        for i, stride in enumerate((1, 2, 2)):
+        for i, stride in enumerate(layer_strides(self.feature_stride)):
             name = f"layer{i + 1}"
             x = ResNetStage(
                 kind=kind,
@@ -454,17 +458,29 @@ class ResNetConv5Head(nn.Module):
         return x
 
 
-def feature_size(n: int, stem_pool: str = "pytorch") -> int:
+FEATURE_STRIDES = (16, 8)
+
+
+def layer_strides(feature_stride: int = 16) -> tuple[int, int, int]:
+    """The strides of layer1..layer3 for a C4 ``feature_stride``: 16 -> (1, 2, 2) (ResNet, the
+    paper); 8 -> (1, 2, 1) (layer3 keeps layer2's resolution: finer RoI features)."""
+    if feature_stride not in FEATURE_STRIDES:
+        raise ValueError(f"model.backbone.feature_stride: expected 16 or 8, got {feature_stride!r}")
+    return (1, 2, 2) if feature_stride == 16 else (1, 2, 1)
+
+
+def feature_size(n: int, stem_pool: str = "pytorch", feature_stride: int = 16) -> int:
     """Spatial size of the C4 map for an input side of n pixels (PyTorch conv arithmetic)."""
     n = (n + 2 * 3 - 7) // 2 + 1  # conv1 7x7/2 pad 3
     n = (n - 1) // 2 + 1 if stem_pool == "pytorch" else -(-(n - 3) // 2) + 1
-    for _ in range(2):  # layer2, layer3: stride 2 (3x3 pad 1 and 1x1 pad 0 agree)
-        n = (n - 1) // 2 + 1
+    for stride in layer_strides(feature_stride)[1:]:  # 3x3 pad 1 and 1x1 pad 0 agree
+        n = (n - 1) // stride + 1
     return int(n)
 
 
 __all__ = [
     "BN_EPS",
+    "FEATURE_STRIDES",
     "STAGES",
     "STYLES",
     "BasicBlock",
@@ -478,6 +494,7 @@ __all__ = [
     "arch_spec",
     "canonical_depth",
     "feature_size",
+    "layer_strides",
     "max_pool_3x3_s2",
     "normalise_image",
     "out_channels",
