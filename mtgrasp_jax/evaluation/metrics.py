@@ -185,7 +185,8 @@ def evaluate_predictions(records: Sequence[SceneRecord],
       ``map_with_grasp``, ``obj_recall``, ``obj_precision``, ``image_acc``,
       ``image_acc_by_count`` (``{"N": [correct, total]}``, see ``relations.py``), the pair
       counts ``rel_tp``, ``rel_fp``, ``rel_num_gt_pairs``, ``num_images``, ``num_classes_with_gt``,
-      ``per_class`` and ``settings``.
+      ``per_class``, ``settings`` and ``detection_outcomes`` (why images fail Image Acc.,
+      ``relations.relation_metrics``; ``missed_by_class`` keyed by class name).
     """
     ids = [r.image_id for r in records]
     if len(set(ids)) != len(ids):
@@ -199,6 +200,9 @@ def evaluate_predictions(records: Sequence[SceneRecord],
             raise ValueError(f"evaluate_predictions: image {image_id}: class id out of range")
     det = detection_metrics(records, predictions, class_names, reference_gt_counting)
     rel = relation_metrics(records, predictions, relation_score_threshold)
+    outcomes = rel["detection_outcomes"]
+    outcomes["missed_by_class"] = {class_names[int(c)]: v
+                                   for c, v in outcomes["missed_by_class"].items()}
     out = {
         "det_map_voc07": det["det_map_voc07"],
         "det_map_all_points": det["det_map_all_points"],

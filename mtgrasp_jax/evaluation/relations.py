@@ -65,17 +65,27 @@ def match_detections(pred_boxes, pred_classes, gt_boxes, gt_classes,
     return out
 
 
+def kept_and_matched(record: SceneRecord, prediction: ImagePrediction | None,
+                     score_threshold: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Steps 1-2 of the module docstring: the kept detections (indices into the prediction,
+    by score) and the GT index each matched (-1: none), both (K,) int64."""
+    if prediction is None or prediction.num_detections == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    keep = np.nonzero(prediction.scores > score_threshold)[0]
+    keep = keep[np.argsort(-prediction.scores[keep], kind="stable")]
+    match = match_detections(prediction.boxes[keep], prediction.classes[keep],
+                             record.boxes, record.classes)
+    return keep.astype(np.int64), match
+
+
 def image_relation_counts(record: SceneRecord, prediction: ImagePrediction | None,
                           score_threshold: float = 0.5) -> tuple[int, int, int]:
     """``(tp, fp, n_gt)`` of one image (module docstring)."""
     n = record.num_objects
     n_gt = n * (n - 1) // 2
-    if prediction is None or prediction.num_detections == 0:
+    keep, match = kept_and_matched(record, prediction, score_threshold)
+    if len(keep) == 0:
         return 0, 0, n_gt
-    keep = np.nonzero(prediction.scores > score_threshold)[0]
-    keep = keep[np.argsort(-prediction.scores[keep], kind="stable")]
-    match = match_detections(prediction.boxes[keep], prediction.classes[keep],
-                             record.boxes, record.classes)
     gt_rel = np.asarray(record.relations)
     tp = fp = 0
     for a in range(len(keep)):
@@ -88,19 +98,47 @@ def image_relation_counts(record: SceneRecord, prediction: ImagePrediction | Non
     return tp, fp, n_gt
 
 
+def detection_outcome(record: SceneRecord, prediction: ImagePrediction | None,
+                      score_threshold: float = 0.5) -> tuple[np.ndarray, int]:
+    """Why an image can fail Image Acc. before any relation is looked at: the GT objects no
+    kept detection matched ((M,) int64 indices) and the number of kept detections that matched
+    no GT (a wrong class, a poor box, or a duplicate)."""
+    _, match = kept_and_matched(record, prediction, score_threshold)
+    missed = np.setdiff1d(np.arange(record.num_objects), match[match >= 0])
+    return missed.astype(np.int64), int(np.count_nonzero(match < 0))
+
+
 def relation_metrics(records: Sequence[SceneRecord],
                      predictions: Mapping[str, ImagePrediction],
                      score_threshold: float = 0.5) -> dict:
     """Split-level relationship metrics.
 
     Returns ``obj_recall``, ``obj_precision``, ``image_acc`` (percent), ``image_acc_by_count``,
-    and the raw sums ``rel_tp``, ``rel_fp``, ``rel_num_gt_pairs``, ``num_accurate_images``.
+    the raw sums ``rel_tp``, ``rel_fp``, ``rel_num_gt_pairs``, ``num_accurate_images``, and
+    the diagnostic ``detection_outcomes`` (:func:`detection_outcome` per image, counted):
+    ``{"exact": images whose kept detections match exactly their objects,
+    "exact_relations_right": those of them with every pair right too, "missed_only",
+    "extra_only", "missed_and_extra": image counts, "missed_by_class": {class id (str):
+    [missed, total] GT objects}}``.
     """
     tp_sum = fp_sum = gt_sum = accurate = 0
     by_count: dict[int, list[int]] = {c: [0, 0] for c in PAPER_COUNTS}
+    outcomes = dict(exact=0, exact_relations_right=0, missed_only=0, extra_only=0,
+                    missed_and_extra=0)
+    missed_by_class: dict[int, list[int]] = {}
     for rec in records:
-        tp, fp, n_gt = image_relation_counts(rec, predictions.get(rec.image_id), score_threshold)
+        pred = predictions.get(rec.image_id)
+        tp, fp, n_gt = image_relation_counts(rec, pred, score_threshold)
         ok = fp == 0 and tp == n_gt
+        missed, extra = detection_outcome(rec, pred, score_threshold)
+        kind = ("exact" if not len(missed) and not extra else "missed_only" if not extra
+                else "extra_only" if not len(missed) else "missed_and_extra")
+        outcomes[kind] += 1
+        outcomes["exact_relations_right"] += int(kind == "exact" and ok)
+        for k, c in enumerate(np.asarray(rec.classes).tolist()):
+            slot = missed_by_class.setdefault(int(c), [0, 0])
+            slot[0] += int(k in missed)
+            slot[1] += 1
         tp_sum += tp
         fp_sum += fp
         gt_sum += n_gt
@@ -118,6 +156,8 @@ def relation_metrics(records: Sequence[SceneRecord],
         "rel_fp": fp_sum,
         "rel_num_gt_pairs": gt_sum,
         "num_accurate_images": accurate,
+        "detection_outcomes": {**outcomes, "missed_by_class": {
+            str(c): missed_by_class[c] for c in sorted(missed_by_class)}},
     }
 
 

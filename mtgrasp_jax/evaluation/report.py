@@ -105,6 +105,14 @@ def format_report(metrics: dict, setting: str = "this run", per_class: bool = Tr
     parts.append(f"{metrics['num_images']} images; relations on detections with score > "
                  f"{s.get('relation_score_threshold', 0.5)}; GT counted for mAP with grasp in: "
                  f"{counting}")
+    o = metrics.get("detection_outcomes")
+    if o:
+        missed = ", ".join(f"{name} {m}/{t}" for name, (m, t) in o["missed_by_class"].items())
+        parts.append(f"Detections above the relation threshold match exactly the image's objects "
+                     f"in {o['exact']} of {metrics['num_images']} images (every pair right in "
+                     f"{o['exact_relations_right']}); objects missed only: {o['missed_only']}, "
+                     f"extra detections only: {o['extra_only']}, both: "
+                     f"{o['missed_and_extra']}. Missed objects by class: {missed or '-'}")
     g = metrics.get("gt_box_relations")
     if g:
         parts.append(f"Relation head on the ground-truth boxes: {g['pair_acc']:.1f}% of "

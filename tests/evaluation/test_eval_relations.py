@@ -6,6 +6,7 @@ import pytest
 from mtgrasp_jax.data.record import SceneRecord
 from mtgrasp_jax.evaluation.predictions import ImagePrediction
 from mtgrasp_jax.evaluation.relations import (
+    detection_outcome,
     image_relation_counts,
     match_detections,
     relation_metrics,
@@ -105,3 +106,39 @@ def test_matching_by_score_order_highest_iou():
     assert image_relation_counts(r, p) == (1, 0, 1)
     p = pred([d[1], d[0]], [1, 1], [0.6, 0.9], [(0, 1, PARENT)])
     assert image_relation_counts(r, p) == (0, 1, 1)
+
+
+def test_detection_outcomes_hand_worked():
+    # "a": 3 GT, all detected (the 4th detection is below 0.5), one pair wrong -> exact, not
+    # accurate. "b": 2 GT, one detected -> missed only (GT 1, class 1). "c": both detected in
+    # the other order -> exact and accurate. "e": GT 0 found, GT 1 (class 2) detected as class 3
+    # -> one missed and one extra. "f": a duplicate of the right class -> extra only.
+    ra = record("a", [B0, B1, B2], [1, 2, 3], [(0, 1, PARENT), (1, 2, PARENT)])
+    pa = pred([B0, B1, B2, FAR], [1, 2, 3, 1], [0.9, 0.8, 0.7, 0.4], [(0, 1, PARENT)])
+    rb = record("b", [B0, B1], [1, 1], [(0, 1, CHILD)])
+    pb = pred([B0], [1], [0.9])
+    rc = record("c", [B0, B1], [1, 2], [(0, 1, CHILD)])
+    pc = pred([B1, B0], [2, 1], [0.9, 0.95], [(1, 0, CHILD)])
+    re_ = record("e", [B0, B1], [1, 2])
+    pe = pred([B0, B1], [1, 3], [0.9, 0.8])
+    rf = record("f", [B0, B1], [1, 2])
+    pf = pred([B0, B1, B0], [1, 2, 1], [0.9, 0.8, 0.7])
+    missed, extra = detection_outcome(rb, pb)
+    assert list(missed) == [1] and extra == 0
+    missed, extra = detection_outcome(re_, pe)
+    assert list(missed) == [1] and extra == 1
+    missed, extra = detection_outcome(rf, pf)
+    assert list(missed) == [] and extra == 1
+    missed, extra = detection_outcome(rb, None)  # no prediction: everything missed
+    assert list(missed) == [0, 1] and extra == 0
+
+    m = relation_metrics([ra, rb, rc, re_, rf],
+                         {"a": pa, "b": pb, "c": pc, "e": pe, "f": pf})
+    o = m["detection_outcomes"]
+    assert {k: o[k] for k in ("exact", "exact_relations_right", "missed_only", "extra_only",
+                              "missed_and_extra")} == dict(
+        exact=2, exact_relations_right=1, missed_only=1, extra_only=1, missed_and_extra=1)
+    # class 1: a0, b0, b1, c0, e0, f0 -> 6 GT, b's second missed; class 2: a1, c1, e1, f1 ->
+    # e1 missed; class 3: a2.
+    assert o["missed_by_class"] == {"1": [1, 6], "2": [1, 4], "3": [0, 1]}
+    assert m["image_acc"] == pytest.approx(20.0)  # only "c"
