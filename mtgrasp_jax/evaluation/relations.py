@@ -81,9 +81,14 @@ def kept_and_matched(record: SceneRecord, prediction: ImagePrediction | None,
 def image_relation_counts(record: SceneRecord, prediction: ImagePrediction | None,
                           score_threshold: float = 0.5) -> tuple[int, int, int]:
     """``(tp, fp, n_gt)`` of one image (module docstring)."""
+    return _pair_counts(record, prediction, *kept_and_matched(record, prediction,
+                                                              score_threshold))
+
+
+def _pair_counts(record, prediction, keep, match) -> tuple[int, int, int]:
+    """``image_relation_counts`` from the output of ``kept_and_matched``."""
     n = record.num_objects
     n_gt = n * (n - 1) // 2
-    keep, match = kept_and_matched(record, prediction, score_threshold)
     if len(keep) == 0:
         return 0, 0, n_gt
     gt_rel = np.asarray(record.relations)
@@ -103,7 +108,11 @@ def detection_outcome(record: SceneRecord, prediction: ImagePrediction | None,
     """Why an image can fail Image Acc. before any relation is looked at: the GT objects no
     kept detection matched ((M,) int64 indices) and the number of kept detections that matched
     no GT (a wrong class, a poor box, or a duplicate)."""
-    _, match = kept_and_matched(record, prediction, score_threshold)
+    return _outcome(record, kept_and_matched(record, prediction, score_threshold)[1])
+
+
+def _outcome(record, match) -> tuple[np.ndarray, int]:
+    """``detection_outcome`` from the matches of ``kept_and_matched``."""
     missed = np.setdiff1d(np.arange(record.num_objects), match[match >= 0])
     return missed.astype(np.int64), int(np.count_nonzero(match < 0))
 
@@ -128,9 +137,10 @@ def relation_metrics(records: Sequence[SceneRecord],
     missed_by_class: dict[int, list[int]] = {}
     for rec in records:
         pred = predictions.get(rec.image_id)
-        tp, fp, n_gt = image_relation_counts(rec, pred, score_threshold)
+        keep, match = kept_and_matched(rec, pred, score_threshold)  # once per image
+        tp, fp, n_gt = _pair_counts(rec, pred, keep, match)
         ok = fp == 0 and tp == n_gt
-        missed, extra = detection_outcome(rec, pred, score_threshold)
+        missed, extra = _outcome(rec, match)
         kind = ("exact" if not len(missed) and not extra else "missed_only" if not extra
                 else "extra_only" if not len(missed) else "missed_and_extra")
         outcomes[kind] += 1
