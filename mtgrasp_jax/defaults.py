@@ -99,6 +99,8 @@ def paper_config() -> ml_collections.ConfigDict:
     rel.region_stats = False        # the same comparison on the union RoI's C4 features
     rel.region_embed = 32           # (heads.RegionStatsBranch; not in the paper): 1x1 conv
     rel.region_dims = (64,)         # channels, fc widths
+    rel.gated_regions = False       # both branches: learned per-cell region weights and a
+                                    # cell-by-cell overlap comparison (heads.region_comparison)
     rel.online_after_steps = 2500   # from this step on, also train on pairs of own detections
     rel.score_threshold = 0.5
     m.test = t = ml_collections.ConfigDict()

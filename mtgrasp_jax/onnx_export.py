@@ -37,7 +37,7 @@ writes into FOLDER (each file atomically, ``metadata.json`` last):
   means, an MLP), concatenated between the union branch's vector and the pixel branch's.
 * ``metadata.json``: class names, canvas, resize rule, anchor / RoI / decode / NMS parameters,
   thresholds, relation ids, the RoI / relation head kinds (``roi.head``, ``relation.head``,
-  ``relation.box_masks``, ``relation.region_stats``), the pixel branch
+  ``relation.box_masks``, ``relation.region_stats``, ``relation.gated_regions``), the pixel branch
   (``relation.pixel_size``, 0 = off, its ``pixel_widths``, ``pixel_embed``, ``pixel_dims``
   and ``pixel_roi_align``), and each model's inputs and outputs.
 
@@ -336,8 +336,9 @@ def _pair_pixels(g: _Graph, x: str, head, params: dict, name: str) -> str:
     """``heads.PairPixelBranch`` on the NHWC crops + masks ``x`` (P, s, s, 5) -> (P, dims[-1]).
 
     NCHW inside: the masks are channels 3 (o1) and 4 (o2); the 3x3 convs (stride 1, pad 1,
-    ReLU) and the 1x1 ``embed`` see all five channels; then ``_region_comparison`` and
-    Gemm + Relu per width of ``head.dims`` (the bound Flax module)."""
+    ReLU) and the 1x1 ``embed`` see all five channels; with ``head.gated`` the 1x1 ``gate``
+    conv on the last 3x3 conv's output; then ``_region_comparison`` and Gemm + Relu per width
+    of ``head.dims`` (the bound Flax module)."""
     x = _nhwc_to_nchw(g, x, f"{name}/nchw")
     m1, m2 = _mask_channels(g, x, 3, name)
     f = x
@@ -345,56 +346,84 @@ def _pair_pixels(g: _Graph, x: str, head, params: dict, name: str) -> str:
         p = params[f"conv{i}"]
         f = g.op("Relu", [_conv(g, f, p["kernel"], p["bias"], 1, 1, f"{name}/conv{i}")],
                  f"{name}/relu_conv{i}")
+    gates = (_conv(g, f, params["gate"]["kernel"], params["gate"]["bias"], 1, 0,
+                   f"{name}/gate") if head.gated else None)
     f = _conv(g, f, params["embed"]["kernel"], params["embed"]["bias"], 1, 0, f"{name}/embed")
-    z = _region_comparison(g, f, m1, m2, name)
+    z = _region_comparison(g, f, m1, m2, name, gates)
     for i in range(len(head.dims)):
         z = g.op("Relu", [_dense(g, z, params[f"fc{i}"], f"{name}/fc{i}")], f"{name}/relu{i}")
     return z
 
 
-def _mask_channels(g: _Graph, x: str, first: int, name: str) -> tuple[str, str]:
-    """NCHW ``x`` -> its channels ``first`` (o1's mask) and ``first + 1`` (o2's), (P, 1, s, s)."""
+def _mask_channels(g: _Graph, x: str, first: int, name: str, count: int = 2) -> tuple[str, ...]:
+    """NCHW ``x`` -> its channels ``first`` .. ``first + count - 1``, each (P, 1, s, s) (the
+    masks: o1's, then o2's; or the three region gates)."""
     c_axis = g.ints([1], f"{name}/channel_axis")
-    return tuple(g.op("Slice", [x, g.ints([first + i], f"{name}/m{i + 1}_start"),
-                                g.ints([first + i + 1], f"{name}/m{i + 1}_end"), c_axis],
-                      f"{name}/m{i + 1}") for i in range(2))
+    return tuple(g.op("Slice", [x, g.ints([first + i], f"{name}/m{first + i}_start"),
+                                g.ints([first + i + 1], f"{name}/m{first + i}_end"), c_axis],
+                      f"{name}/m{first + i}") for i in range(count))
 
 
-def _region_comparison(g: _Graph, f: str, m1: str, m2: str, name: str) -> str:
-    """``heads.region_comparison`` in NCHW: f (P, E, s, s), m1, m2 (P, 1, s, s) -> (P, 7E).
-    Each region mean is ``ReduceSum(f * w, (2, 3)) / (ReduceSum(w, (2, 3)) + 1e-3)``."""
+def _region_comparison(g: _Graph, f: str, m1: str, m2: str, name: str,
+                       gates: str | None = None) -> str:
+    """``heads.region_comparison`` in NCHW: f (P, E, s, s), m1, m2 (P, 1, s, s) -> (P, 7E), or
+    with ``gates`` (P, 3, s, s) -> (P, 7E + 4). Each region mean is
+    ``ReduceSum(v * w, (2, 3)) / (ReduceSum(w, (2, 3)) + 1e-3)``."""
     one = g.const(1.0, f"{name}/one")
     eps = g.const(1e-3, f"{name}/eps")
     axes = g.ints([2, 3], f"{name}/hw_axes")
 
-    def region_mean(w, tag):
-        num = g.op("ReduceSum", [g.op("Mul", [f, w], f"{name}/{tag}/fw"), axes],
+    def region_mean(v, w, tag):
+        num = g.op("ReduceSum", [g.op("Mul", [v, w], f"{name}/{tag}/fw"), axes],
                    f"{name}/{tag}/num", keepdims=0)
         den = g.op("Add", [g.op("ReduceSum", [w, axes], f"{name}/{tag}/wsum", keepdims=0), eps],
                    f"{name}/{tag}/den")
         return g.op("Div", [num, den], f"{name}/{tag}/mean")
 
-    fi = region_mean(g.op("Mul", [m1, m2], f"{name}/w_overlap"), "overlap")
-    f1 = region_mean(g.op("Mul", [m1, g.op("Sub", [one, m2], f"{name}/not_m2")],
-                          f"{name}/w_o1"), "o1")
-    f2 = region_mean(g.op("Mul", [m2, g.op("Sub", [one, m1], f"{name}/not_m1")],
-                          f"{name}/w_o2"), "o2")
+    regions = [g.op("Mul", [m1, m2], f"{name}/w_overlap"),
+               g.op("Mul", [m1, g.op("Sub", [one, m2], f"{name}/not_m2")], f"{name}/w_o1"),
+               g.op("Mul", [m2, g.op("Sub", [one, m1], f"{name}/not_m1")], f"{name}/w_o2")]
+    weights = regions
+    if gates is not None:
+        gate = _mask_channels(g, gates, 0, f"{name}/gates", count=3)
+        weights = [g.op("Mul", [r, g.op("Sigmoid", [k], f"{name}/gate{i}/sigmoid")],
+                        f"{name}/gate{i}/w")
+                   for i, (r, k) in enumerate(zip(regions, gate, strict=True))]
+    fi, f1, f2 = (region_mean(f, w, tag)
+                  for w, tag in zip(weights, ("overlap", "o1", "o2"), strict=True))
     d1 = g.op("Sub", [fi, f1], f"{name}/d1")
     d2 = g.op("Sub", [fi, f2], f"{name}/d2")
-    return g.op("Concat", [d1, d2, g.op("Mul", [d1, d1], f"{name}/d1_sq"),
-                           g.op("Mul", [d2, d2], f"{name}/d2_sq"), fi, f1, f2],
-                f"{name}/concat", axis=1)
+    out = [d1, d2, g.op("Mul", [d1, d1], f"{name}/d1_sq"), g.op("Mul", [d2, d2], f"{name}/d2_sq"),
+           fi, f1, f2]
+    if gates is not None:
+        cell = g.ints([0, -1, 1, 1], f"{name}/cell_shape")
+        c_axis = g.ints([1], f"{name}/sum_channels")
+
+        def cell_distance(fk, tag):
+            diff = g.op("Sub", [f, g.op("Reshape", [fk, cell], f"{name}/{tag}/cell")],
+                        f"{name}/{tag}/diff")
+            return g.op("ReduceSum", [g.op("Mul", [diff, diff], f"{name}/{tag}/sq"), c_axis],
+                        f"{name}/{tag}/dist", keepdims=1)
+
+        c1, c2 = cell_distance(f1, "cell_o1"), cell_distance(f2, "cell_o2")
+        p1 = g.op("Sigmoid", [g.op("Sub", [c2, c1], f"{name}/cell_margin")], f"{name}/cell_p1")
+        out += [region_mean(p1, weights[0], "p1_gated"), region_mean(p1, regions[0], "p1"),
+                region_mean(g.op("Concat", [c1, c2], f"{name}/cell_dists", axis=1), weights[0],
+                            "dists")]
+    return g.op("Concat", out, f"{name}/concat", axis=1)
 
 
 def _region_stats(g: _Graph, pooled: str, masks: str, head, params: dict, name: str) -> str:
     """``heads.RegionStatsBranch`` on the NHWC union RoIs ``pooled`` (P, g, g, C4) and
-    ``masks`` (P, g, g, 2) -> (P, dims[-1]): 1x1 ``embed`` conv, ``_region_comparison``,
-    Gemm + Relu per width of ``head.dims``."""
-    f = _conv(g, _nhwc_to_nchw(g, pooled, f"{name}/nchw"), params["embed"]["kernel"],
-              params["embed"]["bias"], 1, 0, f"{name}/embed")
+    ``masks`` (P, g, g, 2) -> (P, dims[-1]): 1x1 ``embed`` conv (and with ``head.gated`` the
+    1x1 ``gate`` conv), ``_region_comparison``, Gemm + Relu per width of ``head.dims``."""
+    x = _nhwc_to_nchw(g, pooled, f"{name}/nchw")
+    gates = (_conv(g, x, params["gate"]["kernel"], params["gate"]["bias"], 1, 0, f"{name}/gate")
+             if head.gated else None)
+    f = _conv(g, x, params["embed"]["kernel"], params["embed"]["bias"], 1, 0, f"{name}/embed")
     m = _nhwc_to_nchw(g, masks, f"{name}/masks_nchw")
     m1, m2 = _mask_channels(g, m, 0, name)
-    z = _region_comparison(g, f, m1, m2, name)
+    z = _region_comparison(g, f, m1, m2, name, gates)
     for i in range(len(head.dims)):
         z = g.op("Relu", [_dense(g, z, params[f"fc{i}"], f"{name}/fc{i}")], f"{name}/relu{i}")
     return z
@@ -837,6 +866,8 @@ def metadata(config, model, protos: dict, class_names) -> dict:
                      "head": roi_head_kind(c.relation),
                      "box_masks": bool(c.relation.get("box_masks", False)),
                      "region_stats": bool(c.relation.get("region_stats", False)),
+                     # the pixel and region branches' learned region weights (heads.py)
+                     "gated_regions": bool(c.relation.get("gated_regions", False)),
                      # the pixel branch (off at 0): its input crop size s and its layers
                      "pixel_size": int(c.relation.get("pixel_size", 0)),
                      "pixel_widths": list(c.relation.get("pixel_widths", ())),

@@ -73,7 +73,8 @@ VARIANTS = {
     "frozen_bn-torchvision-basic": ("frozen_bn", "torchvision", "tiny", (80, 64), {}),
     "mlp-heads-box_masks-pixels-region-context": (
         "group", "torchvision", "tiny", (96, 80),
-        dict(MLP_HEADS, box_masks=True, context_scale=1.7, **PIXELS, **REGION)),
+        dict(MLP_HEADS, box_masks=True, context_scale=1.7, gated_regions=True, **PIXELS,
+             **REGION)),
     "conv5-box_masks": ("frozen_bn", "torchvision", "tiny", (80, 96), dict(box_masks=True)),
     "conv5-caffe-pixels": ("frozen_bn", "caffe", "tiny", (64, 96), dict(PIXELS)),
     "conv5-region": ("group", "torchvision", "tiny", (80, 80), dict(REGION)),
@@ -100,6 +101,7 @@ def variant(request, tmp_path_factory):
     rel.box_masks = heads.get("box_masks", False)
     rel.pixel_size = heads.get("pixel_size", 0)  # explicit: the synthetic config has 32
     rel.region_stats = heads.get("region_stats", False)
+    rel.gated_regions = heads.get("gated_regions", False)
     for k in ("pixel_widths", "pixel_embed", "pixel_dims", "region_embed", "region_dims"):
         setattr(rel, k, heads.get(k, getattr(rel, k)))
     model = build_model(c)
@@ -139,6 +141,11 @@ def test_graphs_match_jax_on_random_inputs(variant):
     assert (meta["relation"]["head"], meta["relation"]["box_masks"]) == (rel.head, rel.box_masks)
     assert meta["relation"]["pixel_size"] == rel.pixel_size
     assert meta["relation"]["region_stats"] == rel.region_stats
+    assert meta["relation"]["gated_regions"] == rel.gated_regions
+    gated = [k for k in ("rel_pixels", "rel_region")
+             if "gate" in variables["params"].get(k, {})]
+    assert gated == ([k for k in ("rel_pixels", "rel_region") if k in variables["params"]]
+                     if rel.gated_regions else [])
     if rel.pixel_size:
         s = rel.pixel_size
         assert meta["models"]["relation_head"]["inputs"]["pair_pixels"]["shape"] == [

@@ -67,18 +67,26 @@ class PairPixelBranch(nn.Module):
     1x1 conv to ``embed`` channels) is averaged over three regions: the overlap (m1 * m2),
     o1 only (m1 * (1 - m2)) and o2 only (m2 * (1 - m1)). The means fi, f1, f2 and their
     differences fi - f1, fi - f2 and squared differences go through Dense + ReLU per ``dims``
-    -> (P, dims[-1]).
+    -> (P, dims[-1]). With ``gated`` (``model.relation.gated_regions``) a zero-initialised
+    1x1 conv ``gate`` on the last 3x3 conv's output gives each cell a weight per region and
+    the overlap's cells are compared with o1's and o2's means one by one
+    (``region_comparison``).
 
     Not in the paper (``model.relation.pixel_size > 0`` turns it on). The object on top is the
     one whose appearance fills the overlap; comparing region means is an inductive bias that
     generalises from a few thousand pairs, where a CNN with a flattening head (or the spatial
     mean of stride-16 features) memorises them (measured on the synthetic scenes: 73% vs
-    59% held-out direction accuracy from 6420 training pairs).
+    59% held-out direction accuracy from 6420 training pairs). A box region is mostly table
+    and other objects; the gates let the means leave those out (this branch alone, trained on
+    the 30482 true-box pairs of the synthetic training split: 73.2% of the test split's
+    on-top directions plain, 78.7% with the exp-weighted form of the gates and the cell
+    comparison; see README "Results").
     """
 
     widths: Sequence[int] = (16, 32)
     embed: int = 32
     dims: Sequence[int] = (64,)
+    gated: bool = False
 
     @nn.compact
     def __call__(self, x):
@@ -88,28 +96,45 @@ class PairPixelBranch(nn.Module):
         f = x
         for i, w in enumerate(self.widths):
             f = nn.relu(nn.Conv(w, (3, 3), padding=1, kernel_init=he, name=f"conv{i}")(f))
+        gates = (nn.Conv(3, (1, 1), kernel_init=nn.initializers.zeros, name="gate")(f)
+                 if self.gated else None)
         f = nn.Conv(self.embed, (1, 1), kernel_init=he, name="embed")(f)
-        z = region_comparison(f, m1, m2)
+        z = region_comparison(f, m1, m2, gates)
         for i, h in enumerate(self.dims):
             z = nn.relu(nn.Dense(h, kernel_init=he, name=f"fc{i}")(z))
         return z
 
 
-def region_comparison(f, m1, m2):
+def region_comparison(f, m1, m2, gates=None):
     """The region statistics of ``PairPixelBranch`` and ``RegionStatsBranch``.
 
     f (P, s, s, E) an embedding of the union box; m1, m2 (P, s, s, 1) the coverage of o1 and
     o2. The means of f over the overlap (m1 * m2), o1 only (m1 * (1 - m2)) and o2 only
     (m2 * (1 - m1)): fi, f1, f2 -> (P, 7E) = [fi - f1, fi - f2, (fi - f1)^2, (fi - f2)^2,
     fi, f1, f2]. An empty region has mean 0.
-    """
-    def region_mean(w):
-        return jnp.sum(f * w, axis=(1, 2)) / (jnp.sum(w, axis=(1, 2)) + 1e-3)
 
-    fi = region_mean(m1 * m2)
-    f1 = region_mean(m1 * (1.0 - m2))
-    f2 = region_mean(m2 * (1.0 - m1))
-    return jnp.concatenate([fi - f1, fi - f2, (fi - f1) ** 2, (fi - f2) ** 2, fi, f1, f2], -1)
+    gates (P, s, s, 3) or None: logits of per-cell weights for the overlap, o1-only and o2-only
+    regions. Each region's mean is then taken with the weights region * sigmoid(gate), and
+    four features compare the overlap's cells with o1's and o2's means: with per-cell
+    d1 = |f - f1|^2, d2 = |f - f2|^2 and p1 = sigmoid(d2 - d1) (the cell looks like o1), the
+    gated overlap means of p1, d1 and d2 and the plain overlap mean of p1 -> (P, 7E + 4) =
+    [the 7E above, p1 (gated), p1 (plain), d1 (gated), d2 (gated)].
+    """
+    def region_mean(v, w):
+        return jnp.sum(v * w, axis=(1, 2)) / (jnp.sum(w, axis=(1, 2)) + 1e-3)
+
+    regions = [m1 * m2, m1 * (1.0 - m2), m2 * (1.0 - m1)]
+    weights = regions if gates is None else [
+        r * nn.sigmoid(gates[..., k:k + 1]) for k, r in enumerate(regions)]
+    fi, f1, f2 = (region_mean(f, w) for w in weights)
+    out = [fi - f1, fi - f2, (fi - f1) ** 2, (fi - f2) ** 2, fi, f1, f2]
+    if gates is not None:
+        d1 = jnp.sum((f - f1[:, None, None]) ** 2, axis=-1, keepdims=True)
+        d2 = jnp.sum((f - f2[:, None, None]) ** 2, axis=-1, keepdims=True)
+        p1 = nn.sigmoid(d2 - d1)
+        out += [region_mean(p1, weights[0]), region_mean(p1, regions[0]),
+                region_mean(jnp.concatenate([d1, d2], -1), weights[0])]
+    return jnp.concatenate(out, -1)
 
 
 class RegionStatsBranch(nn.Module):
@@ -117,18 +142,24 @@ class RegionStatsBranch(nn.Module):
 
     Input: pooled (P, g, g, C4) and the box masks (P, g, g, 2) (o1, o2) -> a 1x1 conv to
     ``embed`` channels, ``region_comparison``, Dense + ReLU per ``dims`` -> (P, dims[-1]).
+    With ``gated`` a zero-initialised 1x1 conv ``gate`` on the pooled features gives the
+    region weights (``region_comparison``).
     Not in the paper (``model.relation.region_stats``); it reuses the union RoI the relation
     head pools anyway, so it costs a few small matmuls per pair.
     """
 
     embed: int = 32
     dims: Sequence[int] = (64,)
+    gated: bool = False
 
     @nn.compact
     def __call__(self, pooled, masks):
         he = nn.initializers.he_normal()
-        f = nn.Conv(self.embed, (1, 1), kernel_init=he, name="embed")(pooled.astype(jnp.float32))
-        z = region_comparison(f, masks[..., 0:1], masks[..., 1:2])
+        pooled = pooled.astype(jnp.float32)
+        gates = (nn.Conv(3, (1, 1), kernel_init=nn.initializers.zeros, name="gate")(pooled)
+                 if self.gated else None)
+        f = nn.Conv(self.embed, (1, 1), kernel_init=he, name="embed")(pooled)
+        z = region_comparison(f, masks[..., 0:1], masks[..., 1:2], gates)
         for i, h in enumerate(self.dims):
             z = nn.relu(nn.Dense(h, kernel_init=he, name=f"fc{i}")(z))
         return z

@@ -211,6 +211,46 @@ def test_region_comparison_matches_numpy_on_random_inputs():
     assert np.all(np.isfinite(got))
 
 
+def test_gated_region_comparison_matches_numpy_on_random_inputs():
+    """relation.gated_regions: region weights region * sigmoid(gate) and the four cell-by-cell
+    features, against a loop transcription of the formula; zero gates keep the plain means."""
+    rng = np.random.default_rng(7)
+    p_, s_, e_ = 5, 4, 3
+    f = rng.normal(size=(p_, s_, s_, e_))
+    m1 = rng.uniform(size=(p_, s_, s_, 1)) * (rng.uniform(size=(p_, s_, s_, 1)) > 0.3)
+    m2 = rng.uniform(size=(p_, s_, s_, 1)) * (rng.uniform(size=(p_, s_, s_, 1)) > 0.3)
+    gates = rng.normal(size=(p_, s_, s_, 3)) * 2
+    got = np.asarray(region_comparison(jnp.asarray(f), jnp.asarray(m1), jnp.asarray(m2),
+                                       jnp.asarray(gates)))
+    assert got.shape == (p_, 7 * e_ + 4)
+
+    def sig(x):
+        return 1.0 / (1.0 + np.exp(-x))
+
+    def mean(v, w):   # v (s, s, k), w (s, s)
+        return (sum(v[y, x] * w[y, x] for y in range(s_) for x in range(s_))
+                / (sum(w[y, x] for y in range(s_) for x in range(s_)) + 1e-3))
+
+    for p in range(p_):
+        a, b = m1[p, ..., 0], m2[p, ..., 0]
+        regions = [a * b, a * (1 - b), b * (1 - a)]
+        w = [r * sig(gates[p, ..., k]) for k, r in enumerate(regions)]
+        fi, f1, f2 = (mean(f[p], wk) for wk in w)
+        d1 = np.array([[np.sum((f[p, y, x] - f1) ** 2) for x in range(s_)] for y in range(s_)])
+        d2 = np.array([[np.sum((f[p, y, x] - f2) ** 2) for x in range(s_)] for y in range(s_)])
+        p1 = sig(d2 - d1)[..., None]
+        want = np.concatenate([fi - f1, fi - f2, (fi - f1) ** 2, (fi - f2) ** 2, fi, f1, f2,
+                               mean(p1, w[0]), mean(p1, regions[0]),
+                               mean(np.stack([d1, d2], -1), w[0])])
+        np.testing.assert_allclose(got[p], want, rtol=1e-5, atol=1e-6)
+    # zero gates weight every cell by 1/2: the region means (the first 7E) are the plain ones
+    # up to the epsilon (sum(w) / 2 + 1e-3 instead of sum(w) + 1e-3)
+    zero = np.asarray(region_comparison(jnp.asarray(f), jnp.asarray(m1), jnp.asarray(m2),
+                                        jnp.zeros((p_, s_, s_, 3))))
+    plain = np.asarray(region_comparison(jnp.asarray(f), jnp.asarray(m1), jnp.asarray(m2)))
+    np.testing.assert_allclose(zero[:, 4 * e_:7 * e_], plain[:, 4 * e_:], rtol=2e-2, atol=2e-3)
+
+
 def test_region_stats_branch_is_ordered(variant):
     model = build_model(variant)
     state, _ = init_state(variant, model)
