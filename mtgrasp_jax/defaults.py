@@ -57,6 +57,8 @@ def paper_config() -> ml_collections.ConfigDict:
     r.hidden = 512
     r.positive_iou = 0.7
     r.negative_iou = 0.3
+    r.positive_top_k = 0            # > 0: each object's k best anchors (IoU >= negative_iou)
+                                    # are positives too (ATSS-style; not in the paper)
     r.batch_per_image = 256
     r.fg_fraction = 0.5
     r.pre_nms_train = 12000

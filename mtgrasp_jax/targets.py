@@ -37,7 +37,7 @@ def _gather_rows(x, idx):
 
 
 def rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou=0.7,
-                         negative_iou=0.3, allowed_border=0.0):
+                         negative_iou=0.3, allowed_border=0.0, positive_top_k=0):
     """RPN anchor labelling before sampling (Faster R-CNN rules), batched.
 
     Args:
@@ -45,12 +45,18 @@ def rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou=0
       gt_boxes: (B, M, 4); gt_valid: (B, M) bool.
       image_size: (B, 2) ``(h, w)`` of the valid image inside the canvas.
       positive_iou, negative_iou: thresholds; allowed_border: pixels an anchor may stick out.
+      positive_top_k: k > 0 also makes positive, for every valid GT, its k inside anchors of
+        highest IoU (all anchors tied with the k-th count) that reach ``negative_iou``; an
+        ATSS-style rule (not in the paper) so that an object whose best anchors stay below
+        ``positive_iou`` (a thin bar between two rows of anchor centres) gets k positives
+        instead of one. 0: the paper's rule only.
     Returns dict:
       inside: (B, A) bool, the anchor lies within ``[-border, w + border] x [-border, h + border]``;
         anchors that cross the boundary are ignored (neither positive nor negative);
       positive: (B, A) bool, inside and (max IoU >= positive_iou, or the anchor attains the
         maximum IoU of some valid GT over the inside anchors; all tied anchors count, as
-        py-faster-rcnn; a GT that overlaps no inside anchor (max IoU 0) creates none);
+        py-faster-rcnn; a GT that overlaps no inside anchor (max IoU 0) creates none; or,
+        with ``positive_top_k``, it is one of a GT's top k);
       negative: (B, A) bool, inside, not positive and max IoU < negative_iou;
       max_iou: (B, A); matched_gt: (B, A) int32 slot of the max-IoU GT (0 when there is none).
     """
@@ -74,6 +80,11 @@ def rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou=0
     best = jnp.any((iou_in == gt_max[:, None, :]) & gt_ok[:, None, :], axis=-1)
 
     positive = inside & ((max_iou >= positive_iou) | best)
+    if positive_top_k:
+        k = min(int(positive_top_k), anchors.shape[0])
+        kth = jax.lax.top_k(jnp.swapaxes(iou_in, 1, 2), k)[0][..., -1]  # (B, M)
+        top = (iou_in >= kth[:, None, :]) & (iou_in >= negative_iou) & gt_valid[:, None, :]
+        positive = positive | (inside & jnp.any(top, axis=-1))
     negative = inside & ~positive & (max_iou < negative_iou)
     return dict(inside=inside, positive=positive, negative=negative, max_iou=max_iou,
                 matched_gt=matched)
@@ -81,7 +92,7 @@ def rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou=0
 
 def rpn_targets(key, anchors, gt_boxes, gt_valid, image_size, positive_iou=0.7,
                 negative_iou=0.3, num_samples=256, positive_fraction=0.5,
-                stds=(1.0, 1.0, 1.0, 1.0), allowed_border=0.0):
+                stds=(1.0, 1.0, 1.0, 1.0), allowed_border=0.0, positive_top_k=0):
     """Sampled RPN classification labels and box regression targets.
 
     Args:
@@ -98,7 +109,7 @@ def rpn_targets(key, anchors, gt_boxes, gt_valid, image_size, positive_iou=0.7,
     anchors = jnp.asarray(anchors, jnp.float32)
     gt_boxes = jnp.asarray(gt_boxes, jnp.float32)
     cand = rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou,
-                                negative_iou, allowed_border)
+                                negative_iou, allowed_border, positive_top_k)
     bsz = gt_boxes.shape[0]
     keys = jax.random.split(key, bsz)
     pos_sel, neg_sel = jax.vmap(sampling.sample_mask, in_axes=(0, 0, 0, None, None))(

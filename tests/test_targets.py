@@ -22,7 +22,7 @@ def _iou(a, b):
     return inter / union if union > 0 else 0.0
 
 
-def _rpn_candidates_loop(anchors, gt, valid, h, w, pos_thr=0.7, neg_thr=0.3):
+def _rpn_candidates_loop(anchors, gt, valid, h, w, pos_thr=0.7, neg_thr=0.3, top_k=0):
     n_a, n_g = len(anchors), len(gt)
     inside = np.array([a[0] >= 0 and a[1] >= 0 and a[2] <= w and a[3] <= h for a in anchors])
     iou = np.zeros((n_a, n_g))
@@ -40,6 +40,14 @@ def _rpn_candidates_loop(anchors, gt, valid, h, w, pos_thr=0.7, neg_thr=0.3):
             continue
         for i in range(n_a):
             if inside[i] and iou[i, j] == best:
+                pos[i] = True
+    for j in range(n_g):   # positive_top_k: the k best inside anchors of each GT (ties kept)
+        if not valid[j] or not top_k:
+            continue
+        ranked = sorted((iou[i, j] for i in range(n_a) if inside[i]), reverse=True)
+        kth = ranked[top_k - 1] if len(ranked) >= top_k else -1.0
+        for i in range(n_a):
+            if inside[i] and iou[i, j] >= kth and iou[i, j] >= neg_thr:
                 pos[i] = True
     neg = inside & ~pos & (max_iou < neg_thr)
     return inside, pos, neg, max_iou
@@ -137,6 +145,44 @@ def test_rpn_candidates_hand_made():
     # anchor 4 (IoU exactly 0.5 with GT0) is the best inside anchor of nothing: ignored
     assert c["max_iou"][0, 4] == np.float32(0.5)
     np.testing.assert_array_equal(c["matched_gt"][0, [0, 1, 5, 7]], [0, 0, 1, 1])
+
+
+def test_rpn_candidates_top_k_hand_made():
+    """positive_top_k = 3: GT0's third anchor (4, IoU 0.5) and GT1's (6, 0.538) become
+    positives; anchor 3 (outside) stays ignored, GT2 (no inside anchor) still makes none."""
+    anchors, gt, valid, size = _rpn_scene()
+    c = jax.tree.map(np.asarray, _jit(targets.rpn_label_candidates, positive_top_k=3)(
+        anchors, gt, valid, size))
+    np.testing.assert_array_equal(np.flatnonzero(c["positive"][0]), [0, 1, 4, 5, 6, 7])
+    np.testing.assert_array_equal(np.flatnonzero(c["negative"][0]), [2])
+    # image 1 (50 px wide) has two inside anchors: both of GT0's, none for GT1
+    np.testing.assert_array_equal(np.flatnonzero(c["positive"][1]), [0, 4])
+    np.testing.assert_array_equal(c["matched_gt"][0, [4, 6]], [0, 1])
+    # k = 1 is the paper's rule (the best anchor of each GT is already positive)
+    one = jax.tree.map(np.asarray, _jit(targets.rpn_label_candidates, positive_top_k=1)(
+        anchors, gt, valid, size))
+    plain = jax.tree.map(np.asarray, _jit(targets.rpn_label_candidates)(anchors, gt, valid, size))
+    np.testing.assert_array_equal(one["positive"], plain["positive"])
+
+
+def test_rpn_candidates_top_k_vs_loop_on_random_boxes():
+    rng = np.random.default_rng(4)
+    anchors = anchor_ops.rpn_anchors(6, 8, stride=16, scales=(2, 4, 8))  # canvas 96 x 128
+    b, m = 3, 5
+    gt = _random_boxes(rng, (b, m), 0, 80, 10, 60)
+    valid = rng.uniform(size=(b, m)) < 0.7
+    size = np.stack([rng.integers(60, 97, b), rng.integers(80, 129, b)], -1).astype(np.int32)
+    for k in (2, 6):
+        c = jax.tree.map(np.asarray, _jit(targets.rpn_label_candidates, positive_top_k=k)(
+            anchors, gt, valid, size))
+        plain = _jit(targets.rpn_label_candidates)(anchors, gt, valid, size)
+        assert c["positive"].sum() > np.asarray(plain["positive"]).sum()
+        for i in range(b):
+            inside, pos, neg, _ = _rpn_candidates_loop(anchors.astype(np.float64),
+                                                       gt[i].astype(np.float64), valid[i],
+                                                       size[i, 0], size[i, 1], top_k=k)
+            np.testing.assert_array_equal(c["positive"][i], pos)
+            np.testing.assert_array_equal(c["negative"][i], neg)
 
 
 def test_rpn_targets_hand_made():
