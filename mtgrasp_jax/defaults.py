@@ -59,6 +59,7 @@ def paper_config() -> ml_collections.ConfigDict:
     r.negative_iou = 0.3
     r.positive_top_k = 0            # > 0: each object's k best anchors (IoU >= negative_iou)
                                     # are positives too (ATSS-style; not in the paper)
+    r.top_k_min_iou = 0.3           # the IoU those must reach (below it: never positive)
     r.batch_per_image = 256
     r.fg_fraction = 0.5
     r.pre_nms_train = 12000

@@ -37,7 +37,8 @@ def _gather_rows(x, idx):
 
 
 def rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou=0.7,
-                         negative_iou=0.3, allowed_border=0.0, positive_top_k=0):
+                         negative_iou=0.3, allowed_border=0.0, positive_top_k=0,
+                         top_k_min_iou=None):
     """RPN anchor labelling before sampling (Faster R-CNN rules), batched.
 
     Args:
@@ -49,7 +50,8 @@ def rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou=0
         highest IoU (all anchors tied with the k-th count) that reach ``negative_iou``; an
         ATSS-style rule (not in the paper) so that an object whose best anchors stay below
         ``positive_iou`` (a thin bar between two rows of anchor centres) gets k positives
-        instead of one. 0: the paper's rule only.
+        instead of one. 0: the paper's rule only. top_k_min_iou: the IoU those anchors must
+        reach instead (None: ``negative_iou``).
     Returns dict:
       inside: (B, A) bool, the anchor lies within ``[-border, w + border] x [-border, h + border]``;
         anchors that cross the boundary are ignored (neither positive nor negative);
@@ -83,7 +85,8 @@ def rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou=0
     if positive_top_k:
         k = min(int(positive_top_k), anchors.shape[0])
         kth = jax.lax.top_k(jnp.swapaxes(iou_in, 1, 2), k)[0][..., -1]  # (B, M)
-        top = (iou_in >= kth[:, None, :]) & (iou_in >= negative_iou) & gt_valid[:, None, :]
+        floor = negative_iou if top_k_min_iou is None else top_k_min_iou
+        top = (iou_in >= kth[:, None, :]) & (iou_in >= floor) & gt_valid[:, None, :]
         positive = positive | (inside & jnp.any(top, axis=-1))
     negative = inside & ~positive & (max_iou < negative_iou)
     return dict(inside=inside, positive=positive, negative=negative, max_iou=max_iou,
@@ -92,7 +95,8 @@ def rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou=0
 
 def rpn_targets(key, anchors, gt_boxes, gt_valid, image_size, positive_iou=0.7,
                 negative_iou=0.3, num_samples=256, positive_fraction=0.5,
-                stds=(1.0, 1.0, 1.0, 1.0), allowed_border=0.0, positive_top_k=0):
+                stds=(1.0, 1.0, 1.0, 1.0), allowed_border=0.0, positive_top_k=0,
+                top_k_min_iou=None):
     """Sampled RPN classification labels and box regression targets.
 
     Args:
@@ -109,7 +113,7 @@ def rpn_targets(key, anchors, gt_boxes, gt_valid, image_size, positive_iou=0.7,
     anchors = jnp.asarray(anchors, jnp.float32)
     gt_boxes = jnp.asarray(gt_boxes, jnp.float32)
     cand = rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou,
-                                negative_iou, allowed_border, positive_top_k)
+                                negative_iou, allowed_border, positive_top_k, top_k_min_iou)
     bsz = gt_boxes.shape[0]
     keys = jax.random.split(key, bsz)
     pos_sel, neg_sel = jax.vmap(sampling.sample_mask, in_axes=(0, 0, 0, None, None))(

@@ -158,6 +158,10 @@ def test_rpn_candidates_top_k_hand_made():
     # image 1 (50 px wide) has two inside anchors: both of GT0's, none for GT1
     np.testing.assert_array_equal(np.flatnonzero(c["positive"][1]), [0, 4])
     np.testing.assert_array_equal(c["matched_gt"][0, [4, 6]], [0, 1])
+    # top_k_min_iou 0.52: anchor 4 (IoU 0.5) is left out, anchor 6 (0.538) stays
+    floor = jax.tree.map(np.asarray, _jit(targets.rpn_label_candidates, positive_top_k=3,
+                                          top_k_min_iou=0.52)(anchors, gt, valid, size))
+    np.testing.assert_array_equal(np.flatnonzero(floor["positive"][0]), [0, 1, 5, 6, 7])
     # k = 1 is the paper's rule (the best anchor of each GT is already positive)
     one = jax.tree.map(np.asarray, _jit(targets.rpn_label_candidates, positive_top_k=1)(
         anchors, gt, valid, size))
