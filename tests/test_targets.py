@@ -169,13 +169,20 @@ def test_rpn_candidates_top_k_hand_made():
     np.testing.assert_array_equal(one["positive"], plain["positive"])
 
 
-def test_rpn_candidates_top_k_vs_loop_on_random_boxes():
-    rng = np.random.default_rng(4)
+def _random_rpn_scene(seed, b=3, m=5):
+    """Random GT boxes on a 96 x 128 canvas: anchors (A, 4), gt (b, m, 4), valid (b, m),
+    image sizes (b, 2)."""
+    rng = np.random.default_rng(seed)
     anchors = anchor_ops.rpn_anchors(6, 8, stride=16, scales=(2, 4, 8))  # canvas 96 x 128
-    b, m = 3, 5
     gt = _random_boxes(rng, (b, m), 0, 80, 10, 60)
     valid = rng.uniform(size=(b, m)) < 0.7
     size = np.stack([rng.integers(60, 97, b), rng.integers(80, 129, b)], -1).astype(np.int32)
+    return anchors, gt, valid, size
+
+
+def test_rpn_candidates_top_k_vs_loop_on_random_boxes():
+    anchors, gt, valid, size = _random_rpn_scene(4)
+    b = len(gt)
     for k in (2, 6):
         c = jax.tree.map(np.asarray, _jit(targets.rpn_label_candidates, positive_top_k=k)(
             anchors, gt, valid, size))
@@ -202,13 +209,9 @@ def test_rpn_targets_hand_made():
 
 
 def test_rpn_candidates_vs_loop_and_sampling_counts():
-    rng = np.random.default_rng(0)
-    anchors = anchor_ops.rpn_anchors(6, 8, stride=16, scales=(2, 4, 8))  # canvas 96 x 128
-    b, m = 3, 5
-    gt = _random_boxes(rng, (b, m), 0, 80, 10, 60)
-    valid = rng.uniform(size=(b, m)) < 0.7
+    anchors, gt, valid, size = _random_rpn_scene(0)
+    b = len(gt)
     valid[2] = False  # an image without objects
-    size = np.stack([rng.integers(60, 97, b), rng.integers(80, 129, b)], -1).astype(np.int32)
     fn = jax.jit(functools.partial(targets.rpn_targets, num_samples=32, positive_fraction=0.5))
     t = jax.tree.map(np.asarray, fn(jax.random.key(1), anchors, gt, valid, size))
     for i in range(b):
