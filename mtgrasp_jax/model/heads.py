@@ -79,8 +79,8 @@ class PairPixelBranch(nn.Module):
     59% held-out direction accuracy from 6420 training pairs). A box region is mostly table
     and other objects; the gates let the means leave those out (this branch alone, trained on
     the 30482 true-box pairs of the synthetic training split: 73.2% of the test split's
-    on-top directions plain, 78.7% with the exp-weighted form of the gates and the cell
-    comparison; see README "Results").
+    on-top directions plain, 77.9% with these gates and the cell comparison; see README
+    "Architecture").
     """
 
     widths: Sequence[int] = (16, 32)

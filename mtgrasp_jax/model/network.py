@@ -135,15 +135,16 @@ class MultiTaskNet(nn.Module):
             self.rel_mlp_o1 = RoIMLP(dims=dims)
             self.rel_mlp_o2 = RoIMLP(dims=dims)
             self.rel_mlp_union = RoIMLP(dims=dims)
+        gated = bool(c.relation.get("gated_regions", False))
         if c.relation.get("pixel_size", 0):
             self.rel_pixels = PairPixelBranch(widths=tuple(c.relation.pixel_widths),
                                               embed=c.relation.pixel_embed,
                                               dims=tuple(c.relation.pixel_dims),
-                                              gated=bool(c.relation.get("gated_regions", False)))
+                                              gated=gated)
         if c.relation.get("region_stats", False):
             self.rel_region = RegionStatsBranch(embed=c.relation.region_embed,
                                                 dims=tuple(c.relation.region_dims),
-                                                gated=bool(c.relation.get("gated_regions", False)))
+                                                gated=gated)
         if c.relation.get("box_masks", False) and rel_head == "conv5":
             # 1x1 conv, zero-initialised: the net starts as the plain OP2L union branch.
             self.rel_mask_proj = nn.Conv(backbone_channels(bb)[0], (1, 1),
