@@ -106,6 +106,14 @@ def paper_config() -> ml_collections.ConfigDict:
                                     # cell-by-cell overlap comparison (heads.region_comparison)
     rel.online_after_steps = 2500   # from this step on, also train on pairs of own detections
     rel.score_threshold = 0.5
+    m.dedup = dd = ml_collections.ConfigDict()  # learned duplicate suppression (model/dedup.py;
+    dd.enabled = False              # not in the paper): rescores cross-class duplicates
+    dd.max_detections = 10          # K: pairs among the first K detections (by score)
+    dd.score_threshold = 0.3        # of both detections of a pair
+    dd.obj_dim = 256
+    dd.dims = (256,)
+    dd.match_iou = 0.5              # training labels: the evaluation's matching
+    dd.label_iou = 0.3              # j's best GT (any class) must reach this to be i's duplicate
     m.test = t = ml_collections.ConfigDict()
     t.nms_iou = 0.3
     t.score_threshold = 0.01
@@ -115,6 +123,7 @@ def paper_config() -> ml_collections.ConfigDict:
     c.loss = lo = ml_collections.ConfigDict()
     lo.grasp_weight = 1.0           # lambda
     lo.relation_weight = 1.0        # beta
+    lo.dedup_weight = 1.0           # model.dedup's loss (online phase only)
     lo.rpn_box_beta = 1.0 / 9.0     # smooth-L1 beta (sigma 3), as Faster R-CNN's RPN
     lo.rcnn_box_beta = 1.0
 

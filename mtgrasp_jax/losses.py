@@ -162,3 +162,10 @@ def relation_loss(logits, labels, pair_valid):
     """
     ce = _ce(logits, labels)
     return _safe_div(jnp.sum(jnp.where(pair_valid, ce, 0.0)), jnp.sum(pair_valid))
+
+
+def duplicate_loss(logits, labels, pair_valid):
+    """``model.dedup``: mean binary cross-entropy over the valid detection pairs (0 when there
+    are none). logits (B, K, K); labels, pair_valid (B, K, K) bool."""
+    ce = _bce(logits, labels.astype(jnp.float32))
+    return _safe_div(jnp.sum(jnp.where(pair_valid, ce, 0.0)), jnp.sum(pair_valid))

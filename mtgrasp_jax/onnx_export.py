@@ -35,6 +35,9 @@ writes into FOLDER (each file atomically, ``metadata.json`` last):
   (``MultiTaskNet.pair_pixel_vectors``). With ``relation.region_stats`` the raw ``pooled_unions``
   and ``union_masks`` also go through ``heads.RegionStatsBranch`` (1x1 embedding, the same region
   means, an MLP), concatenated between the union branch's vector and the pixel branch's.
+* ``dedup_head.onnx`` (only with ``model.dedup``): ``pooled_detections`` (K, g, g, C4),
+  ``pair_geometry`` (P, G), ``first``, ``second`` (P,) int64 -> ``duplicate_logits`` (P,):
+  ``model.dedup.DuplicateHead`` (step 4b).
 * ``metadata.json``: class names, canvas, resize rule, anchor / RoI / decode / NMS parameters,
   thresholds, relation ids, the RoI / relation head kinds (``roi.head``, ``relation.head``,
   ``relation.box_masks``, ``relation.region_stats``, ``relation.gated_regions``), the pixel branch
@@ -82,6 +85,15 @@ NumPy-importable from this package unless marked JAX; ``metadata.json`` holds ev
    as above; class-wise NMS (``test.nms_iou``, classes >= 1, score > ``test.score_threshold``,
    the ``test.max_detections`` best over all classes: ``ops.nms.class_wise_nms`` semantics;
    e.g. ``torchvision.ops.batched_nms`` with the class as the group).
+   4b. With ``model.dedup`` (``metadata.json`` ``dedup.enabled``): take the first K =
+   ``dedup.max_detections`` detections, candidates those with score >
+   ``dedup.score_threshold``; RoIAlign their boxes (step 3's settings) -> ``pooled_detections``
+   (K, g, g, C4); ``geo = mtgrasp_jax.model.dedup.pair_geometry(boxes[None], scores[None],
+   classes[None], num_classes, xp=np)[0]`` (NumPy; ``num_classes`` with the background);
+   for the candidate pairs i < j, ``first = i``, ``second = j``, ``pair_geometry =
+   geo[i, j]``; run ``dedup_head``; each candidate j's score becomes ``s_j * (1 - max_i
+   sigmoid(logit(i, j)))`` (``model.dedup.rescore``), and all detections are re-sorted by
+   score (a stable sort) before steps 5 and 6.
 5. Grasps of each detection, from the grasp outputs of the proposal it came from (anchors
    of that proposal, not of the refined box): ``grasps =
    mtgrasp_jax.geometry.grasps.decode(grasp_deltas, mtgrasp_jax.ops.anchors.grasp_anchors(
@@ -662,17 +674,63 @@ def build_relation_head(model, variables):
             + ", concat, MLP.")
 
 
+def build_dedup_head(model, variables):
+    """``dedup_head.onnx`` (``model.dedup`` only): ``pooled_detections`` (K, g, g, C4),
+    ``pair_geometry`` (P, G) float32 (``model.dedup.pair_geometry`` rows of the pairs),
+    ``first``, ``second`` (P,) int64 -> ``duplicate_logits`` (P,): ``model.dedup.DuplicateHead``
+    with its per-detection Dense run once per detection and gathered by ``first`` /
+    ``second``."""
+    from onnx import TensorProto
+
+    from mtgrasp_jax.model.dedup import NUM_GEOMETRY
+
+    m = _bound(model, variables)
+    params, _ = _split_vars(variables)
+    p = params["dedup_head"]
+    gs = int(model.cfg.roi.pool_size)
+    c4, _ = _c4_c5(model)
+    geo = NUM_GEOMETRY + 2 * model.num_classes
+    g = _Graph("dedup_head")
+    x = g.op("Reshape", ["pooled_detections", g.ints([-1, gs * gs * c4], "dedup/flat_shape")],
+             "dedup/flat")
+    v = g.op("Relu", [_dense(g, x, p["obj"], "dedup/obj")], "dedup/obj_relu")
+    vi = g.op("Gather", [v, "first"], "dedup/first", axis=0)
+    vj = g.op("Gather", [v, "second"], "dedup/second", axis=0)
+    z = g.op("Concat", [vi, vj, "pair_geometry"], "dedup/concat", axis=1)
+    for i in range(len(m.dedup_head.dims)):
+        z = g.op("Relu", [_dense(g, z, p[f"fc{i}"], f"dedup/fc{i}")], f"dedup/relu{i}")
+    logit = _dense(g, z, p["out"], "dedup/out")
+    out = g.op("Reshape", [logit, g.ints([-1], "dedup/out_shape")], "duplicate_logits")
+    inputs = [_value_info("pooled_detections", ["K", gs, gs, c4]),
+              _value_info("pair_geometry", ["P", geo]),
+              _value_info("first", ["P"], TensorProto.INT64),
+              _value_info("second", ["P"], TensorProto.INT64)]
+    return g.model(inputs, [_value_info(out, ["P"])],
+                   doc="model.dedup: per-detection Dense + ReLU, gathered per pair, concat with "
+                       "the pair geometry, MLP -> a logit of 'second duplicates first'.")
+
+
 _BUILDERS = {"backbone_rpn": build_backbone_rpn, "object_grasp_heads": build_object_grasp_heads,
              "relation_head": build_relation_head}
 
 
+def model_names(model) -> tuple[str, ...]:
+    """The graphs exported for ``model``: ``MODEL_NAMES``, + ``dedup_head`` with
+    ``model.dedup``."""
+    from mtgrasp_jax.model.network import dedup_config
+
+    return MODEL_NAMES + (("dedup_head",) if dedup_config(model.cfg) is not None else ())
+
+
 def build_models(model, variables, check: bool = True) -> dict:
-    """The three ``onnx.ModelProto`` (see the module docstring), validated by onnx.checker."""
+    """The ``onnx.ModelProto`` of :func:`model_names` (see the module docstring), validated by
+    onnx.checker."""
     import onnx
 
+    builders = dict(_BUILDERS, dedup_head=build_dedup_head)
     out = {}
-    for name, build in _BUILDERS.items():
-        proto = build(model, variables)
+    for name in model_names(model):
+        proto = builders[name](model, variables)
         if check:
             onnx.checker.check_model(proto, full_check=True)
         out[name] = proto
@@ -729,9 +787,18 @@ def jax_reference(model, variables, name: str, feeds: dict) -> dict:
             fu = jnp.concatenate([fu, m.rel_pixels(pair_pixels)], axis=-1)
         return dict(relation_logits=m.relation_head(f1, f2, fu))
 
+    def dedup(m, pooled_detections, pair_geometry, first, second):
+        # DuplicateHead on (1, K, K, G) with the P pairs' rows in place, read back per pair.
+        k = pooled_detections.shape[0]
+        geo = jnp.zeros((1, k, k, pair_geometry.shape[-1])).at[0, first, second].set(
+            pair_geometry)
+        logits = m.dedup_head(pooled_detections[None], geo)
+        return dict(duplicate_logits=logits[0, first, second])
+
     fns = {"backbone_rpn": (backbone_rpn, ("image",)),
            "object_grasp_heads": (heads, heads_input_names(model)),
-           "relation_head": (relation, relation_input_names(model))}
+           "relation_head": (relation, relation_input_names(model)),
+           "dedup_head": (dedup, ("pooled_detections", "pair_geometry", "first", "second"))}
     fn, names = fns[name]
     kwargs = {k: jnp.asarray(feeds[k]) for k in names}  # by name: the optional inputs vary
     out = jax.jit(lambda v, kw: model.apply(v, method=fn, **kw))(variables, kwargs)
@@ -766,6 +833,16 @@ def random_feeds(model, name: str, rng: np.random.Generator, r: int = 3, d: int 
         return {"image": rng.uniform(0, 255, (1, hc, wc, 3)).astype(np.float32)}
     if name == "object_grasp_heads":
         return {k: pooled(r) for k in heads_input_names(model)}
+    if name == "dedup_head":  # the pairs i < j of d detections, their real geometry
+        from mtgrasp_jax.model.dedup import pair_geometry
+
+        first, second = np.triu_indices(d, 1)
+        xy = rng.uniform(0, 60, (1, d, 2))
+        boxes = np.concatenate([xy, xy + rng.uniform(10, 50, (1, d, 2))], -1)
+        geo = pair_geometry(boxes, rng.uniform(0.3, 1, (1, d)),
+                            rng.integers(1, model.num_classes, (1, d)), model.num_classes, xp=np)
+        return {"pooled_detections": pooled(d), "pair_geometry": geo[0, first, second],
+                "first": first.astype(np.int64), "second": second.astype(np.int64)}
     first, second = ordered_pairs(d)
     feeds = {"pooled_objects": pooled(d), "pooled_unions": pooled(len(first)),
              "first": first.astype(np.int64), "second": second.astype(np.int64)}
@@ -875,6 +952,7 @@ def metadata(config, model, protos: dict, class_names) -> dict:
                      "pixel_dims": list(c.relation.get("pixel_dims", ())),
                      "pixel_roi_align": {"spatial_scale": 1.0, "sampling_ratio": 2,
                                          "aligned": True}},
+        "dedup": _dedup_metadata(c),
         "relation_ids": {name: i for i, name in enumerate(RELATION_NAMES)},
         "models": {name: {"file": f"{name}.onnx", "inputs": _io_spec(p.graph.input),
                           "outputs": _io_spec(p.graph.output)}
@@ -882,9 +960,22 @@ def metadata(config, model, protos: dict, class_names) -> dict:
     }
 
 
+def _dedup_metadata(c) -> dict:
+    """``metadata.json`` ``dedup``: off, or what step 4b of the recipe needs."""
+    from mtgrasp_jax.model.dedup import NUM_GEOMETRY
+    from mtgrasp_jax.model.network import dedup_config
+
+    dd = dedup_config(c)
+    if dd is None:
+        return {"enabled": False}
+    return {"enabled": True, "max_detections": int(dd.max_detections),
+            "score_threshold": float(dd.score_threshold), "num_geometry": NUM_GEOMETRY}
+
+
 def export_onnx(config, model, variables, out, extra: dict | None = None,
                 class_names=None, verify: bool = False) -> dict:
-    """Build, check and write the three graphs and ``metadata.json`` into folder ``out``.
+    """Build, check and write the graphs (:func:`model_names`) and ``metadata.json`` into
+    folder ``out``.
 
     ``verify``: first run onnxruntime against JAX on random inputs
     (:func:`compare_with_onnxruntime`) and store the differences in the metadata under
@@ -933,7 +1024,7 @@ def main(argv=None) -> int:
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    size = sum((Path(a.out) / f"{n}.onnx").stat().st_size for n in MODEL_NAMES) / 2**20
+    size = sum((Path(a.out) / f"{n}.onnx").stat().st_size for n in meta["models"]) / 2**20
     print(f"exported {a.ckpt} -> {a.out} ({size:.1f} MiB, {meta['export_seconds']:.1f}s, "
           f"opset {OPSET})")
     for name, diffs in meta.get("max_relative_difference", {}).items():

@@ -30,6 +30,7 @@ from mtgrasp_jax import targets as tgt
 from mtgrasp_jax.geometry import boxes as box_ops
 from mtgrasp_jax.geometry import grasps as grasp_ops
 from mtgrasp_jax.labels import combine_directions
+from mtgrasp_jax.model.dedup import DuplicateHead, candidate_pairs, pair_geometry, rescore
 from mtgrasp_jax.model.heads import (
     GraspHead,
     ObjectHead,
@@ -87,6 +88,13 @@ def roi_head_kind(section) -> str:
     if kind not in ROI_HEADS:
         raise ValueError(f"head must be one of {ROI_HEADS}, got {kind!r}")
     return kind
+
+
+def dedup_config(model_cfg):
+    """The ``model.dedup`` section when the learned duplicate suppression is on, else None
+    (also for configs saved before the option existed)."""
+    d = model_cfg.get("dedup", None)
+    return d if d is not None and d.get("enabled", False) else None
 
 
 def backbone_channels(backbone_cfg) -> tuple[int, int]:
@@ -154,6 +162,9 @@ class MultiTaskNet(nn.Module):
         self.object_head = ObjectHead(self.num_classes)
         self.grasp_head = GraspHead(k=c.grasp.k, width=c.grasp.head_width, dtype=dtype)
         self.relation_head = RelationHead(hidden=tuple(c.relation.hidden))
+        dd = dedup_config(c)
+        if dd is not None:
+            self.dedup_head = DuplicateHead(obj_dim=dd.obj_dim, dims=tuple(dd.dims))
 
     # ------------------------------------------------------------------ shared pieces
     def anchors(self) -> np.ndarray:
@@ -316,6 +327,25 @@ class MultiTaskNet(nn.Module):
                        box_ops.box_coverage_grid(boxes_2, union, g, xp=jnp)], axis=-1)
         return jax.lax.stop_gradient(m.reshape((-1, g, g, 2)))
 
+    def dedup_outputs(self, features, boxes, classes, scores, valid):
+        """``model.dedup`` on the first K detections (``model/dedup.py``).
+
+        boxes (B, N, 4) canvas pixels, classes, scores, valid (B, N), by score ->
+        logits (B, K, K) of "j duplicates i" and pair_valid (B, K, K) (i < j, both valid with
+        score > ``dedup.score_threshold``). The C4 features reach the head without gradient:
+        its loss does not train the backbone.
+        """
+        dd = self.cfg.dedup
+        k = min(int(dd.max_detections), boxes.shape[1])
+        b = boxes.shape[0]
+        kb = jax.lax.stop_gradient(boxes[:, :k])
+        ks = jax.lax.stop_gradient(scores[:, :k])
+        kv = valid[:, :k] & (ks > dd.score_threshold)
+        pooled = self.pool(jax.lax.stop_gradient(features), kb)
+        geo = pair_geometry(kb, ks, classes[:, :k], self.num_classes)
+        logits = self.dedup_head(pooled.reshape((b, k) + pooled.shape[1:]), geo)
+        return logits, candidate_pairs(kv)
+
     def grasp_rois(self, rois):
         """Oriented anchors of the RoIs (B, F, 4) -> (B, F, g*g*k, 5)."""
         g = self.cfg.grasp
@@ -386,7 +416,30 @@ class MultiTaskNet(nn.Module):
             out["rel_logits_online"] = logits2
             out["rel_labels_online"] = labels[:, pi, pj]
             out["rel_valid_online"] = valid2 & valid[:, pi, pj]
+        # The duplicate head trains in the online phase; it runs at init to create its weights.
+        if dedup_config(c) is not None and (online_relations or self.is_initializing()):
+            out.update(self._dedup_train_outputs(feats, props, prop_valid, batch))
         return out
+
+    def _dedup_train_outputs(self, feats, props, prop_valid, batch):
+        """``model.dedup`` on this step's test-time detections: the first
+        ``rpn.post_nms_test`` proposals through the object head (and ``test.refine_boxes``),
+        class-wise NMS, all without gradient; labels from ``targets.duplicate_targets``."""
+        c = self.cfg
+        dd = c.dedup
+        n = min(int(c.rpn.post_nms_test), props.shape[1])
+        f = jax.lax.stop_gradient(feats)
+        boxes, classes, scores, valid, _, _, _ = self.test_detections(
+            f, props[:, :n], prop_valid[:, :n], batch["image_size"], int(dd.max_detections),
+            float(dd.score_threshold))
+        boxes, scores = jax.lax.stop_gradient(boxes), jax.lax.stop_gradient(scores)
+        logits, pair_valid = self.dedup_outputs(f, boxes, classes, scores, valid)
+        k = logits.shape[1]
+        labels, _ = tgt.duplicate_targets(
+            boxes[:, :k], classes[:, :k], valid[:, :k] & (scores[:, :k] > dd.score_threshold),
+            batch["boxes"], batch["classes"], batch["object_valid"],
+            match_iou=dd.match_iou, label_iou=dd.label_iou)
+        return dict(dedup_logits=logits, dedup_labels=labels, dedup_valid=pair_valid)
 
     # ------------------------------------------------------------------ inference
     def _class_boxes(self, rois, box_deltas, image_size):
@@ -432,13 +485,31 @@ class MultiTaskNet(nn.Module):
         mean = 0.5 * (probs + jax.nn.softmax(logits2, axis=-1))
         return boxes, pooled, jnp.log(jnp.maximum(mean, 1e-30)), deltas2
 
+    def test_detections(self, feats, props, prop_valid, image_size, max_output,
+                        score_threshold):
+        """The object head on the proposals (B, R, 4) (and its second pass with
+        ``test.refine_boxes``), then class-wise NMS.
+
+        Returns boxes (B, D, 4), classes, scores, valid, keep_idx (B, D) (``_detections``),
+        and the rois (B, R, 4) and pooled features (B, R, g, g, C4) the detections came from.
+        """
+        pooled, cls_logits, box_deltas = self.object_outputs(feats, props)
+        if self.cfg.test.get("refine_boxes", False):
+            props, pooled, cls_logits, box_deltas = self._refine(
+                feats, props, cls_logits, box_deltas, image_size)
+        det = self._detections(props, prop_valid, cls_logits, box_deltas, image_size,
+                               max_output, score_threshold)
+        return (*det, props, pooled)
+
     def predict(self, images, image_size):
         """Inference on a fixed canvas.
 
         images (B, Hc, Wc, 3) RGB 0..255; image_size (B, 2) int32 valid (h, w) in the canvas.
         Returns a dict (canvas pixels):
           boxes (B, N, 4), classes (B, N) int32, scores (B, N), valid (B, N) bool: up to
-            N = test.max_detections detections after class-wise NMS, by score;
+            N = test.max_detections detections after class-wise NMS, by score (with
+            ``model.dedup`` the first ``dedup.max_detections`` rescored, ``dedup.rescore``,
+            and all re-sorted);
           grasps (B, N, T, 5), grasp_scores (B, N, T): each detection's top-T (grasp.top_n)
             candidates from its RoI, by graspable probability;
           relations (B, D, D, 3): probabilities for ordered pairs of the first D =
@@ -450,16 +521,18 @@ class MultiTaskNet(nn.Module):
         rpn_logits, rpn_deltas = self.rpn(feats)
         props, prop_valid = self.propose(rpn_logits, rpn_deltas, image_size,
                                          c.rpn.pre_nms_test, c.rpn.post_nms_test)
-        pooled, cls_logits, box_deltas = self.object_outputs(feats, props)
-        if c.test.get("refine_boxes", False):
-            props, pooled, cls_logits, box_deltas = self._refine(
-                feats, props, cls_logits, box_deltas, image_size)
-        boxes, classes, scores, valid, idx = self._detections(
-            props, prop_valid, cls_logits, box_deltas, image_size, c.test.max_detections,
+        boxes, classes, scores, valid, idx, props, pooled = self.test_detections(
+            feats, props, prop_valid, image_size, c.test.max_detections,
             c.test.score_threshold)
 
         b = images.shape[0]
         bi = jnp.arange(b)[:, None]
+        if dedup_config(c) is not None:
+            logits, pair_valid = self.dedup_outputs(feats, boxes, classes, scores, valid)
+            scores, order = rescore(scores, valid, jax.nn.sigmoid(logits), pair_valid)
+            boxes, classes, scores, valid, idx = (
+                boxes[bi, order], classes[bi, order], scores[bi, order], valid[bi, order],
+                idx[bi, order])
         det_rois = props[bi, idx]
         g_deltas, g_logits = self.grasp_outputs(pooled[bi, idx])
         g_boxes = grasp_ops.decode(g_deltas, self.grasp_rois(det_rois), c.grasp.k,

@@ -134,7 +134,8 @@ def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
             step += 1
             n_log += 1
             host = {k: float(v) for k, v in jax.device_get(metrics).items()}
-            bad = [k for k in ("loss", *LOSS_TERMS) if not math.isfinite(host[k])]
+            bad = [k for k in ("loss", *LOSS_TERMS, "dedup")
+                   if k in host and not math.isfinite(host[k])]
             if bad:
                 raise NonFiniteLossError(
                     f"non-finite loss at step {step}: {', '.join(f'{k}={host[k]}' for k in bad)}; "
@@ -151,7 +152,9 @@ def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
                      f"(rpn {host['rpn_cls'] + host['rpn_box']:.3f} "
                      f"rcnn {host['rcnn_cls'] + host['rcnn_box']:.3f} "
                      f"grasp {host['grasp_cls'] + host['grasp_reg']:.3f} "
-                     f"rel {host['relation']:.3f}) | {rate:.2f} steps/s | "
+                     f"rel {host['relation']:.3f}"
+                     + (f" dedup {host['dedup']:.3f}" if "dedup" in host else "")
+                     + f") | {rate:.2f} steps/s | "
                      f"ETA {_fmt_time((tc.num_steps - step) / max(rate, 1e-9))}")
             if crash_after_step is not None and step >= crash_after_step:
                 raise RuntimeError(f"simulated crash after step {step}")

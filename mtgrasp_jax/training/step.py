@@ -113,6 +113,10 @@ def compute_losses(out, config) -> tuple[jax.Array, dict]:
                  grasp_cls=grasp_cls, grasp_reg=grasp_reg, relation=relation)
     total = (rpn_cls + rpn_box + rcnn_cls + rcnn_box
              + lc.grasp_weight * (grasp_cls + grasp_reg) + lc.relation_weight * relation)
+    if "dedup_logits" in out:  # model.dedup, online phase
+        terms["dedup"] = losses.duplicate_loss(out["dedup_logits"], out["dedup_labels"],
+                                               out["dedup_valid"])
+        total = total + lc.get("dedup_weight", 1.0) * terms["dedup"]
     return total, terms
 
 

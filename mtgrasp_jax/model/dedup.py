@@ -1,0 +1,118 @@
+"""Learned duplicate suppression (``model.dedup``; not in the paper, off by default).
+
+After class-wise NMS two detections of DIFFERENT classes can sit on one object (a "bar" on
+an L-shape's arm, an "ellipse" on a disc): NMS never compares them, and class-agnostic NMS
+would also remove stacked objects, whose boxes overlap as much. This head looks at ordered
+pairs (i, j) of the first K detections (by score, i before j) and says whether j is a
+duplicate of i: j is not an object of its own but lies on the object that i found.
+
+* :func:`pair_geometry` -> (B, K, K, 10 + 2 C) features of each ordered pair, from canvas
+  boxes, scores and classes;
+* :class:`DuplicateHead`: each detection's RoIAligned C4 features (B, K, g, g, C4) -> Dense
+  (``obj_dim``) + ReLU; per pair [v_i, v_j, geometry] -> Dense + ReLU per ``dims`` -> a logit
+  (B, K, K);
+* :func:`rescore`: s_j <- s_j * (1 - max_i p(i, j)) over the valid pairs i < j, then the
+  detections are re-sorted by the new scores.
+
+Training labels (``targets.duplicate_targets``) come from the network's own test-time
+detections during the online phase (``relation.online_after_steps``): (i, j) is a duplicate
+pair when i is a true positive under the evaluation's matching, j is not, and j's
+highest-IoU ground-truth box (any class, IoU > ``dedup.label_iou``) is the one i matched.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+NUM_GEOMETRY = 10  # pair_geometry's features besides the two class one-hots
+
+
+def pair_geometry(boxes, scores, classes, num_classes: int, xp=jnp):
+    """Features of every ordered pair (i, j) of K detections.
+
+    boxes (B, K, 4) x1y1x2y2 canvas pixels; scores (B, K); classes (B, K) int (0..C-1,
+    C = ``num_classes`` with background) -> (B, K, K, 10 + 2 C) float32: IoU(i, j),
+    intersection / area(i), intersection / area(j), (cx_j - cx_i) / w_i, (cy_j - cy_i) / h_i,
+    log(w_j / w_i), log(h_j / h_i), s_i, s_j, [c_i == c_j], one-hot(c_i), one-hot(c_j).
+    Sides are floored at 1 px. ``xp=np`` computes it without JAX (e.g. for an exported head).
+    """
+    b = xp.asarray(boxes, xp.float32)
+    w = xp.maximum(b[..., 2] - b[..., 0], 1.0)
+    h = xp.maximum(b[..., 3] - b[..., 1], 1.0)
+    cx = 0.5 * (b[..., 0] + b[..., 2])
+    cy = 0.5 * (b[..., 1] + b[..., 3])
+    area = w * h
+    iw = xp.maximum(xp.minimum(b[:, :, None, 2], b[:, None, :, 2])
+                    - xp.maximum(b[:, :, None, 0], b[:, None, :, 0]), 0.0)
+    ih = xp.maximum(xp.minimum(b[:, :, None, 3], b[:, None, :, 3])
+                    - xp.maximum(b[:, :, None, 1], b[:, None, :, 1]), 0.0)
+    inter = iw * ih
+    ai, aj = area[:, :, None], area[:, None, :]
+    s = xp.asarray(scores, xp.float32)
+    n, k = b.shape[:2]
+    c = xp.asarray(classes).astype(xp.int32)
+    onehot = xp.eye(num_classes, dtype=xp.float32)[c]  # (B, K, C)
+    pair = (n, k, k)
+    feats = [
+        inter / (ai + aj - inter),
+        inter / ai,
+        inter / aj,
+        (cx[:, None, :] - cx[:, :, None]) / w[:, :, None],
+        (cy[:, None, :] - cy[:, :, None]) / h[:, :, None],
+        xp.log(w[:, None, :] / w[:, :, None]),
+        xp.log(h[:, None, :] / h[:, :, None]),
+        xp.broadcast_to(s[:, :, None], pair),
+        xp.broadcast_to(s[:, None, :], pair),
+        (c[:, :, None] == c[:, None, :]).astype(xp.float32),
+    ]
+    geo = xp.stack(feats, axis=-1)
+    oi = xp.broadcast_to(onehot[:, :, None, :], pair + (num_classes,))
+    oj = xp.broadcast_to(onehot[:, None, :, :], pair + (num_classes,))
+    return xp.concatenate([geo, oi, oj], axis=-1).astype(xp.float32)
+
+
+class DuplicateHead(nn.Module):
+    """(B, K, g, g, C4) pooled detections and (B, K, K, G) ``pair_geometry`` -> (B, K, K)
+    logits of "j is a duplicate of i" (the module docstring)."""
+
+    obj_dim: int = 256
+    dims: Sequence[int] = (256,)
+
+    @nn.compact
+    def __call__(self, pooled, geometry):
+        bsz, k = pooled.shape[:2]
+        he = nn.initializers.he_normal()
+        v = pooled.astype(jnp.float32).reshape(bsz, k, -1)
+        v = nn.relu(nn.Dense(self.obj_dim, kernel_init=he, name="obj")(v))
+        vi = jnp.broadcast_to(v[:, :, None, :], (bsz, k, k, self.obj_dim))
+        vj = jnp.broadcast_to(v[:, None, :, :], (bsz, k, k, self.obj_dim))
+        z = jnp.concatenate([vi, vj, geometry.astype(jnp.float32)], axis=-1)
+        for i, d in enumerate(self.dims):
+            z = nn.relu(nn.Dense(d, kernel_init=he, name=f"fc{i}")(z))
+        return nn.Dense(1, name="out")(z)[..., 0]
+
+
+def candidate_pairs(valid):
+    """valid (B, K) bool -> (B, K, K) bool: the ordered pairs (i, j), i < j, both valid."""
+    k = valid.shape[1]
+    upper = jnp.triu(jnp.ones((k, k), bool), 1)
+    return upper[None] & valid[:, :, None] & valid[:, None, :]
+
+
+def rescore(scores, valid, dup_prob, pair_valid):
+    """Lower each detection's score by its likeliest duplicate relation, then re-sort.
+
+    scores (B, N), valid (B, N) bool: detections by score; dup_prob (B, K, K), pair_valid
+    (B, K, K) for the first K <= N of them (:func:`candidate_pairs`). Returns new scores
+    (B, N) (s_j * (1 - max_i p(i, j)) over the valid pairs, the others unchanged) and order
+    (B, N) int32: the permutation that sorts them (valid first, by new score; stable).
+    """
+    k = dup_prob.shape[1]
+    worst = jnp.max(jnp.where(pair_valid, dup_prob, 0.0), axis=1)  # (B, K): over i
+    new = jnp.concatenate([scores[:, :k] * (1.0 - worst), scores[:, k:]], axis=1)
+    key = jnp.where(valid, new, -1.0)
+    order = jnp.argsort(-key, axis=1, stable=True).astype(jnp.int32)
+    return new, order
