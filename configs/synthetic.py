@@ -35,6 +35,10 @@ def get_config():
     # (64, 128, 256) 63% of the objects had no anchor at IoU >= 0.7 (bars: 73%); now 12%.
     m.rpn.scales = (2.83, 4.0, 5.66, 8.0, 11.3)
     m.rpn.ratios = (0.33, 0.5, 1.0, 2.0, 3.0)
+    # ATSS-style extra positives: each object's 8 best anchors reaching IoU 0.5 (thin bars
+    # otherwise get one positive anchor; see README "Architecture").
+    m.rpn.positive_top_k = 8
+    m.rpn.top_k_min_iou = 0.5
     m.rpn.pre_nms_train = 2000
     m.rpn.post_nms_train = 256
     m.rpn.pre_nms_test = 1000
@@ -55,7 +59,10 @@ def get_config():
     m.relation.box_masks = True
     m.relation.pixel_size = 24       # the overlap-comparison branch (heads.PairPixelBranch)
     m.relation.region_stats = True   # the same comparison on the union RoI's C4 features
-    m.relation.online_after_steps = 3400  # detections are good enough by then; earlier costs steps
+    m.relation.online_after_steps = 2400  # own-detection pairs, and model.dedup, from here on
+    # The learned suppression of cross-class duplicates ("bar" on an L-shape's arm): the
+    # extra detections that the top-k positives bring are what it removes (README "Results").
+    m.dedup.enabled = True
     m.test.max_detections = 20
     m.test.refine_boxes = True       # a second object-head pass on its own boxes
 
