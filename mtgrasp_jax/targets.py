@@ -19,6 +19,7 @@ import jax.numpy as jnp
 from mtgrasp_jax import labels as rel_labels
 from mtgrasp_jax.geometry import boxes as box_ops
 from mtgrasp_jax.geometry import grasps as grasp_ops
+from mtgrasp_jax.model.dedup import candidate_pairs
 from mtgrasp_jax.ops import anchors as anchor_ops
 from mtgrasp_jax.ops import sampling
 
@@ -396,8 +397,6 @@ def duplicate_targets(det_boxes, det_classes, det_valid, gt_boxes, gt_classes, g
 
     Returns: labels (B, D, D) bool; pair_valid (B, D, D) bool: i < j, both valid.
     """
-    from mtgrasp_jax.model.dedup import candidate_pairs
-
     det_valid = jnp.asarray(det_valid, bool)
     matched = greedy_match(det_boxes, det_classes, det_valid, gt_boxes, gt_classes, gt_valid,
                            match_iou)

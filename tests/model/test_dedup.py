@@ -5,8 +5,8 @@
 * ``targets.duplicate_targets`` on a hand-made scene, ``rescore`` and ``duplicate_loss`` on
   hand-worked values;
 * the network with the option on: the head's weights exist, the online train step trains
-  them with a finite loss, and ``predict`` only lowers scores and keeps every detection's
-  box, class and score together;
+  them with a finite loss, and ``predict``'s scores follow s_j (1 - max_i p(i, j)) (a NumPy
+  transcription), re-sorted with each detection's box and class;
 * ``dedup_head.onnx`` against the Flax head on random inputs (onnxruntime).
 """
 
@@ -142,7 +142,7 @@ def test_rescore_and_duplicate_loss_hand_worked():
     assert float(losses.duplicate_loss(logits, labels, pair_valid & False)) == 0.0
 
 
-def test_network_with_dedup_trains_the_head_and_predict_only_lowers_scores(tiny):
+def test_network_with_dedup_trains_the_head_and_predict_rescores_by_the_formula(tiny):
     tiny.model.dedup.enabled = True
     tiny.model.dedup.obj_dim = 16
     tiny.model.dedup.dims = (8,)
