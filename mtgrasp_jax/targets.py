@@ -367,6 +367,12 @@ def greedy_match(det_boxes, det_classes, det_valid, gt_boxes, gt_classes, gt_val
     iou = box_ops.pairwise_iou(jnp.asarray(det_boxes, jnp.float32),
                                jnp.asarray(gt_boxes, jnp.float32),
                                jnp.asarray(det_valid, bool), jnp.asarray(gt_valid, bool), xp=jnp)
+    return _greedy_match_on_iou(iou, det_classes, det_valid, gt_classes, gt_valid,
+                                iou_threshold)
+
+
+def _greedy_match_on_iou(iou, det_classes, det_valid, gt_classes, gt_valid, iou_threshold):
+    """:func:`greedy_match` given the detections' IoU with the GT boxes (B, D, M)."""
     same = jnp.asarray(det_classes)[:, :, None] == jnp.asarray(gt_classes)[:, None, :]
     ok = same & jnp.asarray(det_valid, bool)[:, :, None] & jnp.asarray(gt_valid, bool)[:, None]
     iou = jnp.where(ok, iou, -1.0)
@@ -398,11 +404,10 @@ def duplicate_targets(det_boxes, det_classes, det_valid, gt_boxes, gt_classes, g
     Returns: labels (B, D, D) bool; pair_valid (B, D, D) bool: i < j, both valid.
     """
     det_valid = jnp.asarray(det_valid, bool)
-    matched = greedy_match(det_boxes, det_classes, det_valid, gt_boxes, gt_classes, gt_valid,
-                           match_iou)
     iou = box_ops.pairwise_iou(jnp.asarray(det_boxes, jnp.float32),
                                jnp.asarray(gt_boxes, jnp.float32),
                                det_valid, jnp.asarray(gt_valid, bool), xp=jnp)
+    matched = _greedy_match_on_iou(iou, det_classes, det_valid, gt_classes, gt_valid, match_iou)
     best = jnp.argmax(iou, axis=-1).astype(jnp.int32)
     near = jnp.max(iou, axis=-1) > label_iou
     tp = matched >= 0

@@ -25,6 +25,7 @@ import numpy as np
 from mtgrasp_jax.training.checkpoint import Checkpointer, save_config
 from mtgrasp_jax.training.step import (
     LOSS_TERMS,
+    OPTIONAL_LOSS_TERMS,
     build_model,
     init_state,
     make_mesh,
@@ -134,7 +135,7 @@ def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
             step += 1
             n_log += 1
             host = {k: float(v) for k, v in jax.device_get(metrics).items()}
-            bad = [k for k in ("loss", *LOSS_TERMS, "dedup")
+            bad = [k for k in ("loss", *LOSS_TERMS, *OPTIONAL_LOSS_TERMS)
                    if k in host and not math.isfinite(host[k])]
             if bad:
                 raise NonFiniteLossError(

@@ -25,6 +25,7 @@ from mtgrasp_jax.training.state import TrainState
 
 LOSS_TERMS = ("rpn_cls", "rpn_box", "rcnn_cls", "rcnn_box", "grasp_cls", "grasp_reg",
               "relation")
+OPTIONAL_LOSS_TERMS = ("dedup",)  # only in the steps of the options that have them
 
 
 def build_model(config) -> MultiTaskNet:
