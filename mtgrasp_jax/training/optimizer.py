@@ -10,7 +10,9 @@ schedule, weight decay on kernels only, and frozen stages.
   kernels only; never on biases (BatchNorm statistics and affine terms are in the ``frozen``
   collection and never reach the optimizer);
 * frozen stages: every parameter under ``backbone/<stage>`` for the configured stages gets a
-  zero update (and the forward pass stops gradients there anyway).
+  zero update (and the forward pass stops gradients there anyway);
+* ``train.grad_clip`` > 0 clips by the global norm of the trained parameters' gradients,
+  before weight decay and momentum.
 """
 
 from __future__ import annotations
