@@ -12,7 +12,7 @@ import numpy as np
 import optax
 import pytest
 
-from mtgrasp_jax.training.optimizer import make_optimizer
+from mtgrasp_jax.training.optimizer import learning_rate_schedule, make_optimizer
 
 
 def _params(rng):
@@ -30,15 +30,9 @@ def _train_cfg(optimizer):
         lr_gamma=0.1, grad_clip=1.5))
 
 
-def _lr(c, step):
-    if step < c.warmup_steps:
-        return 0.1 * c.lr + 0.9 * c.lr * step / c.warmup_steps
-    t = (step - c.warmup_steps) / (c.num_steps - c.warmup_steps)
-    return c.lr * 0.5 * (1.0 + math.cos(math.pi * min(t, 1.0)))
-
-
 def _reference(c, params, grads_seq, frozen=("stem",)):
     """The update rules written out leaf by leaf (float64)."""
+    schedule = learning_rate_schedule(c)
     flat, treedef = jax.tree_util.tree_flatten_with_path(params)
     names = [tuple(str(getattr(k, "key", k)) for k in path) for path, _ in flat]
     p = [np.asarray(v, np.float64) for _, v in flat]
@@ -51,7 +45,7 @@ def _reference(c, params, grads_seq, frozen=("stem",)):
         norm = math.sqrt(sum(float(np.sum(x * x)) for x, t_ in zip(g, trained, strict=True)
                              if t_))
         scale = min(1.0, c.grad_clip / norm)
-        lr = _lr(c, t)
+        lr = float(schedule(t))  # the schedule has its own test (test_lr_schedule.py)
         for i, name in enumerate(names):
             if not trained[i]:
                 continue
