@@ -154,7 +154,7 @@ def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
                      f"rcnn {host['rcnn_cls'] + host['rcnn_box']:.3f} "
                      f"grasp {host['grasp_cls'] + host['grasp_reg']:.3f} "
                      f"rel {host['relation']:.3f}"
-                     + (f" dedup {host['dedup']:.3f}" if "dedup" in host else "")
+                     + "".join(f" {k} {host[k]:.3f}" for k in OPTIONAL_LOSS_TERMS if k in host)
                      + f") | {rate:.2f} steps/s | "
                      f"ETA {_fmt_time((tc.num_steps - step) / max(rate, 1e-9))}")
             if crash_after_step is not None and step >= crash_after_step:
