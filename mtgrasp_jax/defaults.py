@@ -99,6 +99,7 @@ def paper_config() -> ml_collections.ConfigDict:
     rel.pixel_widths = (16, 32)     # the union crop at this size (heads.PairPixelBranch; not
     rel.pixel_embed = 32            # in the paper): conv widths, embedding channels,
     rel.pixel_dims = (64,)          # fc widths
+    rel.pixel_source = "image"      # what it pools: "image" (RGB) or "stem" (backbone stem)
     rel.region_stats = False        # the same comparison on the union RoI's C4 features
     rel.region_embed = 32           # (heads.RegionStatsBranch; not in the paper): 1x1 conv
     rel.region_dims = (64,)         # channels, fc widths

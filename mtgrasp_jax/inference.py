@@ -119,8 +119,8 @@ def make_relation_fn(model: MultiTaskNet):
 
     def relations(variables, images, boxes, valid):
         def fn(m, images, boxes, valid):
-            feats = m.extract(images.astype(jnp.float32))
-            logits, _ = m.relation_outputs(feats, boxes, valid, images.astype(jnp.float32))
+            feats, pixels = m.extract_with_pixels(images.astype(jnp.float32))
+            logits, _ = m.relation_outputs(feats, boxes, valid, pixels)
             d = boxes.shape[1]
             return combine_directions(pairs_to_matrix(jax.nn.softmax(logits, -1), d), xp=jnp)
 

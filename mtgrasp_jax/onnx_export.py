@@ -8,7 +8,8 @@ writes into FOLDER (each file atomically, ``metadata.json`` last):
   in practice) -> ``features`` (N, h, w, C4) NHWC, ``rpn_logits`` (N, h*w*A) (objectness,
   sigmoid) and ``rpn_deltas`` (N, h*w*A, 4), ordered (y, x, a): exactly
   ``MultiTaskNet.extract`` (including the style's input normalisation) followed by
-  ``MultiTaskNet.rpn``.
+  ``MultiTaskNet.rpn``; with the pixel branch on the stem (``relation.pixel_source = "stem"``)
+  also ``stem_features`` (N, h4, w4, Cs), the stem's output (``extract_with_pixels``).
 * ``object_grasp_heads.onnx``: ``pooled`` (R, g, g, C4) (RoIAlign output, g = roi.pool_size,
   dynamic R) -> ``cls_logits`` (R, C), ``box_deltas`` (R, C, 4)
   (``object_head(roi_vectors("obj", .))``: ``obj_conv5`` + spatial mean, or ``obj_mlp`` on the
@@ -23,26 +24,28 @@ writes into FOLDER (each file atomically, ``metadata.json`` last):
   ``relation.box_masks`` or ``relation.region_stats``, ``union_masks`` (P, g, g, 2) float32 (the
   share of each RoIAlign bin of the union box covered by o1's box, channel 0, and by o2's, channel
   1; step 6), and, only with the pixel branch (``relation.pixel_size = s > 0``), ``pair_pixels`` (P,
-  s, s, 5) float32 (the normalised canvas RoIAligned over each pair's union box at s x s, channels
-  0-2, then the coverage masks of o1 and o2 at s x s, channels 3 and 4; step 6) ->
+  s, s, Cp + 2) float32 (the normalised canvas, Cp = 3, or ``stem_features``, Cp = Cs, RoIAligned
+  over each pair's union box at s x s, then the coverage masks of o1 and o2 at s x s as the last
+  two channels; step 6) ->
   ``relation_logits`` (P, 3) (PARENT, CHILD, NONE of o1 w.r.t. o2). The o1 / o2 branches (conv5 +
   spatial mean, or ``RoIMLP`` when ``relation.head = "mlp"``) run once per object and are gathered
   by ``first`` / ``second``, like ``MultiTaskNet.relation_outputs``; the masks enter the union
   branch as ``MultiTaskNet.add_box_masks`` does (two extra channels of an MLP branch's input, or the
   1x1 conv ``rel_mask_proj`` added to a conv5 branch's input); ``pair_pixels`` goes through
-  ``heads.PairPixelBranch`` (3x3 convs + ReLU, a 1x1 embedding, its means over the overlap / o1-only
-  / o2-only regions, an MLP), whose vector is concatenated after the union branch's
-  (``MultiTaskNet.pair_pixel_vectors``). With ``relation.region_stats`` the raw ``pooled_unions``
-  and ``union_masks`` also go through ``heads.RegionStatsBranch`` (1x1 embedding, the same region
-  means, an MLP), concatenated between the union branch's vector and the pixel branch's.
+  ``heads.PairPixelBranch`` (3x3 convs + ReLU, none with ``pixel_widths = ()``, a 1x1
+  embedding, its means over the overlap / o1-only / o2-only regions, an MLP), whose vector is
+  concatenated after the union branch's (``MultiTaskNet.pair_pixel_vectors``). With
+  ``relation.region_stats`` the raw ``pooled_unions`` and ``union_masks`` also go through
+  ``heads.RegionStatsBranch`` (1x1 embedding, the same region means, an MLP), concatenated
+  between the union branch's vector and the pixel branch's.
 * ``dedup_head.onnx`` (only with ``model.dedup``): ``pooled_detections`` (K, g, g, C4),
   ``pair_geometry`` (P, G), ``first``, ``second`` (P,) int64 -> ``duplicate_logits`` (P,):
   ``model.dedup.DuplicateHead`` (step 4b).
 * ``metadata.json``: class names, canvas, resize rule, anchor / RoI / decode / NMS parameters,
   thresholds, relation ids, the RoI / relation head kinds (``roi.head``, ``relation.head``,
   ``relation.box_masks``, ``relation.region_stats``, ``relation.gated_regions``), the pixel branch
-  (``relation.pixel_size``, 0 = off, its ``pixel_widths``, ``pixel_embed``, ``pixel_dims``
-  and ``pixel_roi_align``), and each model's inputs and outputs.
+  (``relation.pixel_size``, 0 = off, its ``pixel_source``, ``pixel_widths``, ``pixel_embed``,
+  ``pixel_dims`` and ``pixel_roi_align``), and each model's inputs and outputs.
 
 Graphs are opset 17 (IR version 8), float32, NCHW inside (Transpose at the NHWC inputs and
 outputs). FrozenBatchNorm is folded into the preceding convolution (per output channel
@@ -107,13 +110,15 @@ NumPy-importable from this package unless marked JAX; ``metadata.json`` holds ev
    geometry.boxes.box_coverage_grid(b[i], union, g, xp=np),
    geometry.boxes.box_coverage_grid(b[j], union, g, xp=np)], axis=-1)`` (P, g, g, 2), from the
    same boxes the RoIAlign saw; with the pixel branch (``relation.pixel_size = s > 0``) also
-   ``pair_pixels`` (P, s, s, 5): ``x = mtgrasp_jax.model.resnet.normalise_image(canvas, style,
-   xp=np)`` (the canvas of step 1, ``style`` = ``backbone.style``; the module imports flax,
-   ``pixel_normalisation(style)`` there holds the constants), RoIAligned over ``union``
-   with torchvision semantics (``aligned=True``, ``spatial_scale=1``, ``sampling_ratio=2``,
-   output s x s: ``metadata.json`` ``relation.pixel_roi_align``; e.g.
-   ``torchvision.ops.roi_align`` on ``x`` transposed to NCHW, transposed back to NHWC;
-   ``mtgrasp_jax.ops.roi_align.roi_align`` is JAX) -> crops (P, s, s, 3), then
+   ``pair_pixels`` (P, s, s, Cp + 2): ``x = mtgrasp_jax.model.resnet.normalise_image(canvas,
+   style, xp=np)`` (the canvas of step 1, ``style`` = ``backbone.style``; the module imports
+   flax, ``pixel_normalisation(style)`` there holds the constants), or with
+   ``relation.pixel_source = "stem"`` (``metadata.json``) ``x = stem_features`` of step 1,
+   RoIAligned over ``union`` with torchvision semantics (``aligned=True``, ``spatial_scale``
+   1 for the canvas, 1/4 for the stem, ``sampling_ratio=2``, output s x s: ``metadata.json``
+   ``relation.pixel_roi_align``; e.g. ``torchvision.ops.roi_align`` on ``x`` transposed to
+   NCHW, transposed back to NHWC; ``mtgrasp_jax.ops.roi_align.roi_align`` is JAX) -> crops
+   (P, s, s, Cp), then
    ``np.concatenate([crops, box_coverage_grid(b[i], union, s, xp=np)[..., None],
    box_coverage_grid(b[j], union, s, xp=np)[..., None]], axis=-1)``; run ``relation_head``
    with ``first = i``, ``second = j``; ``softmax`` the logits into a (D, D, 3) matrix and
@@ -344,15 +349,16 @@ def _roi_mlp(g: _Graph, x: str, channels: int, grid: int, head, params: dict, na
     return y
 
 
-def _pair_pixels(g: _Graph, x: str, head, params: dict, name: str) -> str:
-    """``heads.PairPixelBranch`` on the NHWC crops + masks ``x`` (P, s, s, 5) -> (P, dims[-1]).
+def _pair_pixels(g: _Graph, x: str, channels: int, head, params: dict, name: str) -> str:
+    """``heads.PairPixelBranch`` on the NHWC crops + masks ``x`` (P, s, s, Cp + 2), ``channels``
+    = Cp + 2 -> (P, dims[-1]).
 
-    NCHW inside: the masks are channels 3 (o1) and 4 (o2); the 3x3 convs (stride 1, pad 1,
-    ReLU) and the 1x1 ``embed`` see all five channels; with ``head.gated`` the 1x1 ``gate``
+    NCHW inside: the masks are the last two channels (o1, o2); the 3x3 convs (stride 1, pad 1,
+    ReLU) and the 1x1 ``embed`` see all the channels; with ``head.gated`` the 1x1 ``gate``
     conv on the last 3x3 conv's output; then ``_region_comparison`` and Gemm + Relu per width
     of ``head.dims`` (the bound Flax module)."""
     x = _nhwc_to_nchw(g, x, f"{name}/nchw")
-    m1, m2 = _mask_channels(g, x, 3, name)
+    m1, m2 = _mask_channels(g, x, channels - 2, name)
     f = x
     for i in range(len(head.widths)):
         p = params[f"conv{i}"]
@@ -470,11 +476,13 @@ def _bound(model, variables):
 # --------------------------------------------------------------------------- the three graphs
 def build_backbone_rpn(model, variables):
     """``image`` (N, Hc, Wc, 3) RGB 0..255 -> ``features``, ``rpn_logits``, ``rpn_deltas``."""
+    from mtgrasp_jax.model.network import pixel_source
     from mtgrasp_jax.model.resnet import (
         arch_spec,
         feature_size,
         layer_strides,
         pixel_normalisation,
+        stem_size,
     )
 
     m = _bound(model, variables)
@@ -502,6 +510,11 @@ def build_backbone_rpn(model, variables):
                    "backbone/stem")
     ph, pw = ((v + 2 * 3 - 7) // 2 + 1 for v in (hc, wc))
     x = _max_pool_3x3_s2(g, x, ph, pw, bb.stem_pool, "backbone/stem/pool")
+    extra = []
+    if _pixel_channels(model) and pixel_source(model.cfg) == "stem":
+        stem = g.op("Transpose", [x], "stem_features", perm=[0, 2, 3, 1])
+        extra.append(_value_info(stem, ["N", stem_size(hc, bb.stem_pool),
+                                        stem_size(wc, bb.stem_pool), width]))
     stride_c4 = bb.feature_stride
     for i, stride in enumerate(layer_strides(stride_c4)):
         name = f"layer{i + 1}"
@@ -524,9 +537,19 @@ def build_backbone_rpn(model, variables):
     return g.model(
         [_value_info("image", ["N", hc, wc, 3])],
         [_value_info(features, ["N", h, w, c4]), _value_info(logits, ["N", h * w * a]),
-         _value_info(deltas, ["N", h * w * a, 4])],
+         _value_info(deltas, ["N", h * w * a, 4])] + extra,
         doc="MultiTaskNet.extract + rpn: RGB 0..255 canvas -> C4 features (NHWC), RPN logits "
-            "and deltas ordered (y, x, a).")
+            "and deltas ordered (y, x, a)" + (" and the stem's output (NHWC)" if extra else "")
+            + ".")
+
+
+def _pixel_channels(model) -> int:
+    """Cp, the channels the pixel branch pools (3 RGB, or the stem's width); 0 without it."""
+    from mtgrasp_jax.model.network import pixel_source, stem_channels
+
+    if not int(model.cfg.relation.get("pixel_size", 0)):
+        return 0
+    return stem_channels(model.cfg.backbone) if pixel_source(model.cfg) == "stem" else 3
 
 
 def _c4_c5(model) -> tuple[int, int]:
@@ -648,8 +671,8 @@ def build_relation_head(model, variables):
         feats.append(_region_stats(g, "pooled_unions", "union_masks", m.rel_region,
                                    params["rel_region"], "rel_region"))
     if s > 0:  # relation_outputs: fu = concat([fu, region, fp]), so fp comes last
-        feats.append(_pair_pixels(g, "pair_pixels", m.rel_pixels, params["rel_pixels"],
-                                  "rel_pixels"))
+        feats.append(_pair_pixels(g, "pair_pixels", _pixel_channels(model) + 2, m.rel_pixels,
+                                  params["rel_pixels"], "rel_pixels"))
     x = g.op("Concat", feats, "relation_head/concat", axis=1)
     pr = params["relation_head"]
     for i in range(len(m.relation_head.hidden)):
@@ -663,7 +686,7 @@ def build_relation_head(model, variables):
     if masks or region:
         inputs.append(_value_info("union_masks", ["P", gs, gs, 2]))
     if s > 0:
-        inputs.append(_value_info("pair_pixels", ["P", s, s, 5]))
+        inputs.append(_value_info("pair_pixels", ["P", s, s, _pixel_channels(model) + 2]))
     assert [i.name for i in inputs] == list(relation_input_names(model))
     return g.model(
         inputs, [_value_info(out, ["P", NUM_RELATIONS])],
@@ -760,10 +783,15 @@ def jax_reference(model, variables, name: str, feeds: dict) -> dict:
     import jax
     import jax.numpy as jnp
 
+    from mtgrasp_jax.model.network import pixel_source
+
     def backbone_rpn(m, image):
-        f = m.extract(image)
+        f, pixels = m.extract_with_pixels(image)
         logits, deltas = m.rpn(f)
-        return dict(features=f.astype(jnp.float32), rpn_logits=logits, rpn_deltas=deltas)
+        out = dict(features=f.astype(jnp.float32), rpn_logits=logits, rpn_deltas=deltas)
+        if _pixel_channels(model) and pixel_source(model.cfg) == "stem":
+            out["stem_features"] = pixels.astype(jnp.float32)
+        return out
 
     def heads(m, pooled, pooled_context=None):
         x = pooled if pooled_context is None else jnp.concatenate([pooled, pooled_context], -1)
@@ -856,7 +884,7 @@ def random_feeds(model, name: str, rng: np.random.Generator, r: int = 3, d: int 
         u = union_box(b1, b2, xp=np)
         masks = np.stack([box_coverage_grid(b1, u, s, xp=np),
                           box_coverage_grid(b2, u, s, xp=np)], axis=-1)
-        crops = rng.normal(0.0, 1.0, (p, s, s, 3))
+        crops = rng.normal(0.0, 1.0, (p, s, s, _pixel_channels(model)))
         feeds["pair_pixels"] = np.concatenate([crops, masks], -1).astype(np.float32)
     return feeds
 
@@ -908,7 +936,12 @@ def _io_spec(values) -> dict:
 
 def metadata(config, model, protos: dict, class_names) -> dict:
     from mtgrasp_jax.labels import RELATION_NAMES
-    from mtgrasp_jax.model.network import feature_stride, roi_head_kind
+    from mtgrasp_jax.model.network import (
+        STEM_STRIDE,
+        feature_stride,
+        pixel_source,
+        roi_head_kind,
+    )
 
     c = model.cfg
     bb = c.backbone
@@ -950,8 +983,10 @@ def metadata(config, model, protos: dict, class_names) -> dict:
                      "pixel_widths": list(c.relation.get("pixel_widths", ())),
                      "pixel_embed": c.relation.get("pixel_embed", None),
                      "pixel_dims": list(c.relation.get("pixel_dims", ())),
-                     "pixel_roi_align": {"spatial_scale": 1.0, "sampling_ratio": 2,
-                                         "aligned": True}},
+                     "pixel_source": pixel_source(c),
+                     "pixel_roi_align": {"spatial_scale": (1.0 / STEM_STRIDE
+                                                           if pixel_source(c) == "stem" else 1.0),
+                                         "sampling_ratio": 2, "aligned": True}},
         "dedup": _dedup_metadata(c),
         "relation_ids": {name: i for i, name in enumerate(RELATION_NAMES)},
         "models": {name: {"file": f"{name}.onnx", "inputs": _io_spec(p.graph.input),

@@ -5,7 +5,8 @@ and GroupNorm affines, non-zero biases) on the tree of ``init_state``; both norm
 basic and bottleneck blocks, a non-square canvas, both RoI / relation head kinds (conv5, mlp)
 and the relation box masks (the MLP's extra channels and the conv5 path's 1x1 conv) and pixel
 branch (``relation.pixel_size > 0``, with MLP and conv5 relation branches, with and without box
-masks, torchvision and caffe input normalisation) and the region statistics
+masks, torchvision and caffe input normalisation, on the canvas or on the stem's features,
+``relation.pixel_source``) and the region statistics
 (``relation.region_stats``, with and without box masks); the heads are also checked against the
 network's own composition (``object_outputs`` / ``relation_outputs`` on real RoIAlign outputs,
 box masks and pixel crops computed by NumPy (JAX for the RoIAlign) as the module docstring's
@@ -78,6 +79,10 @@ VARIANTS = {
     "conv5-box_masks": ("frozen_bn", "torchvision", "tiny", (80, 96), dict(box_masks=True)),
     "conv5-caffe-pixels": ("frozen_bn", "caffe", "tiny", (64, 96), dict(PIXELS)),
     "conv5-region": ("group", "torchvision", "tiny", (80, 80), dict(REGION)),
+    "mlp-heads-box_masks-stem-pixels-region": (
+        "group", "torchvision", "tiny", (80, 96),
+        dict(MLP_HEADS, box_masks=True, **dict(PIXELS, pixel_widths=()), pixel_source="stem",
+             **REGION)),
     "stride8-mlp-heads": ("group", "torchvision", "tiny", (96, 80),
                           dict(MLP_HEADS, feature_stride=8)),
 }
@@ -102,6 +107,7 @@ def variant(request, tmp_path_factory):
     rel.pixel_size = heads.get("pixel_size", 0)  # explicit: the synthetic config has 32
     rel.region_stats = heads.get("region_stats", False)
     rel.gated_regions = heads.get("gated_regions", False)
+    rel.pixel_source = heads.get("pixel_source", "image")
     for k in ("pixel_widths", "pixel_embed", "pixel_dims", "region_embed", "region_dims"):
         setattr(rel, k, heads.get(k, getattr(rel, k)))
     model = build_model(c)
@@ -146,10 +152,18 @@ def test_graphs_match_jax_on_random_inputs(variant):
              if "gate" in variables["params"].get(k, {})]
     assert gated == ([k for k in ("rel_pixels", "rel_region") if k in variables["params"]]
                      if rel.gated_regions else [])
+    stem_out = meta["models"]["backbone_rpn"]["outputs"].get("stem_features")
+    assert (stem_out is not None) == (rel.pixel_size > 0 and rel.pixel_source == "stem")
     if rel.pixel_size:
         s = rel.pixel_size
+        cp = 3
+        if rel.pixel_source == "stem":  # the stem's output: stride 4, the stem's width (8)
+            cp = variables["params"]["backbone"]["stem"]["conv1"]["kernel"].shape[-1]
+            assert stem_out["shape"] == ["N", hc // 4, wc // 4, cp]
+            assert meta["relation"]["pixel_roi_align"]["spatial_scale"] == 0.25
+        assert meta["relation"]["pixel_source"] == rel.pixel_source
         assert meta["models"]["relation_head"]["inputs"]["pair_pixels"]["shape"] == [
-            "P", s, s, 5]
+            "P", s, s, cp + 2]
         assert (meta["relation"]["pixel_widths"], meta["relation"]["pixel_embed"],
                 meta["relation"]["pixel_dims"]) == (list(rel.pixel_widths), rel.pixel_embed,
                                                     list(rel.pixel_dims))
@@ -177,11 +191,11 @@ def test_heads_match_the_network_composition(variant):
     boxes = np.concatenate([xy, xy + rng.uniform(8, 40, (1, 5, 2))], -1).astype(np.float32)
 
     def net(m, image, boxes):
-        feats = m.extract(image)
+        feats, pixels = m.extract_with_pixels(image)
         pooled, logits, deltas = m.object_outputs(feats, boxes)
         g_deltas, g_logits = m.grasp_outputs(pooled)
         d = boxes.shape[1]
-        rel, _ = m.relation_outputs(feats, boxes, jnp.ones((1, d), bool), image)
+        rel, _ = m.relation_outputs(feats, boxes, jnp.ones((1, d), bool), pixels)
         pi, pj = ordered_pairs(d)
         unions = m.pool(feats, union_box(boxes[:, pi], boxes[:, pj], xp=jnp))
         # the recipe's context RoIs (NumPy-importable scaling, the network's RoIAlign)
@@ -223,20 +237,25 @@ def test_heads_match_the_network_composition(variant):
                                          box_coverage_grid(b2, union, g, xp=np)], axis=-1)
         assert feeds["union_masks"].shape == (20, g, g, 2)
     s = rel_cfg.pixel_size
+    cp = 3
     if s:  # the recipe again: normalised canvas (NumPy), RoIAlign (JAX here), NumPy masks
-        x = normalise_image(image, model.cfg.backbone.style, xp=np)
+        x, scale = normalise_image(image, model.cfg.backbone.style, xp=np), 1.0
         assert isinstance(x, np.ndarray) and x.dtype == np.float32
+        if rel_cfg.pixel_source == "stem":  # the backbone graph's stem_features, at 1/4
+            backbone = ox.onnxruntime_session(protos["backbone_rpn"])
+            (x,) = backbone.run(["stem_features"], {"image": image})
+            scale, cp = 0.25, x.shape[-1]
         crops = np.asarray(roi_align(jnp.asarray(x), jnp.asarray(union),
                                      jnp.zeros(len(first), jnp.int32), output_size=s,
-                                     spatial_scale=1.0, sampling_ratio=2, aligned=True))
+                                     spatial_scale=scale, sampling_ratio=2, aligned=True))
         feeds["pair_pixels"] = np.concatenate(
             [crops, box_coverage_grid(b1, union, s, xp=np)[..., None],
              box_coverage_grid(b2, union, s, xp=np)[..., None]], axis=-1).astype(np.float32)
-        assert feeds["pair_pixels"].shape == (20, s, s, 5)
+        assert feeds["pair_pixels"].shape == (20, s, s, cp + 2)
     # the box masks, the pixel crops and the pixel masks each reach the logits (a graph
     # ignoring one would still fail the comparison)
     blanks = [("union_masks", slice(None))] if with_masks else []
-    blanks += [("pair_pixels", slice(0, 3)), ("pair_pixels", slice(3, 5))] if s else []
+    blanks += [("pair_pixels", slice(0, cp)), ("pair_pixels", slice(cp, cp + 2))] if s else []
     for k, ch in blanks:
         blank = feeds[k].copy()
         blank[..., ch] = 0.0

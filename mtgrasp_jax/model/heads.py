@@ -61,11 +61,14 @@ class RoIMLP(nn.Module):
 class PairPixelBranch(nn.Module):
     """Which of two boxes' contents fills their overlap: a region comparison on pixels.
 
-    Input (P, s, s, 5): the normalised RGB image RoIAligned over the union box of (o1, o2) at
-    s x s, then the two boxes' masks (``geometry.boxes.box_coverage_grid``: o1, then o2).
-    A fully convolutional embedding (3x3 convs of ``widths`` at stride 1 with ReLU, then a
-    1x1 conv to ``embed`` channels) is averaged over three regions: the overlap (m1 * m2),
-    o1 only (m1 * (1 - m2)) and o2 only (m2 * (1 - m1)). The means fi, f1, f2 and their
+    Input (P, s, s, Cp + 2): the normalised RGB image (Cp = 3) or the backbone stem's
+    features (Cp = the stem's width; ``relation.pixel_source = "stem"``) RoIAligned over the
+    union box of (o1, o2) at s x s, then the two boxes' masks
+    (``geometry.boxes.box_coverage_grid``: o1, then o2) as the last two channels.
+    A fully convolutional embedding (3x3 convs of ``widths`` at stride 1 with ReLU, none if
+    ``widths`` is empty, then a 1x1 conv to ``embed`` channels) is averaged over three
+    regions: the overlap (m1 * m2), o1 only (m1 * (1 - m2)) and o2 only (m2 * (1 - m1)). The
+    means fi, f1, f2 and their
     differences fi - f1, fi - f2 and squared differences go through Dense + ReLU per ``dims``
     -> (P, dims[-1]). With ``gated`` (``model.relation.gated_regions``) a zero-initialised
     1x1 conv ``gate`` on the last 3x3 conv's output gives each cell a weight per region and
@@ -91,7 +94,7 @@ class PairPixelBranch(nn.Module):
     @nn.compact
     def __call__(self, x):
         x = x.astype(jnp.float32)
-        m1, m2 = x[..., 3:4], x[..., 4:5]
+        m1, m2 = x[..., -2:-1], x[..., -1:]
         he = nn.initializers.he_normal()
         f = x
         for i, w in enumerate(self.widths):

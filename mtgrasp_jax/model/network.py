@@ -43,6 +43,7 @@ from mtgrasp_jax.model.heads import (
 from mtgrasp_jax.model.resnet import (
     ResNetC4,
     ResNetConv5Head,
+    arch_spec,
     feature_size,
     layer_strides,
     normalise_image,
@@ -97,11 +98,31 @@ def dedup_config(model_cfg):
     return d if d is not None and d.get("enabled", False) else None
 
 
+STEM_STRIDE = 4  # input pixels per cell of the backbone stem's output
+PIXEL_SOURCES = ("image", "stem")
+
+
+def pixel_source(model_cfg) -> str:
+    """``relation.pixel_source`` of a ``model`` config: what the relation pixel branch pools,
+    "image" (the RGB pixels, the default) or "stem" (the backbone stem's features)."""
+    src = model_cfg.relation.get("pixel_source", "image")
+    if src not in PIXEL_SOURCES:
+        raise ValueError(f"relation.pixel_source must be one of {PIXEL_SOURCES}, got {src!r}")
+    return src
+
+
 def backbone_channels(backbone_cfg) -> tuple[int, int]:
     """(C4, C5) of a ``model.backbone`` config, as the network builds them (``base_width``
     counts only with custom ``stage_sizes``)."""
     width = backbone_cfg.base_width if backbone_cfg.get("stage_sizes") else None
     return out_channels(backbone_cfg.depth, width)
+
+
+def stem_channels(backbone_cfg) -> int:
+    """The channels of the backbone stem's output (its width) for a ``model.backbone`` config."""
+    sizes = tuple(backbone_cfg.stage_sizes) if backbone_cfg.get("stage_sizes") else None
+    width = backbone_cfg.base_width if sizes else None
+    return arch_spec(backbone_cfg.depth, sizes, width)[2]
 
 
 class MultiTaskNet(nn.Module):
@@ -180,6 +201,17 @@ class MultiTaskNet(nn.Module):
         x = normalise_image(images, self.cfg.backbone.style, xp=jnp)
         return self.backbone(x.astype(jnp.dtype(self.cfg.dtype)))
 
+    def extract_with_pixels(self, images):
+        """``extract`` and the relation pixel branch's input: (features, pixels).
+
+        pixels is ``images`` itself (``relation.pixel_source = "image"``, the default, or no
+        pixel branch) or the backbone stem's output (B, Hc/4, Wc/4, stem width) (``"stem"``).
+        """
+        if self.cfg.relation.get("pixel_size", 0) and pixel_source(self.cfg) == "stem":
+            x = normalise_image(images, self.cfg.backbone.style, xp=jnp)
+            return self.backbone(x.astype(jnp.dtype(self.cfg.dtype)), return_stem=True)
+        return self.extract(images), images
+
     def pool(self, features, boxes):
         """RoIAlign ``boxes`` (B, N, 4) canvas pixels from features (B, h, w, C) ->
         (B * N, g, g, C), image-major."""
@@ -235,11 +267,11 @@ class MultiTaskNet(nn.Module):
         deltas, logits = self.grasp_head(pooled.reshape((b * f,) + pooled.shape[2:]))
         return deltas.reshape(b, f, -1, 5), logits.reshape(b, f, -1, 2)
 
-    def relation_outputs(self, features, boxes, valid, images=None):
+    def relation_outputs(self, features, boxes, valid, pixels=None):
         """OP2L on every ordered pair of the D object slots.
 
         boxes (B, D, 4), valid (B, D) -> logits (B, D(D-1), 3) on ``ordered_pairs(D)``,
-        pair_valid (B, D(D-1)). ``images`` (B, Hc, Wc, 3) RGB 0..255 are needed only with
+        pair_valid (B, D(D-1)). ``pixels`` (``extract_with_pixels``) are needed only with
         the pixel branch (``relation.pixel_size > 0``).
         """
         b, d = boxes.shape[:2]
@@ -261,7 +293,7 @@ class MultiTaskNet(nn.Module):
         if region is not None:
             fu = jnp.concatenate([fu, region], axis=-1)
         if self.cfg.relation.get("pixel_size", 0):
-            fp = self.pair_pixel_vectors(images, boxes[:, pi], boxes[:, pj], union)
+            fp = self.pair_pixel_vectors(pixels, boxes[:, pi], boxes[:, pj], union)
             fu = jnp.concatenate([fu, fp], axis=-1)
         logits = self.relation_head(f1[:, pi], f2[:, pj], fu)
         return logits, valid[:, pi] & valid[:, pj]
@@ -279,25 +311,30 @@ class MultiTaskNet(nn.Module):
             return jnp.mean(module(pooled).astype(jnp.float32), axis=(1, 2))
         return module(pooled)
 
-    def pair_pixel_vectors(self, images, boxes_1, boxes_2, union):
-        """The pixel branch (``heads.PairPixelBranch``): images (B, Hc, Wc, 3) RGB 0..255;
+    def pair_pixel_vectors(self, pixels, boxes_1, boxes_2, union):
+        """The pixel branch (``heads.PairPixelBranch``): pixels from ``extract_with_pixels``
+        (the images (B, Hc, Wc, 3) RGB 0..255, or the stem's output (B, Hc/4, Wc/4, Cs));
         boxes_1, boxes_2, union (B, P, 4) canvas pixels -> (B, P, F).
 
-        The union box of the normalised image is RoIAligned at s x s (s =
-        ``relation.pixel_size``; spatial scale 1, sampling ratio 2, aligned) and the masks of
-        o1 and o2 (``box_coverage_grid``) are appended as channels 3 and 4.
+        The union box of the normalised image (spatial scale 1) or of the stem's features
+        (scale 1/4) is RoIAligned at s x s (s = ``relation.pixel_size``; sampling ratio 2,
+        aligned) and the masks of o1 and o2 (``box_coverage_grid``) are appended as the last
+        two channels.
         """
-        if images is None:
-            raise ValueError("relation.pixel_size > 0 needs the images in relation_outputs")
+        if pixels is None:
+            raise ValueError("relation.pixel_size > 0 needs the pixels in relation_outputs")
         s = int(self.cfg.relation.pixel_size)
         b, p = union.shape[:2]
-        x = normalise_image(images, self.cfg.backbone.style, xp=jnp)
+        if pixel_source(self.cfg) == "stem":
+            x, scale = pixels.astype(jnp.float32), 1.0 / STEM_STRIDE
+        else:
+            x, scale = normalise_image(pixels, self.cfg.backbone.style, xp=jnp), 1.0
         crops = roi_align_per_image(x, jax.lax.stop_gradient(union), output_size=s,
-                                    spatial_scale=1.0, sampling_ratio=2, aligned=True)
+                                    spatial_scale=scale, sampling_ratio=2, aligned=True)
         masks = jnp.stack([box_ops.box_coverage_grid(boxes_1, union, s, xp=jnp),
                            box_ops.box_coverage_grid(boxes_2, union, s, xp=jnp)], axis=-1)
         x = jnp.concatenate([crops, jax.lax.stop_gradient(masks)], axis=-1)
-        return self.rel_pixels(x.reshape((b * p, s, s, 5))).reshape(b, p, -1)
+        return self.rel_pixels(x.reshape((b * p, s, s, x.shape[-1]))).reshape(b, p, -1)
 
     def add_box_masks(self, pooled_u, boxes_1, boxes_2, union):
         """Mark where o1 and o2 lie in their union RoI (``relation.box_masks``).
@@ -361,7 +398,7 @@ class MultiTaskNet(nn.Module):
         """
         c = self.cfg
         k_rpn, k_roi = jax.random.split(key)
-        feats = self.extract(batch["image"])
+        feats, pixels = self.extract_with_pixels(batch["image"])
         rpn_logits, rpn_deltas = self.rpn(feats)
         anchors = jnp.asarray(self.anchors())
         rpn_t = tgt.rpn_targets(
@@ -394,7 +431,7 @@ class MultiTaskNet(nn.Module):
                                              batch["object_valid"][:, :d])
         pi, pj = ordered_pairs(d)
         rel_logits, rel_valid = self.relation_outputs(
-            feats, batch["boxes"][:, :d], batch["object_valid"][:, :d], batch["image"])
+            feats, batch["boxes"][:, :d], batch["object_valid"][:, :d], pixels)
         out = dict(
             rpn_logits=rpn_logits, rpn_deltas=rpn_deltas, rpn_targets=rpn_t,
             cls_logits=cls_logits, box_deltas=box_deltas, roi_targets=roi_t,
@@ -411,8 +448,7 @@ class MultiTaskNet(nn.Module):
             labels, valid = tgt.relation_targets_for_detections(
                 det_boxes, det_classes, det_valid, batch["boxes"], batch["classes"],
                 batch["object_valid"], batch["relations"])
-            logits2, valid2 = self.relation_outputs(feats, det_boxes, det_valid,
-                                                    batch["image"])
+            logits2, valid2 = self.relation_outputs(feats, det_boxes, det_valid, pixels)
             out["rel_logits_online"] = logits2
             out["rel_labels_online"] = labels[:, pi, pj]
             out["rel_valid_online"] = valid2 & valid[:, pi, pj]
@@ -517,7 +553,7 @@ class MultiTaskNet(nn.Module):
             directions averaged, ``labels.combine_directions``); relation_valid (B, D, D).
         """
         c = self.cfg
-        feats = self.extract(images)
+        feats, pixels = self.extract_with_pixels(images)
         rpn_logits, rpn_deltas = self.rpn(feats)
         props, prop_valid = self.propose(rpn_logits, rpn_deltas, image_size,
                                          c.rpn.pre_nms_test, c.rpn.post_nms_test)
@@ -544,7 +580,7 @@ class MultiTaskNet(nn.Module):
         d = c.relation.max_objects
         rel_valid_obj = valid[:, :d] & (scores[:, :d] > c.relation.score_threshold)
         rel_logits, pair_valid = self.relation_outputs(feats, boxes[:, :d], rel_valid_obj,
-                                                       images)
+                                                       pixels)
         probs = combine_directions(pairs_to_matrix(jax.nn.softmax(rel_logits, -1), d), xp=jnp)
         return dict(boxes=boxes, classes=classes, scores=scores, valid=valid,
                     grasps=grasps, grasp_scores=top_s, relations=probs,

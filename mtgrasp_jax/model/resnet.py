@@ -388,7 +388,9 @@ class ResNetC4(nn.Module):
     feature_stride: int = 16
 
     @nn.compact
-    def __call__(self, x):
+    def __call__(self, x, return_stem: bool = False):
+        """x (N, H, W, 3) -> C4 (N, H/16, W/16, C4); with ``return_stem`` also the stem's
+        output (N, H/4, W/4, stem width) (the relation pixel branch's ``pixel_source = "stem"``)."""
         kind, sizes, width = arch_spec(self.depth, self.stage_sizes, self.base_width)
         s1x1 = _check_style(self.style) == "caffe"
         frozen = _check_frozen(self.frozen_stages)
@@ -399,6 +401,7 @@ class ResNetC4(nn.Module):
                  name="stem")(x)
         if "stem" in frozen:
             x = jax.lax.stop_gradient(x)
+        stem = x
         for i, stride in enumerate(layer_strides(self.feature_stride)):
             name = f"layer{i + 1}"
             x = ResNetStage(
@@ -413,7 +416,7 @@ class ResNetC4(nn.Module):
             )(x)
             if name in frozen:
                 x = jax.lax.stop_gradient(x)
-        return x
+        return (x, stem) if return_stem else x
 
 
 class ResNetConv5Head(nn.Module):
@@ -469,10 +472,15 @@ def layer_strides(feature_stride: int = 16) -> tuple[int, int, int]:
     return (1, 2, 2) if feature_stride == 16 else (1, 2, 1)
 
 
+def stem_size(n: int, stem_pool: str = "pytorch") -> int:
+    """Spatial size of the stem's output (stride 4) for an input side of n pixels."""
+    n = (n + 2 * 3 - 7) // 2 + 1  # conv1 7x7/2 pad 3
+    return int((n - 1) // 2 + 1 if stem_pool == "pytorch" else -(-(n - 3) // 2) + 1)
+
+
 def feature_size(n: int, stem_pool: str = "pytorch", feature_stride: int = 16) -> int:
     """Spatial size of the C4 map for an input side of n pixels (PyTorch conv arithmetic)."""
-    n = (n + 2 * 3 - 7) // 2 + 1  # conv1 7x7/2 pad 3
-    n = (n - 1) // 2 + 1 if stem_pool == "pytorch" else -(-(n - 3) // 2) + 1
+    n = stem_size(n, stem_pool)
     for stride in layer_strides(feature_stride)[1:]:  # 3x3 pad 1 and 1x1 pad 0 agree
         n = (n - 1) // stride + 1
     return int(n)
@@ -497,6 +505,7 @@ __all__ = [
     "layer_strides",
     "max_pool_3x3_s2",
     "normalise_image",
+    "stem_size",
     "out_channels",
     "pixel_normalisation",
 ]

@@ -308,3 +308,86 @@ def test_head_kind_is_checked(tiny):
     tiny.model.roi.head = "fpn"
     with pytest.raises(ValueError, match="one of"):
         roi_head_kind(tiny.model.roi)
+
+
+@pytest.fixture()
+def stem_variant(variant):
+    """The variant with the pixel branch on the backbone stem's features (no 3x3 convs)."""
+    variant.model.relation.pixel_source = "stem"
+    variant.model.relation.pixel_widths = ()
+    return variant
+
+
+def test_stem_pixel_source_modules_train_step_and_predict(stem_variant):
+    model = build_model(stem_variant)
+    state, tx = init_state(stem_variant, model)
+    stem_width = state.params["backbone"]["stem"]["conv1"]["kernel"].shape[-1]
+    # A 1x1 embedding of the stem's channels and the two masks; no conv layers.
+    assert set(state.params["rel_pixels"]) == {"embed", "fc0"}
+    assert state.params["rel_pixels"]["embed"]["kernel"].shape == (1, 1, stem_width + 2, 6)
+
+    mesh = make_mesh(jax.devices()[:1])
+    state = place_state(state, mesh)
+    step = make_train_step(stem_variant, model, tx, mesh)
+    it = make_train_iterator(stem_variant, load_records(stem_variant, "trainval"))
+    before = jax.device_get(state.params)
+    state, metrics = step(state, shard_batch(next(it), mesh))
+    m = jax.device_get(metrics)
+    for k in ("loss", *LOSS_TERMS):
+        assert np.isfinite(m[k]), k
+    after = jax.device_get(state.params)
+    assert not np.array_equal(before["rel_pixels"]["embed"]["kernel"],
+                              after["rel_pixels"]["embed"]["kernel"])
+    h, w = stem_variant.data.canvas
+    img = np.random.default_rng(0).uniform(0, 255, (1, h, w, 3)).astype(np.float32)
+    out = jax.jit(lambda v, x, s: model.apply(v, x, s, method=MultiTaskNet.predict))(
+        {"params": state.params, "frozen": state.frozen}, img, np.array([[h, w]], np.int32))
+    assert np.all(np.isfinite(np.asarray(out["relations"])))
+
+
+def test_stem_pixels_are_the_stem_output_and_only_the_union_is_read(stem_variant):
+    """extract_with_pixels gives extract()'s C4 and the stem's (B, H/4, W/4, Cs) output; the
+    branch reads the stem features only inside the union box (at scale 1/4), and the relation
+    gradient reaches the stem through them."""
+    model = build_model(stem_variant)
+    state, _ = init_state(stem_variant, model)
+    v = {"params": state.params, "frozen": state.frozen}
+    h, w = stem_variant.data.canvas
+    img = np.random.default_rng(5).uniform(0, 255, (1, h, w, 3)).astype(np.float32)
+    feats, pixels = model.apply(v, img, method=MultiTaskNet.extract_with_pixels)
+    np.testing.assert_allclose(np.asarray(feats),
+                               np.asarray(model.apply(v, img, method=MultiTaskNet.extract)),
+                               rtol=1e-6, atol=1e-6)
+    stem_width = state.params["backbone"]["stem"]["conv1"]["kernel"].shape[-1]
+    assert pixels.shape == (1, h // 4, w // 4, stem_width)
+
+    b1 = jnp.array([[[16.0, 12, 40, 32]]])
+    b2 = jnp.array([[[28.0, 20, 52, 44]]])
+    u = union_box(b1, b2, xp=jnp)   # x 16..52, y 12..44: stem cells x 4..13, y 3..11
+    f = jax.jit(lambda v, p: model.apply(
+        v, p, method=lambda m, p: m.pair_pixel_vectors(p, b1, b2, u)))
+    stem = np.asarray(pixels)
+    base = np.asarray(f(v, stem))
+    outside = stem.copy()
+    outside[0, 13:] = 7.0      # rows past the union's last bilinear sample (cell 11 + 1)
+    outside[0, :, 15:] = 7.0   # columns past it
+    outside[0, :2] = 7.0       # rows before it
+    np.testing.assert_array_equal(np.asarray(f(v, outside)), base)
+    inside = stem.copy()
+    inside[0, 5:9, 6:11] += 3.0
+    assert float(np.max(np.abs(np.asarray(f(v, inside)) - base))) > 1e-4
+
+    def rel_sum(params):
+        def fn(m, x):
+            fts, px = m.extract_with_pixels(x)
+            return m.pair_pixel_vectors(px, b1, b2, u).sum()
+        return model.apply({"params": params, "frozen": state.frozen}, img, method=fn)
+
+    g = jax.grad(rel_sum)(state.params)
+    assert float(jnp.max(jnp.abs(g["backbone"]["stem"]["conv1"]["kernel"]))) > 0
+
+
+def test_pixel_source_is_checked(variant):
+    variant.model.relation.pixel_source = "layer1"
+    with pytest.raises(ValueError, match="relation.pixel_source must be one of"):
+        init_state(variant, build_model(variant))
