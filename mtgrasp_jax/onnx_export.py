@@ -475,8 +475,9 @@ def _bound(model, variables):
 
 # --------------------------------------------------------------------------- the three graphs
 def build_backbone_rpn(model, variables):
-    """``image`` (N, Hc, Wc, 3) RGB 0..255 -> ``features``, ``rpn_logits``, ``rpn_deltas``."""
-    from mtgrasp_jax.model.network import pixel_source
+    """``image`` (N, Hc, Wc, 3) RGB 0..255 -> ``features``, ``rpn_logits``, ``rpn_deltas``
+    (and ``stem_features`` with the pixel branch on the stem)."""
+    from mtgrasp_jax.model.network import uses_stem_pixels
     from mtgrasp_jax.model.resnet import (
         arch_spec,
         feature_size,
@@ -511,7 +512,7 @@ def build_backbone_rpn(model, variables):
     ph, pw = ((v + 2 * 3 - 7) // 2 + 1 for v in (hc, wc))
     x = _max_pool_3x3_s2(g, x, ph, pw, bb.stem_pool, "backbone/stem/pool")
     extra = []
-    if _pixel_channels(model) and pixel_source(model.cfg) == "stem":
+    if uses_stem_pixels(model.cfg):
         stem = g.op("Transpose", [x], "stem_features", perm=[0, 2, 3, 1])
         extra.append(_value_info(stem, ["N", stem_size(hc, bb.stem_pool),
                                         stem_size(wc, bb.stem_pool), width]))
@@ -545,11 +546,11 @@ def build_backbone_rpn(model, variables):
 
 def _pixel_channels(model) -> int:
     """Cp, the channels the pixel branch pools (3 RGB, or the stem's width); 0 without it."""
-    from mtgrasp_jax.model.network import pixel_source, stem_channels
+    from mtgrasp_jax.model.network import stem_channels, uses_stem_pixels
 
     if not int(model.cfg.relation.get("pixel_size", 0)):
         return 0
-    return stem_channels(model.cfg.backbone) if pixel_source(model.cfg) == "stem" else 3
+    return stem_channels(model.cfg.backbone) if uses_stem_pixels(model.cfg) else 3
 
 
 def _c4_c5(model) -> tuple[int, int]:
@@ -783,13 +784,13 @@ def jax_reference(model, variables, name: str, feeds: dict) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from mtgrasp_jax.model.network import pixel_source
+    from mtgrasp_jax.model.network import uses_stem_pixels
 
     def backbone_rpn(m, image):
         f, pixels = m.extract_with_pixels(image)
         logits, deltas = m.rpn(f)
         out = dict(features=f.astype(jnp.float32), rpn_logits=logits, rpn_deltas=deltas)
-        if _pixel_channels(model) and pixel_source(model.cfg) == "stem":
+        if uses_stem_pixels(model.cfg):
             out["stem_features"] = pixels.astype(jnp.float32)
         return out
 

@@ -111,6 +111,11 @@ def pixel_source(model_cfg) -> str:
     return src
 
 
+def uses_stem_pixels(model_cfg) -> bool:
+    """Whether the relation pixel branch is on and pools the stem's features."""
+    return bool(model_cfg.relation.get("pixel_size", 0)) and pixel_source(model_cfg) == "stem"
+
+
 def backbone_channels(backbone_cfg) -> tuple[int, int]:
     """(C4, C5) of a ``model.backbone`` config, as the network builds them (``base_width``
     counts only with custom ``stage_sizes``)."""
@@ -196,10 +201,11 @@ class MultiTaskNet(nn.Module):
         return rpn_anchors(h, w, stride=stride, base_size=r.base_size,
                            scales=tuple(r.scales), ratios=tuple(r.ratios))
 
-    def extract(self, images):
-        """(B, Hc, Wc, 3) RGB 0..255 -> (B, Hc/s, Wc/s, C4) features, s = ``feature_stride``."""
+    def extract(self, images, return_stem: bool = False):
+        """(B, Hc, Wc, 3) RGB 0..255 -> (B, Hc/s, Wc/s, C4) features, s = ``feature_stride``
+        (with ``return_stem`` also the stem's output, ``ResNetC4``)."""
         x = normalise_image(images, self.cfg.backbone.style, xp=jnp)
-        return self.backbone(x.astype(jnp.dtype(self.cfg.dtype)))
+        return self.backbone(x.astype(jnp.dtype(self.cfg.dtype)), return_stem=return_stem)
 
     def extract_with_pixels(self, images):
         """``extract`` and the relation pixel branch's input: (features, pixels).
@@ -207,9 +213,8 @@ class MultiTaskNet(nn.Module):
         pixels is ``images`` itself (``relation.pixel_source = "image"``, the default, or no
         pixel branch) or the backbone stem's output (B, Hc/4, Wc/4, stem width) (``"stem"``).
         """
-        if self.cfg.relation.get("pixel_size", 0) and pixel_source(self.cfg) == "stem":
-            x = normalise_image(images, self.cfg.backbone.style, xp=jnp)
-            return self.backbone(x.astype(jnp.dtype(self.cfg.dtype)), return_stem=True)
+        if uses_stem_pixels(self.cfg):
+            return self.extract(images, return_stem=True)
         return self.extract(images), images
 
     def pool(self, features, boxes):
