@@ -515,7 +515,7 @@ def build_backbone_rpn(model, variables):
     if uses_stem_pixels(model.cfg):
         stem = g.op("Transpose", [x], "stem_features", perm=[0, 2, 3, 1])
         extra.append(_value_info(stem, ["N", stem_size(hc, bb.stem_pool),
-                                        stem_size(wc, bb.stem_pool), width]))
+                                        stem_size(wc, bb.stem_pool), _pixel_channels(model)]))
     stride_c4 = bb.feature_stride
     for i, stride in enumerate(layer_strides(stride_c4)):
         name = f"layer{i + 1}"

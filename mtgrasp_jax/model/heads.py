@@ -68,10 +68,10 @@ class PairPixelBranch(nn.Module):
     A fully convolutional embedding (3x3 convs of ``widths`` at stride 1 with ReLU, none if
     ``widths`` is empty, then a 1x1 conv to ``embed`` channels) is averaged over three
     regions: the overlap (m1 * m2), o1 only (m1 * (1 - m2)) and o2 only (m2 * (1 - m1)). The
-    means fi, f1, f2 and their
-    differences fi - f1, fi - f2 and squared differences go through Dense + ReLU per ``dims``
-    -> (P, dims[-1]). With ``gated`` (``model.relation.gated_regions``) a zero-initialised
-    1x1 conv ``gate`` on the last 3x3 conv's output gives each cell a weight per region and
+    means fi, f1, f2, their differences fi - f1, fi - f2 and squared differences go through
+    Dense + ReLU per ``dims`` -> (P, dims[-1]). With ``gated``
+    (``model.relation.gated_regions``) a zero-initialised 1x1 conv ``gate`` on the last 3x3
+    conv's output gives each cell a weight per region and
     the overlap's cells are compared with o1's and o2's means one by one
     (``region_comparison``).
 

@@ -505,7 +505,7 @@ __all__ = [
     "layer_strides",
     "max_pool_3x3_s2",
     "normalise_image",
-    "stem_size",
     "out_channels",
     "pixel_normalisation",
+    "stem_size",
 ]
