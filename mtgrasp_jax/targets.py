@@ -22,6 +22,7 @@ from mtgrasp_jax.geometry import grasps as grasp_ops
 from mtgrasp_jax.model.dedup import candidate_pairs
 from mtgrasp_jax.ops import anchors as anchor_ops
 from mtgrasp_jax.ops import sampling
+from mtgrasp_jax.ops.selection import kth_largest
 
 RPN_FG = 1
 RPN_BG = 0
@@ -85,7 +86,7 @@ def rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou=0
     positive = inside & ((max_iou >= positive_iou) | best)
     if positive_top_k:
         k = min(int(positive_top_k), anchors.shape[0])
-        kth = jax.lax.top_k(jnp.swapaxes(iou_in, 1, 2), k)[0][..., -1]  # (B, M)
+        kth = kth_largest(jnp.swapaxes(iou_in, 1, 2), k)  # (B, M)
         floor = negative_iou if top_k_min_iou is None else top_k_min_iou
         top = (iou_in >= kth[:, None, :]) & (iou_in >= floor) & gt_valid[:, None, :]
         positive = positive | (inside & jnp.any(top, axis=-1))
