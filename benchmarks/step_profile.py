@@ -114,6 +114,8 @@ def main():
     ap.add_argument("--set", nargs="*", default=[], help="config overrides a.b=value")
     a = ap.parse_args()
     cfg = load_config(a.config)
+    if a.config != "synthetic":
+        cfg.data.classes = "vmrd"  # as benchmarks/train_step.py: no dataset is read
     _override(cfg, a.set)
     res = profile(cfg, a.steps, a.online, a.depth)
     print(f"{a.config}{' (online phase)' if a.online else ''}: "
