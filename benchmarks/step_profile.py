@@ -10,7 +10,8 @@ metadata (mostly the weight-gradient convolutions) are "(no op name)". Prints th
 kinds and the costliest single ops, and writes
 ``benchmarks/results/step_profile_<config>[_online].json``.
 
-Independent ops may run at the same time on different cores, so the op times can add up to more
+Independent ops may run at the same time on different cores, and a while loop's time includes
+that of its body's ops (listed as well, under ``.../while/body``), so the op times add up to more
 than the step's wall time (also printed). Written for XLA:CPU, where the trace's op events carry
 the HLO instruction names; this is the tool that found the sorts behind ``lax.top_k`` (see
 ``mtgrasp_jax/ops/selection.py``).

@@ -3,7 +3,7 @@
 XLA:CPU lowers ``lax.top_k`` to a full stable sort of the whole axis. For the training step's
 small k over the RPN's 10^4 anchors that sort was the largest single cost after the convolutions
 (the ATSS-style top-8 anchors per object 40 ms and the anchor sampling's random permutation and
-two top-k's 38 ms of a 475 ms synthetic step; ``benchmarks/train_step.py``). These give the same
+two top-k's 38 ms of a 475 ms synthetic step; ``benchmarks/step_profile.py``). These give the same
 results with a few passes over the axis instead:
 
 * ``kth_largest``: the k-th largest value (duplicates counted, as ``lax.top_k(x, k)[0][..., -1]``)
