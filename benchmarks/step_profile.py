@@ -12,9 +12,10 @@ kinds and the costliest single ops, and writes
 
 Independent ops may run at the same time on different cores, and a while loop's time includes
 that of its body's ops (listed as well, under ``.../while/body``), so the op times add up to more
-than the step's wall time (also printed). Written for XLA:CPU, where the trace's op events carry
-the HLO instruction names; this is the tool that found the sorts behind ``lax.top_k`` (see
-``mtgrasp_jax/ops/selection.py``).
+than the step's time; the wall time it prints is measured under the profiler, which slows the
+step (use ``benchmarks/train_step.py`` for step times). Written for XLA:CPU, where the trace's
+op events carry the HLO instruction names; this is the tool that found the sorts behind
+``lax.top_k`` (see ``mtgrasp_jax/ops/selection.py``).
 """
 
 from __future__ import annotations
