@@ -68,8 +68,9 @@ def get_config():
 
     t = c.train
     t.batch_size = 4
-    t.num_steps = 4400          # about 30 minutes here at 2.4 steps/s
+    t.num_steps = 4400          # the nominal schedule (about 30 minutes at 2.4 steps/s) ...
     t.max_minutes = 30.0        # the budget on a 2-core CPU; stops (and saves) there
+    t.fit_to_budget = True      # ... scaled to what fits the 30 minutes on this machine
     t.lr = 0.02
     t.lr_schedule = "cosine"    # one decay over the run (at 80% of it the lr is down to 10%)
     t.warmup_steps = 100

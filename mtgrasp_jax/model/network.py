@@ -51,7 +51,7 @@ from mtgrasp_jax.model.resnet import (
 )
 from mtgrasp_jax.ops.anchors import grasp_anchors, rpn_anchors
 from mtgrasp_jax.ops.nms import class_wise_nms, nms
-from mtgrasp_jax.ops.roi_align import roi_align_per_image
+from mtgrasp_jax.ops.roi_align import roi_align_gather, roi_align_per_image
 
 FEATURE_STRIDE = 16  # the paper's; ``model.backbone.feature_stride`` may make it 8
 
@@ -331,11 +331,16 @@ class MultiTaskNet(nn.Module):
         s = int(self.cfg.relation.pixel_size)
         b, p = union.shape[:2]
         if pixel_source(self.cfg) == "stem":
-            x, scale = pixels.astype(jnp.float32), 1.0 / STEM_STRIDE
+            # The stem features train through this crop: the separable form differentiates
+            # well on XLA:CPU.
+            x, scale, crop = pixels.astype(jnp.float32), 1.0 / STEM_STRIDE, roi_align_per_image
         else:
-            x, scale = normalise_image(pixels, self.cfg.backbone.style, xp=jnp), 1.0
-        crops = roi_align_per_image(x, jax.lax.stop_gradient(union), output_size=s,
-                                    spatial_scale=scale, sampling_ratio=2, aligned=True)
+            # No gradient to the image: gathering the samples' neighbours reads far fewer
+            # values than contracting every row and column of the (Hc, Wc) image.
+            x = normalise_image(jax.lax.stop_gradient(pixels), self.cfg.backbone.style, xp=jnp)
+            scale, crop = 1.0, roi_align_gather
+        crops = crop(x, jax.lax.stop_gradient(union), output_size=s, spatial_scale=scale,
+                     sampling_ratio=2, aligned=True)
         masks = jnp.stack([box_ops.box_coverage_grid(boxes_1, union, s, xp=jnp),
                            box_ops.box_coverage_grid(boxes_2, union, s, xp=jnp)], axis=-1)
         x = jnp.concatenate([crops, jax.lax.stop_gradient(masks)], axis=-1)

@@ -32,6 +32,24 @@ import jax
 import jax.numpy as jnp
 
 
+def _axis_samples(start, bin_size, output_size, sampling_ratio, size):
+    """The sample coordinates of one axis: (clamped coord, inside), each (R, out, ratio).
+
+    Same operation order as the torchvision kernel: ``start + p * bin + (s + 0.5) * bin /
+    ratio``; a sample outside ``[-1, size]`` contributes 0 (``inside`` False); the others are
+    clamped to ``[0, size - 1]``, where torchvision's two-tap interpolation equals the tent
+    ``1 - |y - h|`` (both corners on the last row at ``size - 1``).
+    """
+    p = jnp.arange(output_size, dtype=jnp.float32)
+    s = jnp.arange(sampling_ratio, dtype=jnp.float32)
+    start = start[:, None, None]
+    bin_size = bin_size[:, None, None]
+    coord = (start + p[None, :, None] * bin_size
+             + (s[None, None, :] + 0.5) * bin_size / sampling_ratio)
+    inside = (coord >= -1.0) & (coord <= size)
+    return jnp.clip(coord, 0.0, size - 1.0), inside
+
+
 def _axis_weights(start, bin_size, output_size, sampling_ratio, size):
     """Bilinear weights of one axis, averaged over the samples of each bin.
 
@@ -45,21 +63,25 @@ def _axis_weights(start, bin_size, output_size, sampling_ratio, size):
       (R, output_size, size) float32; row ``[r, p]`` holds the weight of every feature row (or
       column) in bin ``p``, already divided by ``sampling_ratio``.
     """
-    p = jnp.arange(output_size, dtype=jnp.float32)
-    s = jnp.arange(sampling_ratio, dtype=jnp.float32)
-    start = start[:, None, None]
-    bin_size = bin_size[:, None, None]
-    # Same operation order as the torchvision kernel: start + p * bin + (s + 0.5) * bin / ratio.
-    coord = (start + p[None, :, None] * bin_size
-             + (s[None, None, :] + 0.5) * bin_size / sampling_ratio)
-    inside = (coord >= -1.0) & (coord <= size)
-    # torchvision clamps y <= 0 to 0 and y >= size - 1 to size - 1 (both corners on the last
-    # row); on the clamped coordinate its two-tap interpolation equals the tent 1 - |y - h|.
-    coord = jnp.clip(coord, 0.0, size - 1.0)
+    coord, inside = _axis_samples(start, bin_size, output_size, sampling_ratio, size)
     grid = jnp.arange(size, dtype=jnp.float32)
     w = jnp.maximum(1.0 - jnp.abs(coord[..., None] - grid), 0.0)  # (R, out, ratio, size)
     w = jnp.where(inside[..., None], w, 0.0)
     return w.sum(axis=2) / sampling_ratio
+
+
+def _roi_frames(boxes, spatial_scale, aligned):
+    """(R, 4) input-pixel boxes -> (x1, y1, roi_w, roi_h), each (R,), in feature pixels."""
+    boxes = jax.lax.stop_gradient(jnp.asarray(boxes, jnp.float32))
+    offset = 0.5 if aligned else 0.0
+    x1 = boxes[:, 0] * spatial_scale - offset
+    y1 = boxes[:, 1] * spatial_scale - offset
+    roi_w = boxes[:, 2] * spatial_scale - offset - x1
+    roi_h = boxes[:, 3] * spatial_scale - offset - y1
+    if not aligned:
+        roi_w = jnp.maximum(roi_w, 1.0)
+        roi_h = jnp.maximum(roi_h, 1.0)
+    return x1, y1, roi_w, roi_h
 
 
 def roi_align_weights(boxes, feature_height, feature_width, output_size=7, spatial_scale=1.0 / 16,
@@ -76,17 +98,7 @@ def roi_align_weights(boxes, feature_height, feature_width, output_size=7, spati
     """
     if sampling_ratio <= 0:
         raise ValueError(f"sampling_ratio must be a static positive int, got {sampling_ratio}")
-    boxes = jax.lax.stop_gradient(jnp.asarray(boxes, jnp.float32))
-    offset = 0.5 if aligned else 0.0
-    x1 = boxes[:, 0] * spatial_scale - offset
-    y1 = boxes[:, 1] * spatial_scale - offset
-    x2 = boxes[:, 2] * spatial_scale - offset
-    y2 = boxes[:, 3] * spatial_scale - offset
-    roi_w = x2 - x1
-    roi_h = y2 - y1
-    if not aligned:
-        roi_w = jnp.maximum(roi_w, 1.0)
-        roi_h = jnp.maximum(roi_h, 1.0)
+    x1, y1, roi_w, roi_h = _roi_frames(boxes, spatial_scale, aligned)
     wy = _axis_weights(y1, roi_h / output_size, output_size, sampling_ratio, feature_height)
     wx = _axis_weights(x1, roi_w / output_size, output_size, sampling_ratio, feature_width)
     return wy, wx
@@ -218,3 +230,43 @@ def roi_align_per_image(features, boxes, output_size=7, spatial_scale=1.0 / 16, 
     out = _contract_grouped(features, wy.reshape(b, n, output_size, h),
                             wx.reshape(b, n, output_size, w))
     return out.reshape(b, n, output_size, output_size, c)
+
+
+def _axis_taps(start, bin_size, output_size, sampling_ratio, size):
+    """The two bilinear taps of each sample of one axis: indices (R, out * ratio * 2) int32 and
+    weights (R, out * ratio * 2) float32 (0 for samples outside, each divided by ``ratio``)."""
+    coord, inside = _axis_samples(start, bin_size, output_size, sampling_ratio, size)
+    low = jnp.floor(coord)
+    frac = coord - low
+    low = low.astype(jnp.int32)
+    high = jnp.minimum(low + 1, size - 1)
+    idx = jnp.stack([low, high], axis=-1)
+    w = jnp.stack([1.0 - frac, frac], axis=-1) * inside[..., None] / sampling_ratio
+    r = coord.shape[0]
+    return idx.reshape(r, -1), w.reshape(r, -1)
+
+
+def roi_align_gather(features, boxes, output_size=7, spatial_scale=1.0 / 16, sampling_ratio=2,
+                     aligned=False):
+    """:func:`roi_align_per_image` computed by gathering each sample's four neighbours.
+
+    Same arguments, semantics and result (B, N, out, out, C) as :func:`roi_align_per_image`.
+    It reads ``(out * ratio * 2) ** 2`` cells per RoI and channel where the separable
+    contractions touch every row and column of the map, so it is the cheaper form when the
+    map is large and has few channels and no gradient is needed (the relation pixel branch's
+    crops of the RGB image: (4, 320, 320, 3) with 20 union boxes per image at 24 x 24 cost
+    about 1.3 GFLOP as contractions). Gradients do flow to ``features`` (a scatter-add), but
+    the separable form is the one to differentiate on XLA:CPU.
+    """
+    b, h, w, c = features.shape
+    n = boxes.shape[1]
+    x1, y1, roi_w, roi_h = _roi_frames(boxes.reshape(b * n, 4), spatial_scale, aligned)
+    yi, wy = _axis_taps(y1, roi_h / output_size, output_size, sampling_ratio, h)
+    xi, wx = _axis_taps(x1, roi_w / output_size, output_size, sampling_ratio, w)
+    img = jnp.repeat(jnp.arange(b, dtype=jnp.int32), n)
+    flat = (img[:, None, None] * h + yi[:, :, None]) * w + xi[:, None, :]  # (R, Sy, Sx)
+    vals = features.reshape(b * h * w, c)[flat]                            # (R, Sy, Sx, C)
+    weights = (wy[:, :, None] * wx[:, None, :]).astype(features.dtype)
+    k = sampling_ratio * 2
+    v = (vals * weights[..., None]).reshape(b * n, output_size, k, output_size, k, c)
+    return v.sum(axis=(2, 4)).reshape(b, n, output_size, output_size, c)

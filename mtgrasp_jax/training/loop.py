@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -22,7 +23,14 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from mtgrasp_jax.training.budget import (
+    apply_values,
+    fit_num_steps,
+    online_fraction,
+    scaled_schedule,
+)
 from mtgrasp_jax.training.checkpoint import Checkpointer, save_config
+from mtgrasp_jax.training.optimizer import make_optimizer
 from mtgrasp_jax.training.step import (
     LOSS_TERMS,
     OPTIONAL_LOSS_TERMS,
@@ -37,6 +45,11 @@ from mtgrasp_jax.training.step import (
 
 class NonFiniteLossError(FloatingPointError):
     pass
+
+
+def _now() -> float:
+    """The loop's clock (seconds; monotonic). One name, so that tests can replace it."""
+    return time.monotonic()
 
 
 def _log(msg: str) -> None:
@@ -86,7 +99,12 @@ def make_train_iterator(config, records):
 
 def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
     """Train; returns the last logged metrics. ``crash_after_step`` (tests only) raises after
-    that step without saving, as a SIGKILL would leave the workdir."""
+    that step without saving, as a SIGKILL would leave the workdir.
+
+    With ``train.fit_to_budget`` (``training/budget.py``) the schedule is fitted to
+    ``train.max_minutes`` after the first ``train.fit_calibration_steps`` steps; ``config`` is
+    updated in place with the fitted step counts.
+    """
     from mtgrasp_jax.data.sources import load_records
 
     workdir = Path(workdir)
@@ -99,20 +117,21 @@ def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
     records = load_records(config, config.data.train_split)
     _log(f"data: {len(records)} {config.data.train_split} images "
          f"({config.data.dataset}); devices: {mesh.devices.size} x {jax.devices()[0].platform}")
+    ckpt = Checkpointer(workdir, keep=tc.keep_checkpoints)
+    start = ckpt.latest_step()
+    fit = _BudgetFit.create(config, workdir, resuming=start is not None)
     save_config(config, workdir)
 
     model = build_model(config)
-    t0 = time.time()
+    t0 = _now()
     state, tx = init_state(config, model)
     it = make_train_iterator(config, records)
-    ckpt = Checkpointer(workdir, keep=tc.keep_checkpoints)
-    start = ckpt.latest_step()
     if start is not None:
         state, data_state = ckpt.restore(state)
         it.set_state(data_state)
         _log(f"resumed from {ckpt.directory}/{start} (step {int(state.step)})")
     state = place_state(state, mesh)
-    _log(f"model ready in {time.time() - t0:.1f}s; "
+    _log(f"model ready in {_now() - t0:.1f}s; "
          f"{sum(x.size for x in jax.tree_util.tree_leaves(state.params)) / 1e6:.2f}M params")
 
     steps = {}
@@ -125,12 +144,14 @@ def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
     writers = _Writers(workdir)
     step = int(state.step)
     last: dict = {}
-    t_start = time.time()
-    t_log, n_log = time.time(), 0
+    t_start = _now()
+    t_log, n_log = _now(), 0
     try:
         while step < tc.num_steps:
+            t_iter = _now()
             batch = shard_batch(next(it), mesh)
             online = step >= config.model.relation.online_after_steps
+            first_call = online not in steps
             state, metrics = step_fn(online)(state, batch)
             step += 1
             n_log += 1
@@ -141,8 +162,16 @@ def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
                 raise NonFiniteLossError(
                     f"non-finite loss at step {step}: {', '.join(f'{k}={host[k]}' for k in bad)}; "
                     f"training stopped, the last checkpoint ({ckpt.latest_step()}) is intact")
+            if fit.pending:
+                fit.record(_now() - t_iter, online, first_call)
+                if fit.ready():
+                    fit.run(config, state, batch, step_fn, step, t_start)
+                    tx = make_optimizer(state.params, config.train,
+                                        config.model.backbone.frozen_stages)
+                    steps.clear()
+                    save_config(config, workdir)
             if step % tc.log_every == 0 or step == tc.num_steps:
-                now = time.time()
+                now = _now()
                 rate = n_log / max(now - t_log, 1e-9)
                 t_log, n_log = now, 0
                 host["steps_per_s"] = rate
@@ -159,7 +188,7 @@ def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
                      f"ETA {_fmt_time((tc.num_steps - step) / max(rate, 1e-9))}")
             if crash_after_step is not None and step >= crash_after_step:
                 raise RuntimeError(f"simulated crash after step {step}")
-            out_of_time = tc.max_minutes > 0 and (time.time() - t_start) / 60 > tc.max_minutes
+            out_of_time = tc.max_minutes > 0 and (_now() - t_start) / 60 > tc.max_minutes
             if step % tc.checkpoint_every == 0 or step == tc.num_steps or out_of_time:
                 ckpt.save(step, state, it.get_state())
             if out_of_time:
@@ -168,8 +197,100 @@ def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
     finally:
         writers.close()
         ckpt.close()
-    _log(f"done: step {step}, {_fmt_time(time.time() - t_start)} of training in this run")
+    _log(f"done: step {step}, {_fmt_time(_now() - t_start)} of training in this run")
     return last
+
+
+class _BudgetFit:
+    """``train.fit_to_budget`` inside the loop (the arithmetic is ``training/budget.py``).
+
+    ``pending`` until the schedule is fitted: the loop reports each step's wall time
+    (``record``); once ``train.fit_calibration_steps`` steps after the first (compiling) call
+    are timed, ``run`` times the online step on copies of the state, fits the schedule, updates
+    the config in place and writes ``DIR/schedule_fit.json``. A resumed run reads that file back
+    (and fits again only if it is missing, i.e. the first run stopped before fitting).
+    """
+
+    FILE = "schedule_fit.json"
+
+    def __init__(self, enabled: bool, workdir: Path, calibration_steps: int = 0,
+                 margin: float = 0.05):
+        self.pending = enabled
+        self.workdir = workdir
+        self.calibration_steps = calibration_steps
+        self.margin = margin
+        self.times: list[float] = []
+        self.compile_s = 0.0
+
+    @classmethod
+    def create(cls, config, workdir: Path, resuming: bool) -> _BudgetFit:
+        tc = config.train
+        if not tc.get("fit_to_budget", False):
+            return cls(False, workdir)
+        if tc.max_minutes <= 0:
+            raise ValueError("train.fit_to_budget needs train.max_minutes > 0 (the budget), got "
+                             f"{tc.max_minutes}")
+        n_cal = int(tc.get("fit_calibration_steps", 30))
+        if n_cal < 2:
+            raise ValueError(f"train.fit_calibration_steps must be >= 2, got {n_cal}")
+        path = workdir / cls.FILE
+        if resuming and path.exists():
+            record = json.loads(path.read_text())
+            apply_values(config, record["values"])
+            _log(f"fit_to_budget: resuming the fitted schedule of {path} "
+                 f"({record['values']['train.num_steps']} steps)")
+            return cls(False, workdir)
+        return cls(True, workdir, n_cal, float(tc.get("fit_margin", 0.05)))
+
+    def record(self, seconds: float, online: bool, first_call: bool) -> None:
+        if first_call:
+            self.compile_s += seconds
+        elif not online:
+            self.times.append(seconds)
+
+    def ready(self) -> bool:
+        return len(self.times) >= self.calibration_steps
+
+    def run(self, config, state, batch, step_fn, step: int, t_start: float) -> None:
+        offline_s = float(np.median(self.times))
+        nominal = int(config.train.num_steps)
+        frac = online_fraction(config)
+        online_s, online_compile_s = offline_s, 0.0
+        if frac < 1.0:
+            fn = step_fn(True)
+            for k in range(4):
+                copy = jax.tree_util.tree_map(lambda x: x.copy(), state)
+                jax.block_until_ready(copy)
+                t = _now()
+                _, m = fn(copy, batch)
+                jax.device_get(m)
+                if k == 0:
+                    online_compile_s = _now() - t
+                    timed = []
+                else:
+                    timed.append(_now() - t)
+            online_s = float(np.median(timed))
+        elapsed_s = _now() - t_start
+        # Both step variants compile again with the fitted optimizer.
+        recompile_s = self.compile_s + online_compile_s
+        budget_s = 60.0 * float(config.train.max_minutes)
+        minimum = max(int(config.train.get("warmup_steps", 0)) + 1, step + 1)
+        n = fit_num_steps(budget_s, elapsed_s + recompile_s, step, offline_s, online_s, frac,
+                          self.margin, minimum=minimum)
+        values = scaled_schedule(config, n)
+        apply_values(config, values)
+        record = dict(values=values, nominal_num_steps=nominal, budget_s=budget_s,
+                      elapsed_s=elapsed_s, recompile_s=recompile_s, fitted_at_step=step,
+                      offline_step_s=offline_s, online_step_s=online_s, margin=self.margin)
+        tmp = self.workdir / (self.FILE + ".tmp")
+        tmp.write_text(json.dumps(record, indent=1) + "\n")
+        os.replace(tmp, self.workdir / self.FILE)
+        online_txt = (f", online from step {values['model.relation.online_after_steps']} at "
+                      f"{online_s:.3f} s/step" if frac < 1.0 else "")
+        _log(f"fit_to_budget: {n} steps (nominal {nominal}) fit {budget_s / 60:.1f} min: "
+             f"{offline_s:.3f} s/step offline{online_txt}; {elapsed_s:.0f} s used, "
+             f"{recompile_s:.0f} s of compiles to come")
+        self.pending = False
 
 
 def _lr(config, step: int) -> float:

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mtgrasp_jax.ops.roi_align import roi_align, roi_align_per_image
+from mtgrasp_jax.ops.roi_align import roi_align, roi_align_gather, roi_align_per_image
 
 _STATIC = ("output_size", "spatial_scale", "sampling_ratio", "aligned", "method")
 _roi_align_jit = jax.jit(roi_align, static_argnames=_STATIC)
@@ -129,6 +129,29 @@ def test_per_image_layout_matches_reference(aligned):
     got = fn(jnp.asarray(features), jnp.asarray(boxes.reshape(batch, per_image, 4)),
              output_size=4, spatial_scale=scale, aligned=aligned)
     assert got.shape == (batch, per_image, 4, 4, channels)
+    np.testing.assert_allclose(np.asarray(got).reshape(expected.shape), expected, rtol=1e-4,
+                               atol=1e-5)
+
+
+@pytest.mark.parametrize("aligned", [False, True])
+@pytest.mark.parametrize("spatial_scale,sampling_ratio,output_size",
+                         [(1.0, 2, 6), (0.25, 2, 5), (1.0 / 16, 3, 4), (0.5, 1, 3)])
+def test_gather_form_matches_reference(aligned, spatial_scale, sampling_ratio, output_size):
+    """roi_align_gather (the pixel branch's crops) against the NumPy transcription of the
+    torchvision kernel, on the same mix of inside, border, outside, tiny and huge boxes."""
+    rng = np.random.default_rng(31 + sampling_ratio + 7 * aligned + int(spatial_scale * 100))
+    batch, fh, fw, channels, per_image = 2, 13, 10, 3, 18
+    features = rng.standard_normal((batch, fh, fw, channels)).astype(np.float32)
+    boxes = _random_boxes(rng, batch * per_image, fh / spatial_scale, fw / spatial_scale)
+    batch_idx = np.repeat(np.arange(batch), per_image)
+    expected = roi_align_reference(features, boxes, batch_idx, output_size, spatial_scale,
+                                   sampling_ratio, aligned)
+    fn = jax.jit(roi_align_gather, static_argnames=("output_size", "spatial_scale",
+                                                     "sampling_ratio", "aligned"))
+    got = fn(jnp.asarray(features), jnp.asarray(boxes.reshape(batch, per_image, 4)),
+             output_size=output_size, spatial_scale=spatial_scale,
+             sampling_ratio=sampling_ratio, aligned=aligned)
+    assert got.shape == (batch, per_image, output_size, output_size, channels)
     np.testing.assert_allclose(np.asarray(got).reshape(expected.shape), expected, rtol=1e-4,
                                atol=1e-5)
 
