@@ -89,6 +89,8 @@ def paper_config() -> ml_collections.ConfigDict:
     g.neg_ratio = 3
     g.head_width = 256
     g.top_n = 3
+    g.max_rois = 0                  # > 0: the grasp head trains on at most this many of
+                                    # each image's foreground RoI slots (0: all of them)
     m.relation = rel = ml_collections.ConfigDict()
     rel.max_objects = 10            # relation slots (pairs: D(D-1)); VMRD has <= 5 objects
     rel.hidden = (2048, 2048)

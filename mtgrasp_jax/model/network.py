@@ -427,8 +427,11 @@ class MultiTaskNet(nn.Module):
         rois = roi_t["rois"]
         pooled, cls_logits, box_deltas = self.object_outputs(feats, rois)
 
-        # Foreground RoIs come first in the sample: the grasp head sees a static F of them.
+        # Foreground RoIs come first in the sample: the grasp head sees a static F of them
+        # (all foreground slots, or the first grasp.max_rois).
         nf = int(round(c.roi.batch_per_image * c.roi.fg_fraction))
+        if c.grasp.get("max_rois", 0):
+            nf = min(nf, int(c.grasp.max_rois))
         grasp_t = tgt.grasp_targets(
             rois[:, :nf], roi_t["matched_gt"][:, :nf], roi_t["is_fg"][:, :nf],
             batch["grasps"], batch["grasp_owner"], batch["grasp_valid"],
