@@ -118,8 +118,12 @@ def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
     _log(f"data: {len(records)} {config.data.train_split} images "
          f"({config.data.dataset}); devices: {mesh.devices.size} x {jax.devices()[0].platform}")
     ckpt = Checkpointer(workdir, keep=tc.keep_checkpoints)
-    start = ckpt.latest_step()
-    fit = _BudgetFit.create(config, workdir, resuming=start is not None)
+    try:
+        start = ckpt.latest_step()
+        fit = _BudgetFit.create(config, workdir, resuming=start is not None)
+    except BaseException:
+        ckpt.close()
+        raise
     save_config(config, workdir)
 
     model = build_model(config)
