@@ -148,5 +148,6 @@ def paper_config() -> ml_collections.ConfigDict:
     tr.max_minutes = 0.0            # 0: no wall-clock limit; else stop (and save) after it
     tr.fit_to_budget = False        # fit num_steps (and the online phase's start) to
     tr.fit_calibration_steps = 30   # max_minutes from this many timed steps, keeping
-    tr.fit_margin = 0.05            # this share of it free (training/budget.py)
+    tr.fit_margin = 0.10            # this share of it free (training/budget.py: the early
+                                    # timing was 4-7% below the steps' later pace)
     return c

@@ -8,7 +8,10 @@ phase, a few steps of the online variant on a copy of the state, whose result is
 then sets the schedule so that the whole of it fits the budget:
 
 * ``num_steps`` = N from ``fit_num_steps`` (the remaining time over the mean step time of the
-  two phases, with ``train.fit_margin`` of the budget kept free);
+  two phases, with ``train.fit_margin`` of the budget kept free: 10% by default, because on
+  the synthetic default the calibration steps ran 4-7% faster than the later steps did on
+  average, with the logging, the checkpoints every 250 steps and, online, the NMS loops that
+  run longer once the model detects objects);
 * every other step count of the schedule is scaled by ``N / num_steps``: the online phase's
   start (``model.relation.online_after_steps``) and, for ``lr_schedule = "step"``,
   ``lr_step``; ``warmup_steps`` stays.
