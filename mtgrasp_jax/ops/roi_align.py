@@ -16,8 +16,11 @@ which is two dense contractions (no gathers, no scatters in the backward pass). 
 as a one-hot over images, so that contraction is a single ``(R * out, B * W) @ (B * W, H * C)``
 matmul and ``features[batch_idx]`` (R, H, W, C) is never materialised. :func:`roi_align_per_image`
 takes boxes grouped per image, (B, N, 4), and batches the first matmul over images instead (half
-the work for B = 2). The largest intermediate is (R, out, H, C): 558 MB in fp32 for R = 512,
-out = 7 and (2, 38, 50, 1024) features; XLA's temp allocation for forward + backward is 0.66 GB.
+the work for B = 2). :func:`roi_align_gather` gives the same result by gathering each sample's
+four neighbours, the cheaper form for a large map with few channels and no gradient (the
+relation pixel branch's crops of the RGB image). The largest intermediate of the contractions
+is (R, out, H, C): 558 MB in fp32 for R = 512, out = 7 and (2, 38, 50, 1024) features; XLA's
+temp allocation for forward + backward is 0.66 GB.
 
 Measured on the 2-core CPU machine (benchmarks/ops.py, 2 x 256 RoIs on (2, 38, 50, 1024), noisy
 because the machine was shared): ``roi_align_per_image`` 0.33-0.6 s forward, about the same for
@@ -258,6 +261,8 @@ def roi_align_gather(features, boxes, output_size=7, spatial_scale=1.0 / 16, sam
     about 1.3 GFLOP as contractions). Gradients do flow to ``features`` (a scatter-add), but
     the separable form is the one to differentiate on XLA:CPU.
     """
+    if sampling_ratio <= 0:
+        raise ValueError(f"sampling_ratio must be a static positive int, got {sampling_ratio}")
     b, h, w, c = features.shape
     n = boxes.shape[1]
     x1, y1, roi_w, roi_h = _roi_frames(boxes.reshape(b * n, 4), spatial_scale, aligned)

@@ -235,3 +235,5 @@ def test_rejects_adaptive_sampling_ratio():
     with pytest.raises(ValueError):
         roi_align(jnp.zeros((1, 4, 4, 1)), jnp.zeros((1, 4)), jnp.zeros((1,), jnp.int32),
                   sampling_ratio=0)
+    with pytest.raises(ValueError, match="sampling_ratio"):
+        roi_align_gather(jnp.zeros((1, 4, 4, 1)), jnp.zeros((1, 1, 4)), sampling_ratio=0)
