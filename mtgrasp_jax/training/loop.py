@@ -262,18 +262,14 @@ class _BudgetFit:
         online_s, online_compile_s = offline_s, 0.0
         if frac < 1.0:
             fn = step_fn(True)
-            for k in range(4):
+            times = []
+            for _ in range(4):  # the first call compiles
                 copy = jax.tree_util.tree_map(lambda x: x.copy(), state)
                 jax.block_until_ready(copy)
                 t = _now()
-                _, m = fn(copy, batch)
-                jax.device_get(m)
-                if k == 0:
-                    online_compile_s = _now() - t
-                    timed = []
-                else:
-                    timed.append(_now() - t)
-            online_s = float(np.median(timed))
+                jax.device_get(fn(copy, batch)[1])
+                times.append(_now() - t)
+            online_compile_s, online_s = times[0], float(np.median(times[1:]))
         elapsed_s = _now() - t_start
         # Both step variants compile again with the fitted optimizer.
         recompile_s = self.compile_s + online_compile_s
