@@ -82,6 +82,8 @@ def paper_config() -> ml_collections.ConfigDict:
     o.mlp_dims = (512, 512)         # widths of the "mlp" RoI head (flattened pooled C4 -> fc)
     o.context_scale = 0.0           # > 0 ("mlp" only): also pool the box scaled by this (not
                                     # in the paper: the object head sees the surroundings)
+    o.pixel_size = 0                # > 0 ("mlp" only): also the RoI's RGB pixels at this size
+    o.pixel_widths = (16, 32, 32)   # through these convs (stride 1, then 2; heads.RoIPixelBranch)
     m.grasp = g = ml_collections.ConfigDict()
     g.k = 4
     g.anchor_size = 12.0
@@ -122,6 +124,7 @@ def paper_config() -> ml_collections.ConfigDict:
     t.score_threshold = 0.01
     t.max_detections = 100
     t.refine_boxes = False          # a second object-head pass on its own boxes (not in paper)
+    t.tta_views = 1                 # 2 / 4: average over flipped views (model/tta.py; not in paper)
 
     c.loss = lo = ml_collections.ConfigDict()
     lo.grasp_weight = 1.0           # lambda

@@ -96,12 +96,13 @@ class Predictor:
                              "(model.relation.max_objects)")
         if self._relation_fn is None:
             self._relation_fn = make_relation_fn(self.model)
-        canvas, _, scale = self.prepare(image)
+        canvas, size, scale = self.prepare(image)
         slots = np.zeros((1, d, 4), np.float32)
         slots[0, :n] = boxes * scale
         valid = np.zeros((1, d), bool)
         valid[0, :n] = True
-        probs = np.asarray(self._relation_fn(self.variables, canvas[None], slots, valid))[0]
+        probs = np.asarray(self._relation_fn(self.variables, canvas[None], size[None], slots,
+                                             valid))[0]
         return relation_labels(probs[:n, :n])
 
     def __call__(self, image: np.ndarray) -> Detections:
@@ -111,20 +112,14 @@ class Predictor:
 
 
 def make_relation_fn(model: MultiTaskNet):
-    """The jitted relation head on given boxes: ``(variables, images, boxes, valid) ->``
+    """The jitted relation head on given boxes (``MultiTaskNet.relations_on_boxes``, over the
+    same test-time views as ``predict``): ``(variables, images, image_size, boxes, valid) ->``
     (B, D, D, 3) probabilities, both directions averaged (``labels.combine_directions``).
-    images (B, Hc, Wc, 3) RGB 0..255; boxes (B, D, 4) canvas pixels; valid (B, D) bool."""
-    from mtgrasp_jax.labels import combine_directions
-    from mtgrasp_jax.model.network import pairs_to_matrix
-
-    def relations(variables, images, boxes, valid):
-        def fn(m, images, boxes, valid):
-            feats, pixels = m.extract_with_pixels(images.astype(jnp.float32))
-            logits, _ = m.relation_outputs(feats, boxes, valid, pixels)
-            d = boxes.shape[1]
-            return combine_directions(pairs_to_matrix(jax.nn.softmax(logits, -1), d), xp=jnp)
-
-        return model.apply(variables, images, boxes, valid, method=fn)
+    images (B, Hc, Wc, 3) RGB 0..255; image_size (B, 2) valid (h, w); boxes (B, D, 4) canvas
+    pixels; valid (B, D) bool."""
+    def relations(variables, images, image_size, boxes, valid):
+        return model.apply(variables, images.astype(jnp.float32), image_size, boxes, valid,
+                           method=MultiTaskNet.relations_on_boxes)
 
     return jax.jit(relations)
 

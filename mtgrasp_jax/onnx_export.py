@@ -18,6 +18,10 @@ writes into FOLDER (each file atomically, ``metadata.json`` last):
   graspable). With ``roi.context_scale = k > 0`` a second input ``pooled_context`` (R, g, g,
   C4): the RoIAlign of each RoI scaled by k about its centre (step 3); the object branch sees
   the channel concatenation (pooled, pooled_context), the grasp head ``pooled`` alone.
+  With ``roi.pixel_size = s > 0`` another input ``roi_pixels`` (R, s, s, 3): the normalised
+  canvas RoIAligned over each RoI at s x s (step 3); it goes through ``heads.RoIPixelBranch``
+  (3x3 convs + ReLU, the first at stride 1, the others at stride 2, down to g x g) and is
+  concatenated after the pooled features (and the context) before the object branch.
 * ``relation_head.onnx``: ``pooled_objects`` (D, g, g, C4) (RoIAlign of the D detections),
   ``pooled_unions`` (P, g, g, C4) (RoIAlign of the union boxes of the P pairs), ``first`` and
   ``second`` (P,) int64 (indices of each pair's o1 and o2 into the D objects), and, only with
@@ -76,8 +80,11 @@ NumPy-importable from this package unless marked JAX; ``metadata.json`` holds ev
    ``torchvision.ops.roi_align`` on the features transposed to NCHW, transposed back to
    NHWC; ``mtgrasp_jax.ops.roi_align.roi_align`` is JAX) -> ``pooled``; with
    ``roi.context_scale = k > 0`` (``metadata.json``) also ``pooled_context``, the same
-   RoIAlign of ``geometry.boxes.scale_about_centre(rois, k, xp=np)`` (not clipped); run
-   ``object_grasp_heads``. With ``test.refine_boxes`` (``metadata.json``), a second pass
+   RoIAlign of ``geometry.boxes.scale_about_centre(rois, k, xp=np)`` (not clipped); with
+   ``roi.pixel_size = s > 0`` also ``roi_pixels``, the RoIAlign of the rois on ``x =
+   normalise_image(canvas, style, xp=np)`` (as step 6's pixel crops: ``aligned=True``,
+   ``spatial_scale`` 1, ``sampling_ratio=2``, output s x s; ``metadata.json``
+   ``roi.pixel_roi_align``); run ``object_grasp_heads``. With ``test.refine_boxes`` (``metadata.json``), a second pass
    (``MultiTaskNet._refine``): each proposal moves to its decoded, clipped box (step 4's
    decode) of its best foreground class (argmax of ``softmax(cls_logits)[:, 1:]``, + 1);
    RoIAlign those boxes and run ``object_grasp_heads`` again; from here on the rois are the
@@ -125,6 +132,15 @@ NumPy-importable from this package unless marked JAX; ``metadata.json`` holds ev
    average both directions: ``P'(i, j) = (P(i, j) + mirror(P(j, i))) / 2`` with mirror
    swapping PARENT and CHILD (``labels.combine_directions``, a JAX module; ids PARENT=0,
    CHILD=1, NONE=2 in ``mtgrasp_jax.labels``).
+   6b. With ``test.tta_views = n > 1`` (``metadata.json``; ``MultiTaskNet.predict``): the
+   first n views of ``mtgrasp_jax.model.tta.VIEWS`` ((horizontal, vertical) flips of the
+   canvas within the valid (rh, rw) region, the padding left in place) each run
+   ``backbone_rpn``; the proposals are the identity view's (step 2); steps 3-4 (both passes),
+   4b and 6 pool from each view's features with the boxes flipped into it
+   (``geometry.boxes.flip_boxes(boxes, rh, rw, horizontal, vertical, xp=np)``, its own
+   inverse) and average over the views: the class probabilities, the decoded and clipped
+   class boxes (flipped back), the duplicate probabilities and the relation probabilities;
+   the grasps (step 5) are the identity view's.
 7. Divide boxes and grasp centres/sizes by ``scale`` for original-image pixels.
 
 Library: :func:`build_models` (dict of ``onnx.ModelProto``), :func:`export_onnx` (a model and
@@ -373,6 +389,17 @@ def _pair_pixels(g: _Graph, x: str, channels: int, head, params: dict, name: str
     return z
 
 
+def _roi_pixels(g: _Graph, x: str, head, params: dict, name: str) -> str:
+    """``heads.RoIPixelBranch`` on the NHWC crops ``x`` (R, s, s, 3) -> NHWC (R, g, g,
+    widths[-1]): 3x3 convs (pad 1) + ReLU, the first at stride 1, the others at stride 2."""
+    f = _nhwc_to_nchw(g, x, f"{name}/nchw")
+    for i in range(len(head.widths)):
+        p = params[f"conv{i}"]
+        f = g.op("Relu", [_conv(g, f, p["kernel"], p["bias"], 1 if i == 0 else 2, 1,
+                                f"{name}/conv{i}")], f"{name}/relu_conv{i}")
+    return _nchw_to_nhwc(g, f, f"{name}/nhwc")
+
+
 def _mask_channels(g: _Graph, x: str, first: int, name: str, count: int = 2) -> tuple[str, ...]:
     """NCHW ``x`` -> its channels ``first`` .. ``first + count - 1``, each (P, 1, s, s) (the
     masks: o1's, then o2's; or the three region gates)."""
@@ -576,17 +603,25 @@ def build_object_grasp_heads(model, variables):
     g = _Graph("object_grasp_heads")
     x = _nhwc_to_nchw(g, "pooled", "pooled_nchw")
     context = bool(model.cfg.roi.get("context_scale", 0.0))
+    pixel_size = int(model.cfg.roi.get("pixel_size", 0))
 
     kind = roi_head_kind(model.cfg.roi)
     if kind == "conv5":
         y = _conv5(g, x, m.obj_conv5, params["obj_conv5"], frozen.get("obj_conv5", {}),
                    "obj_conv5")
         y = _spatial_mean(g, y, "object_head/mean")
-    elif context:  # object_outputs: concat([pooled, pooled_context]) on the channel axis
-        xc = g.op("Concat", ["pooled", "pooled_context"], "pooled_with_context", axis=3)
-        y = _roi_mlp(g, xc, 2 * c4, gs, m.obj_mlp, params["obj_mlp"], "obj_mlp")
-    else:
-        y = _roi_mlp(g, "pooled", c4, gs, m.obj_mlp, params["obj_mlp"], "obj_mlp")
+    else:  # object_outputs: concat([pooled, pooled_context, pixel branch]) on the channels
+        parts, channels = ["pooled"], c4
+        if context:
+            parts.append("pooled_context")
+            channels += c4
+        if pixel_size:
+            parts.append(_roi_pixels(g, "roi_pixels", m.obj_pixels, params["obj_pixels"],
+                                     "obj_pixels"))
+            channels += int(m.obj_pixels.widths[-1])
+        xc = (parts[0] if len(parts) == 1
+              else g.op("Concat", parts, "pooled_with_extras", axis=3))
+        y = _roi_mlp(g, xc, channels, gs, m.obj_mlp, params["obj_mlp"], "obj_mlp")
     ph = params["object_head"]
     cls = g.op("Identity", [_dense(g, y, ph["cls"], "object_head/cls")], "cls_logits")
     box = g.op("Reshape", [_dense(g, y, ph["box"], "object_head/box"),
@@ -612,6 +647,8 @@ def build_object_grasp_heads(model, variables):
     inputs = [_value_info("pooled", ["R", gs, gs, c4])]
     if context:
         inputs.append(_value_info("pooled_context", ["R", gs, gs, c4]))
+    if pixel_size:
+        inputs.append(_value_info("roi_pixels", ["R", pixel_size, pixel_size, 3]))
     assert [i.name for i in inputs] == list(heads_input_names(model))
     return g.model(
         inputs,
@@ -764,9 +801,10 @@ def build_models(model, variables, check: bool = True) -> dict:
 # --------------------------------------------------------------------------- reference / checks
 def heads_input_names(model) -> tuple[str, ...]:
     """The inputs of ``object_grasp_heads.onnx``, in order (``pooled_context`` only with
-    ``roi.context_scale > 0``)."""
+    ``roi.context_scale > 0``, ``roi_pixels`` only with ``roi.pixel_size > 0``)."""
     ctx = ("pooled_context",) if model.cfg.roi.get("context_scale", 0.0) else ()
-    return ("pooled",) + ctx
+    pix = ("roi_pixels",) if model.cfg.roi.get("pixel_size", 0) else ()
+    return ("pooled",) + ctx + pix
 
 
 def relation_input_names(model) -> tuple[str, ...]:
@@ -794,8 +832,10 @@ def jax_reference(model, variables, name: str, feeds: dict) -> dict:
             out["stem_features"] = pixels.astype(jnp.float32)
         return out
 
-    def heads(m, pooled, pooled_context=None):
+    def heads(m, pooled, pooled_context=None, roi_pixels=None):
         x = pooled if pooled_context is None else jnp.concatenate([pooled, pooled_context], -1)
+        if roi_pixels is not None:  # as object_outputs: after the pooled RoI (and context)
+            x = jnp.concatenate([x, m.obj_pixels(roi_pixels)], -1)
         cls, box = m.object_head(m.roi_vectors("obj", x))
         gd, gl = m.grasp_head(pooled)
         return dict(cls_logits=cls, box_deltas=box, grasp_deltas=gd, grasp_logits=gl)
@@ -861,7 +901,11 @@ def random_feeds(model, name: str, rng: np.random.Generator, r: int = 3, d: int 
         hc, wc = model.canvas
         return {"image": rng.uniform(0, 255, (1, hc, wc, 3)).astype(np.float32)}
     if name == "object_grasp_heads":
-        return {k: pooled(r) for k in heads_input_names(model)}
+        feeds = {k: pooled(r) for k in heads_input_names(model) if k != "roi_pixels"}
+        if "roi_pixels" in heads_input_names(model):  # like a normalised image
+            s = int(model.cfg.roi.pixel_size)
+            feeds["roi_pixels"] = rng.normal(0.0, 1.0, (r, s, s, 3)).astype(np.float32)
+        return feeds
     if name == "dedup_head":  # the pairs i < j of d detections, their real geometry
         from mtgrasp_jax.model.dedup import pair_geometry
 
@@ -966,10 +1010,16 @@ def metadata(config, model, protos: dict, class_names) -> dict:
         "roi": {"pool_size": c.roi.pool_size, "spatial_scale": 1.0 / feature_stride(bb),
                 "sampling_ratio": c.roi.sampling_ratio, "aligned": bool(c.roi.aligned),
                 "box_stds": list(c.roi.box_stds), "head": roi_head_kind(c.roi),
-                "context_scale": float(c.roi.get("context_scale", 0.0))},
+                "context_scale": float(c.roi.get("context_scale", 0.0)),
+                # the object head's pixel branch (off at 0): its crop size and conv widths
+                "pixel_size": int(c.roi.get("pixel_size", 0)),
+                "pixel_widths": list(c.roi.get("pixel_widths", ())),
+                "pixel_roi_align": {"spatial_scale": 1.0, "sampling_ratio": 2,
+                                    "aligned": True}},
         "test": {"nms_iou": c.test.nms_iou, "score_threshold": c.test.score_threshold,
                  "max_detections": c.test.max_detections,
-                 "refine_boxes": bool(c.test.get("refine_boxes", False))},
+                 "refine_boxes": bool(c.test.get("refine_boxes", False)),
+                 "tta_views": int(c.test.get("tta_views", 1))},
         "grasp": {"k": c.grasp.k, "anchor_size": c.grasp.anchor_size, "std": c.grasp.std,
                   "top_n": c.grasp.top_n},
         "relation": {"max_objects": c.relation.max_objects,

@@ -29,7 +29,7 @@ from mtgrasp_jax import onnx_export as ox
 from mtgrasp_jax.geometry.boxes import box_coverage_grid, scale_about_centre, union_box
 from mtgrasp_jax.model.network import ordered_pairs
 from mtgrasp_jax.model.resnet import max_pool_3x3_s2, normalise_image
-from mtgrasp_jax.ops.roi_align import roi_align
+from mtgrasp_jax.ops.roi_align import roi_align, roi_align_per_image
 from mtgrasp_jax.training.step import build_model, init_state
 
 TOL = 1e-4
@@ -75,7 +75,7 @@ VARIANTS = {
     "mlp-heads-box_masks-pixels-region-context": (
         "group", "torchvision", "tiny", (96, 80),
         dict(MLP_HEADS, box_masks=True, context_scale=1.7, gated_regions=True, **PIXELS,
-             **REGION)),
+             **REGION, roi_pixel_size=14, roi_pixel_widths=(4, 6))),
     "conv5-box_masks": ("frozen_bn", "torchvision", "tiny", (80, 96), dict(box_masks=True)),
     "conv5-caffe-pixels": ("frozen_bn", "caffe", "tiny", (64, 96), dict(PIXELS)),
     "conv5-region": ("group", "torchvision", "tiny", (80, 80), dict(REGION)),
@@ -101,6 +101,8 @@ def variant(request, tmp_path_factory):
     roi.head = heads.get("roi_head", "conv5")
     roi.mlp_dims = heads.get("roi_mlp_dims", roi.mlp_dims)
     roi.context_scale = heads.get("context_scale", 0.0)  # explicit: the synthetic config's 2
+    roi.pixel_size = heads.get("roi_pixel_size", 0)
+    roi.pixel_widths = heads.get("roi_pixel_widths", roi.pixel_widths)
     rel.head = heads.get("rel_head", "conv5")
     rel.mlp_dims = heads.get("rel_mlp_dims", rel.mlp_dims)
     rel.box_masks = heads.get("box_masks", False)
@@ -142,8 +144,15 @@ def test_graphs_match_jax_on_random_inputs(variant):
     assert meta["models"]["backbone_rpn"]["outputs"]["features"]["shape"][1:3] == [
         hc // stride, wc // stride]
     heads_inputs = [i.name for i in protos["object_grasp_heads"].graph.input]
-    assert heads_inputs == ["pooled"] + (["pooled_context"] if config.model.roi.context_scale
-                                         else [])
+    assert heads_inputs == (["pooled"] + (["pooled_context"] if config.model.roi.context_scale
+                                          else [])
+                            + (["roi_pixels"] if config.model.roi.pixel_size else []))
+    assert meta["roi"]["pixel_size"] == config.model.roi.pixel_size
+    if config.model.roi.pixel_size:
+        s = config.model.roi.pixel_size
+        assert meta["models"]["object_grasp_heads"]["inputs"]["roi_pixels"]["shape"] == [
+            "R", s, s, 3]
+        assert meta["roi"]["pixel_widths"] == list(config.model.roi.pixel_widths)
     assert (meta["relation"]["head"], meta["relation"]["box_masks"]) == (rel.head, rel.box_masks)
     assert meta["relation"]["pixel_size"] == rel.pixel_size
     assert meta["relation"]["region_stats"] == rel.region_stats
@@ -184,6 +193,7 @@ def test_heads_match_the_network_composition(variant):
     """Pooled features from the network's own RoIAlign; dynamic R; relation pairs gathered."""
     tag, _, model, variables, protos = variant
     context = model.cfg.roi.context_scale
+    roi_pixels = model.cfg.roi.pixel_size
     rng = np.random.default_rng(2)
     hc, wc = model.canvas
     image = rng.uniform(0, 255, (1, hc, wc, 3)).astype(np.float32)
@@ -192,7 +202,7 @@ def test_heads_match_the_network_composition(variant):
 
     def net(m, image, boxes):
         feats, pixels = m.extract_with_pixels(image)
-        pooled, logits, deltas = m.object_outputs(feats, boxes)
+        pooled, logits, deltas = m.object_outputs(feats, boxes, image)
         g_deltas, g_logits = m.grasp_outputs(pooled)
         d = boxes.shape[1]
         rel, _ = m.relation_outputs(feats, boxes, jnp.ones((1, d), bool), pixels)
@@ -200,9 +210,15 @@ def test_heads_match_the_network_composition(variant):
         unions = m.pool(feats, union_box(boxes[:, pi], boxes[:, pj], xp=jnp))
         # the recipe's context RoIs (NumPy-importable scaling, the network's RoIAlign)
         ctx = m.pool(feats, scale_about_centre(boxes, context, xp=jnp)) if context else unions
-        return pooled[0], logits[0], deltas[0], g_deltas[0], g_logits[0], rel[0], unions, ctx
+        # the recipe's RoI pixel crops: the normalised canvas, RoIAligned (aligned, scale 1)
+        crops = (roi_align_per_image(normalise_image(image, m.cfg.backbone.style, xp=jnp),
+                                     boxes, output_size=roi_pixels, spatial_scale=1.0,
+                                     sampling_ratio=2, aligned=True)[0]
+                 if roi_pixels else unions)
+        return (pooled[0], logits[0], deltas[0], g_deltas[0], g_logits[0], rel[0], unions, ctx,
+                crops)
 
-    pooled, logits, deltas, g_deltas, g_logits, rel, unions, ctx = jax.device_get(
+    pooled, logits, deltas, g_deltas, g_logits, rel, unions, ctx, crops = jax.device_get(
         jax.jit(lambda v, i, b: model.apply(v, i, b, method=net))(variables, image, boxes))
 
     heads = ox.onnxruntime_session(protos["object_grasp_heads"])
@@ -213,6 +229,8 @@ def test_heads_match_the_network_composition(variant):
         feeds = {"pooled": np.asarray(pooled[:r])}
         if context:
             feeds["pooled_context"] = np.asarray(ctx[:r])
+        if roi_pixels:
+            feeds["roi_pixels"] = np.asarray(crops[:r])
         assert [i.name for i in heads.get_inputs()] == list(feeds)
         got = dict(zip(names, heads.run(names, feeds), strict=True))
         if context:  # the context RoIs reach the class logits (not the grasp head)

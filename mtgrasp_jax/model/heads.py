@@ -58,6 +58,33 @@ class RoIMLP(nn.Module):
         return x
 
 
+class RoIPixelBranch(nn.Module):
+    """The object head's view of an RoI's pixels: its silhouette at a few pixels per cell.
+
+    Input (R, s, s, 3): the normalised RGB image RoIAligned over the RoI at s x s
+    (``model.roi.pixel_size``; no gradient to the image). A 3x3 conv of ``widths[0]`` at
+    stride 1, then one 3x3 conv at stride 2 for each further width, each with ReLU ->
+    (R, s / 2^(len(widths) - 1), ...) = (R, g, g, widths[-1]), the RoIAlign grid of the C4
+    features, to which ``MultiTaskNet.object_outputs`` concatenates it on the channel axis.
+
+    Not in the paper. A thin bar or an L-shape is one or two cells of stride-16 features wide,
+    so at 7 x 7 its box and a box on one of its parts look alike; at 28 x 28 of the pixels
+    the outline shows.
+    """
+
+    widths: Sequence[int] = (16, 32, 32)
+
+    @nn.compact
+    def __call__(self, x):
+        he = nn.initializers.he_normal()
+        f = x.astype(jnp.float32)
+        for i, w in enumerate(self.widths):
+            st = 1 if i == 0 else 2
+            f = nn.relu(nn.Conv(w, (3, 3), strides=st, padding=1, kernel_init=he,
+                                name=f"conv{i}")(f))
+        return f
+
+
 class PairPixelBranch(nn.Module):
     """Which of two boxes' contents fills their overlap: a region comparison on pixels.
 

@@ -30,6 +30,7 @@ from mtgrasp_jax import targets as tgt
 from mtgrasp_jax.geometry import boxes as box_ops
 from mtgrasp_jax.geometry import grasps as grasp_ops
 from mtgrasp_jax.labels import combine_directions
+from mtgrasp_jax.model import tta
 from mtgrasp_jax.model.dedup import DuplicateHead, candidate_pairs, pair_geometry, rescore
 from mtgrasp_jax.model.heads import (
     GraspHead,
@@ -38,6 +39,7 @@ from mtgrasp_jax.model.heads import (
     RegionStatsBranch,
     RelationHead,
     RoIMLP,
+    RoIPixelBranch,
     RPNHead,
 )
 from mtgrasp_jax.model.resnet import (
@@ -156,6 +158,18 @@ class MultiTaskNet(nn.Module):
         if c.roi.get("context_scale", 0.0) and roi_head != "mlp":
             raise ValueError("roi.context_scale > 0 needs roi.head = 'mlp' (the conv5 head "
                              f"takes C4 channels), got roi.head = {roi_head!r}")
+        if c.roi.get("pixel_size", 0):
+            if roi_head != "mlp":
+                raise ValueError("roi.pixel_size > 0 needs roi.head = 'mlp' (the conv5 head "
+                                 f"takes C4 channels), got roi.head = {roi_head!r}")
+            widths = tuple(c.roi.pixel_widths)
+            want = c.roi.pool_size * 2 ** (len(widths) - 1)
+            if not widths or c.roi.pixel_size != want:
+                raise ValueError(
+                    f"roi.pixel_size must be roi.pool_size * 2^(len(roi.pixel_widths) - 1) "
+                    f"= {want} (one stride-2 conv per width after the first), got "
+                    f"roi.pixel_size = {c.roi.pixel_size}, roi.pixel_widths = {widths}")
+            self.obj_pixels = RoIPixelBranch(widths=widths)
         if roi_head == "conv5":
             self.obj_conv5 = ResNetConv5Head(**head_kw)
         else:
@@ -247,13 +261,16 @@ class MultiTaskNet(nn.Module):
         props, keep = jax.vmap(one)(boxes, scores, valid)
         return props, keep
 
-    def object_outputs(self, features, rois):
+    def object_outputs(self, features, rois, images=None):
         """rois (B, R, 4) -> pooled (B, R, g, g, C4), logits (B, R, C), deltas (B, R, C, 4).
 
         With ``roi.context_scale = k > 0`` (an "mlp" object head only) the head also sees the
         RoI's surroundings: the box scaled by k about its centre
         (``geometry.boxes.scale_about_centre``) is pooled too and concatenated on the channel
         axis, (R, g, g, 2 C4); ``pooled`` (for the grasp head) stays the box's.
+        With ``roi.pixel_size = s > 0`` (an "mlp" head only) the RoI's pixels (``images``
+        (B, Hc, Wc, 3) RGB 0..255, gathered at s x s, no gradient) go through
+        ``heads.RoIPixelBranch`` and are concatenated the same way, (R, g, g, C4 + width).
         """
         b, n = rois.shape[:2]
         pooled = self.pool(features, rois)
@@ -262,6 +279,16 @@ class MultiTaskNet(nn.Module):
         if k:
             context = self.pool(features, box_ops.scale_about_centre(rois, k, xp=jnp))
             x = jnp.concatenate([pooled, context], axis=-1)
+        s = int(self.cfg.roi.get("pixel_size", 0))
+        if s:
+            if images is None:
+                raise ValueError("roi.pixel_size > 0 needs the images in object_outputs")
+            img = normalise_image(jax.lax.stop_gradient(images), self.cfg.backbone.style,
+                                  xp=jnp)
+            crops = roi_align_gather(img, jax.lax.stop_gradient(rois), output_size=s,
+                                     spatial_scale=1.0, sampling_ratio=2, aligned=True)
+            x = jnp.concatenate(
+                [x, self.obj_pixels(crops.reshape((b * n, s, s, 3))).astype(x.dtype)], axis=-1)
         logits, deltas = self.object_head(self.roi_vectors("obj", x))
         return (pooled.reshape((b, n) + pooled.shape[1:]), logits.reshape(b, n, -1),
                 deltas.reshape(b, n, self.num_classes, 4))
@@ -425,7 +452,7 @@ class MultiTaskNet(nn.Module):
             fg_iou=c.roi.fg_iou, bg_iou_hi=c.roi.bg_iou_hi, bg_iou_lo=c.roi.bg_iou_lo,
             stds=tuple(c.roi.box_stds))
         rois = roi_t["rois"]
-        pooled, cls_logits, box_deltas = self.object_outputs(feats, rois)
+        pooled, cls_logits, box_deltas = self.object_outputs(feats, rois, batch["image"])
 
         # Foreground RoIs come first in the sample: the grasp head sees a static F of them
         # (all foreground slots, or the first grasp.max_rois).
@@ -480,7 +507,7 @@ class MultiTaskNet(nn.Module):
         f = jax.lax.stop_gradient(feats)
         boxes, classes, scores, valid, _, _, _ = self.test_detections(
             f, props[:, :n], prop_valid[:, :n], batch["image_size"], int(dd.max_detections),
-            float(dd.score_threshold))
+            float(dd.score_threshold), batch["image"])
         boxes, scores = jax.lax.stop_gradient(boxes), jax.lax.stop_gradient(scores)
         logits, pair_valid = self.dedup_outputs(f, boxes, classes, scores, valid)
         k = logits.shape[1]
@@ -506,9 +533,14 @@ class MultiTaskNet(nn.Module):
         Returns boxes (B, D, 4), classes (B, D), scores (B, D), valid (B, D), sorted by score,
         and keep_idx (B, D): the RoI each detection came from.
         """
-        c = self.cfg
         probs = jax.nn.softmax(cls_logits, axis=-1)
         boxes = self._class_boxes(rois, box_deltas, image_size)
+        return self._nms_detections(boxes, probs, roi_valid, max_output, score_threshold)
+
+    def _nms_detections(self, boxes, probs, roi_valid, max_output, score_threshold):
+        """Class-wise NMS of class-specific boxes (B, R, C, 4) with class probabilities
+        (B, R, C); returns what ``_detections`` returns."""
+        c = self.cfg
 
         def one(b, s, v):
             idx, cls, score, keep = class_wise_nms(
@@ -517,7 +549,7 @@ class MultiTaskNet(nn.Module):
 
         return jax.vmap(one)(boxes, probs, roi_valid)
 
-    def _refine(self, feats, rois, cls_logits, box_deltas, image_size):
+    def _refine(self, feats, rois, cls_logits, box_deltas, image_size, images=None):
         """One more pass of the object head on its own regressed boxes (``test.refine_boxes``;
         not in the paper; iterative box regression as in Cascade R-CNN's ablations).
 
@@ -530,24 +562,58 @@ class MultiTaskNet(nn.Module):
         best = jnp.argmax(probs[..., 1:], axis=-1) + 1
         boxes = self._class_boxes(rois, box_deltas, image_size)
         boxes = jnp.take_along_axis(boxes, best[..., None, None], axis=2)[:, :, 0]
-        pooled, logits2, deltas2 = self.object_outputs(feats, boxes)
+        pooled, logits2, deltas2 = self.object_outputs(feats, boxes, images)
         mean = 0.5 * (probs + jax.nn.softmax(logits2, axis=-1))
         return boxes, pooled, jnp.log(jnp.maximum(mean, 1e-30)), deltas2
 
     def test_detections(self, feats, props, prop_valid, image_size, max_output,
-                        score_threshold):
+                        score_threshold, images=None):
         """The object head on the proposals (B, R, 4) (and its second pass with
         ``test.refine_boxes``), then class-wise NMS.
 
         Returns boxes (B, D, 4), classes, scores, valid, keep_idx (B, D) (``_detections``),
         and the rois (B, R, 4) and pooled features (B, R, g, g, C4) the detections came from.
         """
-        pooled, cls_logits, box_deltas = self.object_outputs(feats, props)
+        pooled, cls_logits, box_deltas = self.object_outputs(feats, props, images)
         if self.cfg.test.get("refine_boxes", False):
             props, pooled, cls_logits, box_deltas = self._refine(
-                feats, props, cls_logits, box_deltas, image_size)
+                feats, props, cls_logits, box_deltas, image_size, images)
         det = self._detections(props, prop_valid, cls_logits, box_deltas, image_size,
                                max_output, score_threshold)
+        return (*det, props, pooled)
+
+    def _view_pass(self, feats_v, images_v, vs, rois, image_size):
+        """The object head on rois (B, R, 4) in every view (``model/tta.py``): class
+        probabilities (B, R, C) and class boxes (B, R, C, 4, decoded and clipped in each view,
+        mapped back) averaged over the views, and the first (identity) view's pooled
+        features (B, R, g, g, C4)."""
+        hw = image_size.astype(jnp.float32)
+        h, w = hw[:, 0:1], hw[:, 1:2]
+        probs = boxes = pooled0 = None
+        for (fx, fy), f, im in zip(vs, feats_v, images_v, strict=True):
+            r = box_ops.flip_boxes(rois, h, w, fx, fy, xp=jnp)
+            pooled, logits, deltas = self.object_outputs(f, r, im)
+            cb = box_ops.flip_boxes(self._class_boxes(r, deltas, image_size), h[..., None],
+                                    w[..., None], fx, fy, xp=jnp)
+            p = jax.nn.softmax(logits, axis=-1)
+            if pooled0 is None:
+                probs, boxes, pooled0 = p, cb, pooled
+            else:
+                probs, boxes = probs + p, boxes + cb
+        return probs / len(vs), boxes / len(vs), pooled0
+
+    def _view_detections(self, feats_v, images_v, vs, props, prop_valid, image_size):
+        """``test_detections`` with the object head (and its second pass) averaged over the
+        test-time views; the same outputs, in the identity view's frame."""
+        c = self.cfg
+        probs, boxes, pooled = self._view_pass(feats_v, images_v, vs, props, image_size)
+        if c.test.get("refine_boxes", False):
+            best = jnp.argmax(probs[..., 1:], axis=-1) + 1
+            props = jnp.take_along_axis(boxes, best[..., None, None], axis=2)[:, :, 0]
+            probs2, boxes, pooled = self._view_pass(feats_v, images_v, vs, props, image_size)
+            probs = 0.5 * (probs + probs2)
+        det = self._nms_detections(boxes, probs, prop_valid, c.test.max_detections,
+                                   c.test.score_threshold)
         return (*det, props, pooled)
 
     def predict(self, images, image_size):
@@ -566,19 +632,29 @@ class MultiTaskNet(nn.Module):
             directions averaged, ``labels.combine_directions``); relation_valid (B, D, D).
         """
         c = self.cfg
-        feats, pixels = self.extract_with_pixels(images)
+        b = images.shape[0]
+        vs, feats_v, pixels_v, images_v = self._views(images, image_size)
+        feats = feats_v[0]
         rpn_logits, rpn_deltas = self.rpn(feats)
         props, prop_valid = self.propose(rpn_logits, rpn_deltas, image_size,
                                          c.rpn.pre_nms_test, c.rpn.post_nms_test)
-        boxes, classes, scores, valid, idx, props, pooled = self.test_detections(
-            feats, props, prop_valid, image_size, c.test.max_detections,
-            c.test.score_threshold)
+        if len(vs) == 1:
+            boxes, classes, scores, valid, idx, props, pooled = self.test_detections(
+                feats, props, prop_valid, image_size, c.test.max_detections,
+                c.test.score_threshold, images)
+        else:
+            boxes, classes, scores, valid, idx, props, pooled = self._view_detections(
+                feats_v, images_v, vs, props, prop_valid, image_size)
 
-        b = images.shape[0]
         bi = jnp.arange(b)[:, None]
         if dedup_config(c) is not None:
-            logits, pair_valid = self.dedup_outputs(feats, boxes, classes, scores, valid)
-            scores, order = rescore(scores, valid, jax.nn.sigmoid(logits), pair_valid)
+            def dedup_probs(f, _, bx):
+                logits, pv = self.dedup_outputs(f, bx, classes, scores, valid)
+                return jax.nn.sigmoid(logits), pv
+
+            dup, pair_valid = self._mean_over_views(dedup_probs, vs, feats_v, pixels_v, boxes,
+                                                    image_size)
+            scores, order = rescore(scores, valid, dup, pair_valid)
             boxes, classes, scores, valid, idx = (
                 boxes[bi, order], classes[bi, order], scores[bi, order], valid[bi, order],
                 idx[bi, order])
@@ -592,9 +668,54 @@ class MultiTaskNet(nn.Module):
 
         d = c.relation.max_objects
         rel_valid_obj = valid[:, :d] & (scores[:, :d] > c.relation.score_threshold)
-        rel_logits, pair_valid = self.relation_outputs(feats, boxes[:, :d], rel_valid_obj,
-                                                       pixels)
-        probs = combine_directions(pairs_to_matrix(jax.nn.softmax(rel_logits, -1), d), xp=jnp)
+        probs, pair_valid = self._relation_probs(vs, feats_v, pixels_v, boxes[:, :d],
+                                                 rel_valid_obj, image_size)
         return dict(boxes=boxes, classes=classes, scores=scores, valid=valid,
                     grasps=grasps, grasp_scores=top_s, relations=probs,
                     relation_valid=pairs_to_matrix(pair_valid, d, fill=False))
+
+    def relations_on_boxes(self, images, image_size, boxes, valid):
+        """The relation head on given boxes, as ``predict`` runs it on its detections (over the
+        same test-time views): images (B, Hc, Wc, 3) RGB 0..255, image_size (B, 2) valid (h,
+        w), boxes (B, D, 4) canvas pixels, valid (B, D) -> (B, D, D, 3) probabilities, both
+        directions averaged."""
+        vs, feats_v, pixels_v, _ = self._views(images, image_size)
+        return self._relation_probs(vs, feats_v, pixels_v, boxes, valid, image_size)[0]
+
+    # ------------------------------------------------------------------ test-time views
+    def _views(self, images, image_size):
+        """The backbone on each test-time view (``test.tta_views``, ``model/tta.py``) ->
+        (views, features, pixels, images), one list entry per view, the identity first."""
+        vs = tta.views(int(self.cfg.test.get("tta_views", 1)))
+        if len(vs) == 1:
+            feats, pixels = self.extract_with_pixels(images)
+            return vs, [feats], [pixels], [images]
+        b = images.shape[0]
+        images_v = [tta.flip_within(images, image_size, fx, fy) for fx, fy in vs]
+        feats_all, pixels_all = self.extract_with_pixels(jnp.concatenate(images_v, 0))
+        feats_v = [feats_all[k * b:(k + 1) * b] for k in range(len(vs))]
+        pixels_v = [pixels_all[k * b:(k + 1) * b] for k in range(len(vs))]
+        return vs, feats_v, pixels_v, images_v
+
+    @staticmethod
+    def _mean_over_views(fn, vs, feats_v, pixels_v, boxes, image_size):
+        """fn(features, pixels, boxes (B, N, 4) flipped into that view) -> (values, mask):
+        the values averaged over the views, the (view-independent) mask."""
+        hw = image_size.astype(jnp.float32)
+        h, w = hw[:, 0:1], hw[:, 1:2]
+        total = mask = None
+        for (fx, fy), f, px in zip(vs, feats_v, pixels_v, strict=True):
+            v, mask = fn(f, px, box_ops.flip_boxes(boxes, h, w, fx, fy, xp=jnp))
+            total = v if total is None else total + v
+        return (total if len(vs) == 1 else total / len(vs)), mask
+
+    def _relation_probs(self, vs, feats_v, pixels_v, boxes, valid, image_size):
+        """Relation probabilities (B, D, D, 3) of boxes (B, D, 4), averaged over the views and
+        over both directions (``labels.combine_directions``), and pair_valid (B, D(D-1))."""
+        def probs(f, px, bx):
+            logits, pv = self.relation_outputs(f, bx, valid, px)
+            return jax.nn.softmax(logits, -1), pv
+
+        p, pair_valid = self._mean_over_views(probs, vs, feats_v, pixels_v, boxes, image_size)
+        d = boxes.shape[1]
+        return combine_directions(pairs_to_matrix(p, d), xp=jnp), pair_valid

@@ -54,8 +54,8 @@ def test_relations_on_boxes_match_predict_on_its_own_detections(tiny_workdir, ti
     canvas, size, scale = pred.prepare(image)
     out = jax.device_get(pred.predict_fn(pred.variables, canvas[None], size[None]))
     boxes = out["boxes"][:, :d]
-    probs = np.asarray(make_relation_fn(pred.model)(pred.variables, canvas[None], boxes,
-                                                    np.ones((1, d), bool)))
+    probs = np.asarray(make_relation_fn(pred.model)(pred.variables, canvas[None], size[None],
+                                                    boxes, np.ones((1, d), bool)))
     np.testing.assert_allclose(probs, out["relations"], atol=1e-5)
 
     # The host wrapper: original pixels in, mirrored labels out (NONE on the diagonal).

@@ -391,3 +391,85 @@ def test_pixel_source_is_checked(variant):
     variant.model.relation.pixel_source = "layer1"
     with pytest.raises(ValueError, match="relation.pixel_source must be one of"):
         init_state(variant, build_model(variant))
+
+
+@pytest.fixture()
+def roi_pixel_variant(variant):
+    """The variant with the object head's pixel branch (roi.pixel_size) on."""
+    variant.model.roi.pixel_size = 2 * variant.model.roi.pool_size
+    variant.model.roi.pixel_widths = (4, 8)
+    return variant
+
+
+def test_roi_pixel_branch_modules_train_step_and_predict(roi_pixel_variant):
+    c = roi_pixel_variant
+    model = build_model(c)
+    state, tx = init_state(c, model)
+    g = c.model.roi.pool_size
+    c4 = state.params["backbone"]["layer3"]["block_0"]["conv1"]["kernel"].shape[-1]
+    # The object MLP sees box + context (2 C4) + the pixel branch's 8 channels per bin.
+    assert state.params["obj_mlp"]["fc0"]["kernel"].shape[0] == g * g * (2 * c4 + 8)
+    assert state.params["obj_pixels"]["conv0"]["kernel"].shape == (3, 3, 3, 4)
+    assert state.params["obj_pixels"]["conv1"]["kernel"].shape == (3, 3, 4, 8)
+    mesh = make_mesh(jax.devices()[:1])
+    state = place_state(state, mesh)
+    step = make_train_step(c, model, tx, mesh)
+    it = make_train_iterator(c, load_records(c, "trainval"))
+    before = jax.device_get(state.params["obj_pixels"]["conv0"]["kernel"])
+    for _ in range(2):
+        state, metrics = step(state, shard_batch(next(it), mesh))
+        assert np.isfinite(float(jax.device_get(metrics)["loss"]))
+    after = jax.device_get(state.params["obj_pixels"]["conv0"]["kernel"])
+    assert not np.array_equal(before, after)
+    h, w = c.data.canvas
+    img = np.random.default_rng(0).uniform(0, 255, (1, h, w, 3)).astype(np.float32)
+    out = jax.jit(lambda v, x, s: model.apply(v, x, s, method=MultiTaskNet.predict))(
+        {"params": state.params, "frozen": state.frozen}, img, np.array([[h, w]], np.int32))
+    assert np.all(np.isfinite(np.asarray(out["scores"])))
+
+
+def test_roi_pixel_branch_reads_only_the_rois_pixels(roi_pixel_variant):
+    """Pixels inside the RoI change the class logits (not the pooled C4 features the grasp
+    head gets); pixels 2 or more px outside it (beyond the bilinear taps) change nothing."""
+    c = roi_pixel_variant
+    c.model.roi.context_scale = 0.0
+    model = build_model(c)
+    state, _ = init_state(c, model)
+    v = {"params": state.params, "frozen": state.frozen}
+    c4 = state.params["backbone"]["layer3"]["block_0"]["conv1"]["kernel"].shape[-1]
+    rng = np.random.default_rng(7)
+    h, w = c.data.canvas
+    feats = rng.normal(size=(1, h // 16, w // 16, c4)).astype(np.float32)
+    images = rng.uniform(0, 255, (1, h, w, 3)).astype(np.float32)
+    roi = jnp.array([[[20.0, 24.0, 60.0, 64.0]]])
+
+    def outputs(m, f, im):
+        return m.object_outputs(f, roi, im)
+
+    pooled, logits, _ = model.apply(v, feats, images, method=outputs)
+    inside = images.copy()
+    inside[0, 40:44, 30:50] = 255.0 - inside[0, 40:44, 30:50]
+    pooled2, logits2, _ = model.apply(v, feats, inside, method=outputs)
+    np.testing.assert_array_equal(np.asarray(pooled2), np.asarray(pooled))
+    assert float(jnp.max(jnp.abs(logits2 - logits))) > 1e-4
+    outside = images.copy()
+    outside[0, :22] = 0.0
+    outside[0, 66:] = 0.0
+    outside[0, :, :18] = 0.0
+    outside[0, :, 62:] = 0.0
+    _, logits3, _ = model.apply(v, feats, outside, method=outputs)
+    np.testing.assert_allclose(np.asarray(logits3), np.asarray(logits), rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="needs the images"):
+        model.apply(v, feats, None, method=outputs)
+
+
+def test_roi_pixel_size_is_checked(tiny):
+    tiny.model.roi.head = "mlp"
+    tiny.model.roi.pixel_size = 15
+    tiny.model.roi.pixel_widths = (4, 8)
+    with pytest.raises(ValueError, match=r"roi.pixel_size must be roi.pool_size \* 2"):
+        init_state(tiny, build_model(tiny))
+    tiny.model.roi.head = "conv5"
+    tiny.model.roi.pixel_size = 14
+    with pytest.raises(ValueError, match="pixel_size > 0 needs roi.head = 'mlp'"):
+        init_state(tiny, build_model(tiny))
