@@ -84,12 +84,13 @@ NumPy-importable from this package unless marked JAX; ``metadata.json`` holds ev
    ``roi.pixel_size = s > 0`` also ``roi_pixels``, the RoIAlign of the rois on ``x =
    normalise_image(canvas, style, xp=np)`` (as step 6's pixel crops: ``aligned=True``,
    ``spatial_scale`` 1, ``sampling_ratio=2``, output s x s; ``metadata.json``
-   ``roi.pixel_roi_align``); run ``object_grasp_heads``. With ``test.refine_boxes`` (``metadata.json``), a second pass
-   (``MultiTaskNet._refine``): each proposal moves to its decoded, clipped box (step 4's
-   decode) of its best foreground class (argmax of ``softmax(cls_logits)[:, 1:]``, + 1);
-   RoIAlign those boxes and run ``object_grasp_heads`` again; from here on the rois are the
-   moved boxes, the grasp and box outputs are the second pass's, and the class probabilities
-   are the mean of the two passes' softmax.
+   ``roi.pixel_roi_align``); run ``object_grasp_heads``. With ``test.refine_boxes``
+   (``metadata.json``), a second pass (``MultiTaskNet._view_detections``): each proposal
+   moves to its decoded, clipped box (step 4's decode) of its best foreground class (argmax
+   of ``softmax(cls_logits)[:, 1:]``, + 1); RoIAlign those boxes and run
+   ``object_grasp_heads`` again; from here on the rois are the moved boxes, the grasp and
+   box outputs are the second pass's, and the class probabilities are the mean of the two
+   passes' softmax.
 4. Detections: ``softmax(cls_logits)``; class-specific boxes ``geometry.boxes.decode(
    box_deltas, rois[:, None, :], stds=(0.1, 0.1, 0.2, 0.2), xp=np)`` (``roi.box_stds``), clip
    as above; class-wise NMS (``test.nms_iou``, classes >= 1, score > ``test.score_threshold``,

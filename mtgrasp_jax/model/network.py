@@ -549,38 +549,16 @@ class MultiTaskNet(nn.Module):
 
         return jax.vmap(one)(boxes, probs, roi_valid)
 
-    def _refine(self, feats, rois, cls_logits, box_deltas, image_size, images=None):
-        """One more pass of the object head on its own regressed boxes (``test.refine_boxes``;
-        not in the paper; iterative box regression as in Cascade R-CNN's ablations).
-
-        rois (B, R, 4) -> each RoI moves to its box of its best foreground class (decoded,
-        clipped), is pooled again and classified again; the class probabilities of the two
-        passes are averaged. Returns the new rois (B, R, 4), pooled (B, R, g, g, C4), logits
-        (B, R, C) (log of the averaged probabilities) and the second pass's deltas (B, R, C, 4).
-        """
-        probs = jax.nn.softmax(cls_logits, axis=-1)
-        best = jnp.argmax(probs[..., 1:], axis=-1) + 1
-        boxes = self._class_boxes(rois, box_deltas, image_size)
-        boxes = jnp.take_along_axis(boxes, best[..., None, None], axis=2)[:, :, 0]
-        pooled, logits2, deltas2 = self.object_outputs(feats, boxes, images)
-        mean = 0.5 * (probs + jax.nn.softmax(logits2, axis=-1))
-        return boxes, pooled, jnp.log(jnp.maximum(mean, 1e-30)), deltas2
-
     def test_detections(self, feats, props, prop_valid, image_size, max_output,
                         score_threshold, images=None):
         """The object head on the proposals (B, R, 4) (and its second pass with
-        ``test.refine_boxes``), then class-wise NMS.
+        ``test.refine_boxes``), then class-wise NMS: ``_view_detections`` on one view.
 
         Returns boxes (B, D, 4), classes, scores, valid, keep_idx (B, D) (``_detections``),
         and the rois (B, R, 4) and pooled features (B, R, g, g, C4) the detections came from.
         """
-        pooled, cls_logits, box_deltas = self.object_outputs(feats, props, images)
-        if self.cfg.test.get("refine_boxes", False):
-            props, pooled, cls_logits, box_deltas = self._refine(
-                feats, props, cls_logits, box_deltas, image_size, images)
-        det = self._detections(props, prop_valid, cls_logits, box_deltas, image_size,
-                               max_output, score_threshold)
-        return (*det, props, pooled)
+        return self._view_detections([feats], [images], tta.views(1), props, prop_valid,
+                                     image_size, max_output, score_threshold)
 
     def _view_pass(self, feats_v, images_v, vs, rois, image_size):
         """The object head on rois (B, R, 4) in every view (``model/tta.py``): class
@@ -602,18 +580,24 @@ class MultiTaskNet(nn.Module):
                 probs, boxes = probs + p, boxes + cb
         return probs / len(vs), boxes / len(vs), pooled0
 
-    def _view_detections(self, feats_v, images_v, vs, props, prop_valid, image_size):
-        """``test_detections`` with the object head (and its second pass) averaged over the
-        test-time views; the same outputs, in the identity view's frame."""
-        c = self.cfg
+    def _view_detections(self, feats_v, images_v, vs, props, prop_valid, image_size,
+                         max_output, score_threshold):
+        """The object head on the proposals (B, R, 4) over the test-time views
+        (``_view_pass``), then class-wise NMS; the identity view's frame.
+
+        With ``test.refine_boxes`` (not in the paper; iterative box regression as in Cascade
+        R-CNN's ablations) a second pass: each RoI moves to its box of its best foreground
+        class (decoded, clipped), is pooled and classified again, the two passes' class
+        probabilities are averaged, and the boxes are the second pass's. Returns what
+        ``test_detections`` returns.
+        """
         probs, boxes, pooled = self._view_pass(feats_v, images_v, vs, props, image_size)
-        if c.test.get("refine_boxes", False):
+        if self.cfg.test.get("refine_boxes", False):
             best = jnp.argmax(probs[..., 1:], axis=-1) + 1
             props = jnp.take_along_axis(boxes, best[..., None, None], axis=2)[:, :, 0]
             probs2, boxes, pooled = self._view_pass(feats_v, images_v, vs, props, image_size)
             probs = 0.5 * (probs + probs2)
-        det = self._nms_detections(boxes, probs, prop_valid, c.test.max_detections,
-                                   c.test.score_threshold)
+        det = self._nms_detections(boxes, probs, prop_valid, max_output, score_threshold)
         return (*det, props, pooled)
 
     def predict(self, images, image_size):
@@ -638,13 +622,9 @@ class MultiTaskNet(nn.Module):
         rpn_logits, rpn_deltas = self.rpn(feats)
         props, prop_valid = self.propose(rpn_logits, rpn_deltas, image_size,
                                          c.rpn.pre_nms_test, c.rpn.post_nms_test)
-        if len(vs) == 1:
-            boxes, classes, scores, valid, idx, props, pooled = self.test_detections(
-                feats, props, prop_valid, image_size, c.test.max_detections,
-                c.test.score_threshold, images)
-        else:
-            boxes, classes, scores, valid, idx, props, pooled = self._view_detections(
-                feats_v, images_v, vs, props, prop_valid, image_size)
+        boxes, classes, scores, valid, idx, props, pooled = self._view_detections(
+            feats_v, images_v, vs, props, prop_valid, image_size, c.test.max_detections,
+            c.test.score_threshold)
 
         bi = jnp.arange(b)[:, None]
         if dedup_config(c) is not None:
