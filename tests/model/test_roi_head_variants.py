@@ -76,6 +76,14 @@ def test_box_coverage_grid_matches_supersampling_on_random_boxes():
     assert np.all(np.isfinite(z)) and np.all(z[:, :] == 0)
 
 
+def _predict_on_noise(config, model, state):
+    """``predict`` (jitted) on one uniform-noise canvas of the config -> its outputs."""
+    h, w = config.data.canvas
+    img = np.random.default_rng(0).uniform(0, 255, (1, h, w, 3)).astype(np.float32)
+    return jax.jit(lambda v, x, s: model.apply(v, x, s, method=MultiTaskNet.predict))(
+        {"params": state.params, "frozen": state.frozen}, img, np.array([[h, w]], np.int32))
+
+
 @pytest.fixture()
 def variant(tiny):
     """The tiny config with every head variant on (whatever the synthetic default is)."""
@@ -132,10 +140,7 @@ def test_variant_modules_train_step_and_predict(variant):
     after_region = jax.device_get(state.params["rel_region"])
     assert not np.array_equal(before_region["embed"]["kernel"], after_region["embed"]["kernel"])
 
-    h, w = variant.data.canvas
-    img = np.random.default_rng(0).uniform(0, 255, (1, h, w, 3)).astype(np.float32)
-    out = jax.jit(lambda v, x, s: model.apply(v, x, s, method=MultiTaskNet.predict))(
-        {"params": state.params, "frozen": state.frozen}, img, np.array([[h, w]], np.int32))
+    out = _predict_on_noise(variant, model, state)
     d = variant.model.relation.max_objects
     assert out["relations"].shape == (1, d, d, 3)
     assert np.all(np.isfinite(np.asarray(out["relations"])))
@@ -338,10 +343,7 @@ def test_stem_pixel_source_modules_train_step_and_predict(stem_variant):
     after = jax.device_get(state.params)
     assert not np.array_equal(before["rel_pixels"]["embed"]["kernel"],
                               after["rel_pixels"]["embed"]["kernel"])
-    h, w = stem_variant.data.canvas
-    img = np.random.default_rng(0).uniform(0, 255, (1, h, w, 3)).astype(np.float32)
-    out = jax.jit(lambda v, x, s: model.apply(v, x, s, method=MultiTaskNet.predict))(
-        {"params": state.params, "frozen": state.frozen}, img, np.array([[h, w]], np.int32))
+    out = _predict_on_noise(stem_variant, model, state)
     assert np.all(np.isfinite(np.asarray(out["relations"])))
 
 
@@ -421,10 +423,7 @@ def test_roi_pixel_branch_modules_train_step_and_predict(roi_pixel_variant):
         assert np.isfinite(float(jax.device_get(metrics)["loss"]))
     after = jax.device_get(state.params["obj_pixels"]["conv0"]["kernel"])
     assert not np.array_equal(before, after)
-    h, w = c.data.canvas
-    img = np.random.default_rng(0).uniform(0, 255, (1, h, w, 3)).astype(np.float32)
-    out = jax.jit(lambda v, x, s: model.apply(v, x, s, method=MultiTaskNet.predict))(
-        {"params": state.params, "frozen": state.frozen}, img, np.array([[h, w]], np.int32))
+    out = _predict_on_noise(c, model, state)
     assert np.all(np.isfinite(np.asarray(out["scores"])))
 
 
