@@ -67,9 +67,10 @@ class RoIPixelBranch(nn.Module):
     (R, s / 2^(len(widths) - 1), ...) = (R, g, g, widths[-1]), the RoIAlign grid of the C4
     features, to which ``MultiTaskNet.object_outputs`` concatenates it on the channel axis.
 
-    Not in the paper. A thin bar or an L-shape is one or two cells of stride-16 features wide,
-    so at 7 x 7 its box and a box on one of its parts look alike; at 28 x 28 of the pixels
-    the outline shows.
+    Not in the paper. Meant for thin bars and L-shapes, one or two cells of stride-16 features
+    wide, whose boxes and the boxes of their parts look alike at 7 x 7. On the synthetic
+    scenes at s = 14 it did not find more of them (README "Architecture"), so no config
+    turns it on.
     """
 
     widths: Sequence[int] = (16, 32, 32)
