@@ -27,6 +27,8 @@ def paper_config() -> ml_collections.ConfigDict:
     d.augment_flip = True
     d.augment_rot90 = True
     d.augment_photometric = True
+    d.object_masks = False          # training batches carry the scenes' object masks (Masks/,
+                                    # synthetic scenes only; for model.mask)
     d.num_workers = 2
     d.strict = True
     d.synthetic = s = ml_collections.ConfigDict()
@@ -111,6 +113,13 @@ def paper_config() -> ml_collections.ConfigDict:
                                     # cell-by-cell overlap comparison (heads.region_comparison)
     rel.online_after_steps = 2500   # from this step on, also train on pairs of own detections
     rel.score_threshold = 0.5
+    m.mask = mk = ml_collections.ConfigDict()  # object masks (not in the paper): each
+    mk.enabled = False              # object's full and visible mask (heads.ObjectMaskHead,
+    mk.widths = (64, 64)            # trained on data.object_masks) and, per relation pair,
+    mk.pair_grid = 16               # where the two overlap and who is seen there
+                                    # (heads.mask_pair_features on a grid of the union box)
+    mk.train_rois = 0               # also train the head on this many foreground RoI slots
+                                    # per image (0: only on the relation head's GT slots)
     m.dedup = dd = ml_collections.ConfigDict()  # learned duplicate suppression (model/dedup.py;
     dd.enabled = False              # not in the paper): rescores cross-class duplicates
     dd.max_detections = 10          # K: pairs among the first K detections (by score)
@@ -130,6 +139,7 @@ def paper_config() -> ml_collections.ConfigDict:
     lo.grasp_weight = 1.0           # lambda
     lo.relation_weight = 1.0        # beta
     lo.dedup_weight = 1.0           # model.dedup's loss (online phase only)
+    lo.mask_weight = 1.0            # model.mask's loss
     lo.rpn_box_beta = 1.0 / 9.0     # smooth-L1 beta (sigma 3), as Faster R-CNN's RPN
     lo.rcnn_box_beta = 1.0
 

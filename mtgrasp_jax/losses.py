@@ -169,3 +169,11 @@ def duplicate_loss(logits, labels, pair_valid):
     are none). logits (B, K, K); labels, pair_valid (B, K, K) bool."""
     ce = _bce(logits, labels.astype(jnp.float32))
     return _safe_div(jnp.sum(jnp.where(pair_valid, ce, 0.0)), jnp.sum(pair_valid))
+
+
+def object_mask_loss(logits, targets, valid):
+    """``model.mask``: binary cross-entropy with the soft targets of
+    ``targets.object_mask_targets``, averaged over the cells and both channels of the valid
+    slots (0 when there are none). logits, targets (B, D, S, S, 2); valid (B, D) bool."""
+    ce = jnp.mean(_bce(logits, targets), axis=(2, 3, 4))
+    return _safe_div(jnp.sum(jnp.where(valid, ce, 0.0)), jnp.sum(valid))

@@ -1070,6 +1070,11 @@ def export_onnx(config, model, variables, out, extra: dict | None = None,
     """
     from mtgrasp_jax.data.sources import class_list
 
+    if model.cfg.get("mask", {}).get("enabled", False):
+        raise ValueError("ONNX export: model.mask (the object mask head) is not in the ONNX "
+                         "graphs yet; "
+                         "export the whole predict with jax.export instead (export.py, "
+                         "`python -m mtgrasp_jax.export`)")
     protos = build_models(model, variables)
     meta = metadata(config, model, protos, class_names or class_list(config))
     meta.update(extra or {})

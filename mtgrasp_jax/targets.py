@@ -1,4 +1,4 @@
-"""Training targets: RPN anchors, RoI sampling, grasp anchors and relation pairs.
+"""Training targets: RPN anchors, RoI sampling, grasp anchors, relation pairs, object masks.
 
 All functions are static-shape and jit-compatible (no boolean-mask indexing, no Python loops over
 boxes) and batched over B images. Boxes are x1y1x2y2 canvas pixels (``geometry/boxes.py``),
@@ -22,6 +22,7 @@ from mtgrasp_jax.geometry import grasps as grasp_ops
 from mtgrasp_jax.model.dedup import candidate_pairs
 from mtgrasp_jax.ops import anchors as anchor_ops
 from mtgrasp_jax.ops import sampling
+from mtgrasp_jax.ops.roi_align import roi_align_gather
 from mtgrasp_jax.ops.selection import kth_largest
 
 RPN_FG = 1
@@ -301,6 +302,43 @@ def relation_targets(gt_relations, gt_valid):
     pair_valid = v[:, :, None] & v[:, None, :] & ~jnp.eye(m, dtype=bool)[None]
     labels = jnp.where(pair_valid, jnp.asarray(gt_relations, jnp.int32), rel_labels.NONE)
     return labels.astype(jnp.int32), pair_valid
+
+
+def object_mask_targets(masks, boxes, owner, gt_valid, gt_relations, size: int):
+    """Full and visible mask targets of GT objects on given boxes (their own, or RoIs).
+
+    Args:
+      masks: (B, Hc, Wc) uint16, bit k set where object slot k's full mask lies (the batch's
+        ``masks``, ``data.object_masks``); only the bits of the M slots are read.
+      boxes: (B, R, 4) the boxes the targets are cut from (canvas pixels).
+      owner: (B, R) int32, the GT slot each box stands for (``arange(D)`` for the first D GT
+        boxes themselves, ``matched_gt`` for foreground RoIs).
+      gt_valid: (B, M) bool; gt_relations: (B, M, M) int32 (``relations[k, j] == PARENT``:
+        object k lies under object j).
+      size: S, the grid of ``heads.ObjectMaskHead`` (2 x the RoI pool size).
+    Returns:
+      (B, R, S, S, 2) float32 in [0, 1]: channel 0 the owner's full mask, channel 1 its visible
+      part, each the average of 2 x 2 samples per cell of the box (RoIAlign, ``aligned``: the
+      pixel square [x, x + 1) holds the pixel's bit). Visible = full x the product over every
+      valid object j that the owner lies under of (1 - j's full mask), all sampled on the same
+      box, so only the objects on top hide it. Boxes whose owner is not valid are all zero.
+    """
+    m = gt_valid.shape[1]
+    bits = jnp.right_shift(masks[..., None].astype(jnp.int32), jnp.arange(m, dtype=jnp.int32))
+    planes = jnp.bitwise_and(bits, 1).astype(jnp.float32)                   # (B, H, W, M)
+    crops = roi_align_gather(planes, jax.lax.stop_gradient(boxes.astype(jnp.float32)),
+                             output_size=size, spatial_scale=1.0, sampling_ratio=2,
+                             aligned=True)                                   # (B, R, S, S, M)
+    own = jax.nn.one_hot(owner, m, dtype=jnp.float32)                        # (B, R, M)
+    full = jnp.einsum("brpqm,brm->brpq", crops, own)
+    v = jnp.asarray(gt_valid, bool)
+    owner_valid = jnp.take_along_axis(v, owner, axis=1)                      # (B, R)
+    rel_of_owner = _gather_rows(gt_relations, owner)                         # (B, R, M)
+    above = (rel_of_owner == rel_labels.PARENT) & v[:, None, :] & owner_valid[..., None]
+    cover = jnp.where(above[:, :, None, None, :], crops, 0.0)
+    visible = full * jnp.prod(1.0 - cover, axis=-1)
+    out = jnp.stack([full, visible], axis=-1)
+    return jnp.where(owner_valid[:, :, None, None, None], out, 0.0)
 
 
 def match_detections(det_boxes, det_classes, det_valid, gt_boxes, gt_classes, gt_valid,

@@ -121,21 +121,28 @@ def photometric(image, rng, brightness=32.0, contrast=(0.6, 1.4), saturation=(0.
     return np.clip(img, 0.0, 255.0).astype(np.float32)
 
 
-def random_augment(image, boxes, grasps, rng, flip=True, rotate=True, photo=True):
+def random_augment(image, boxes, grasps, rng, flip=True, rotate=True, photo=True, masks=None):
     """The training augmentation: flip (p=0.5), rot90 by k ~ U{0..3}, photometric.
 
     Returns (image, boxes, grasps); the image is float32 in [0, 255] when ``photo`` is on,
-    else of the input dtype; its size changes for odd k.
+    else of the input dtype; its size changes for odd k. With ``masks`` ((H, W) array, e.g.
+    the packed object masks of ``SceneRecord.load_masks``) the same flip and turn are applied
+    to it and it is returned fourth; the random draws are the same with or without it.
     """
     if flip and rng.uniform() < 0.5:
         image, boxes, grasps = hflip(image, boxes, grasps)
+        if masks is not None:
+            masks = np.ascontiguousarray(masks[:, ::-1])
     if rotate:
         k = int(rng.integers(4))
         if k:
             image, boxes, grasps = rot90(image, boxes, grasps, k)
+            if masks is not None:
+                masks = np.ascontiguousarray(np.rot90(masks, k))
     if photo:
         image = photometric(image, rng)
-    return image, np.asarray(boxes, np.float32), np.asarray(grasps, np.float32)
+    out = (image, np.asarray(boxes, np.float32), np.asarray(grasps, np.float32))
+    return out if masks is None else (*out, masks)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -178,6 +185,19 @@ def resize_and_pad(image, boxes, grasps, short_side, max_size, canvas):
     grasps = np.asarray(grasps, np.float32).reshape(-1, 5).copy()
     grasps[:, :4] *= np.float32(scale)
     return out, boxes, grasps, scale, (rh, rw)
+
+
+def resize_and_pad_masks(masks, size, canvas):
+    """Packed masks (h, w) (any integer dtype) -> (Hc, Wc) of the same dtype: resized to
+    ``size`` = (rh, rw) of :func:`resize_and_pad` by nearest neighbour (bits cannot be
+    interpolated) and placed top-left in a zero canvas, so they stay on the image's pixels."""
+    rh, rw = (int(v) for v in size)
+    m = np.asarray(masks)
+    if m.shape != (rh, rw):
+        m = cv2.resize(m, (rw, rh), interpolation=cv2.INTER_NEAREST)
+    out = np.zeros(tuple(int(v) for v in canvas), m.dtype)
+    out[:rh, :rw] = m
+    return out
 
 
 def to_fixed_shapes(image, image_size, scale, boxes, classes, relations, grasps, grasp_owner,

@@ -25,7 +25,12 @@ import grain
 import ml_collections
 import numpy as np
 
-from mtgrasp_jax.data.augment import random_augment, resize_and_pad, to_fixed_shapes
+from mtgrasp_jax.data.augment import (
+    random_augment,
+    resize_and_pad,
+    resize_and_pad_masks,
+    to_fixed_shapes,
+)
 from mtgrasp_jax.data.record import BATCH_KEYS, SceneRecord
 
 
@@ -34,8 +39,9 @@ def default_data_config() -> ml_collections.ConfigDict:
 
     Keys: ``short_side`` (int), ``max_size`` (int), ``canvas`` ((H, W), multiples of 16),
     ``max_objects`` (int, GT slots M), ``max_grasps`` (int, GT grasp slots G),
-    ``augment_flip``, ``augment_rot90``, ``augment_photometric`` (bools), ``num_workers`` (int,
-    grain worker processes; 0 = in process), ``num_threads`` (int, grain reader threads).
+    ``augment_flip``, ``augment_rot90``, ``augment_photometric`` (bools), ``object_masks``
+    (bool: training batches also carry the packed object masks, ``masks``), ``num_workers``
+    (int, grain worker processes; 0 = in process), ``num_threads`` (int, grain reader threads).
     For VMRD at the paper's setting use short_side 600, max_size 1000, canvas (608, 800).
     """
     from mtgrasp_jax.defaults import paper_config
@@ -57,7 +63,7 @@ def _get(cfg, key, default):
 
 
 def example_from_record(record: SceneRecord, data_cfg, image=None, rng=None, augment=False,
-                        index=0) -> dict:
+                        index=0, masks=False) -> dict:
     """One example in the batch-element layout (``data/record.py``, no batch axis).
 
     Args:
@@ -68,22 +74,30 @@ def example_from_record(record: SceneRecord, data_cfg, image=None, rng=None, aug
         the first ``max_grasps`` grasps are kept).
       augment: apply the augmentations enabled in ``data_cfg`` (needs ``rng``).
       index: the record's position in its split (the ``index`` entry).
+      masks: also the ``masks`` entry (``record.load_masks()``, moved with the image).
     """
     if image is None:
         image = record.load_image()
+    packed = record.load_masks() if masks else None
     boxes, grasps = record.boxes, record.grasps
     if augment:
         if rng is None:
             raise ValueError("augment=True needs an rng")
-        image, boxes, grasps = random_augment(
+        out = random_augment(
             image, boxes, grasps, rng, flip=bool(data_cfg.augment_flip),
-            rotate=bool(data_cfg.augment_rot90), photo=bool(data_cfg.augment_photometric))
+            rotate=bool(data_cfg.augment_rot90), photo=bool(data_cfg.augment_photometric),
+            masks=packed)
+        image, boxes, grasps = out[:3]
+        packed = out[3] if masks else None
+    canvas = tuple(int(v) for v in data_cfg.canvas)
     canvas_img, boxes, grasps, scale, size = resize_and_pad(
-        image, boxes, grasps, int(data_cfg.short_side), int(data_cfg.max_size),
-        tuple(int(v) for v in data_cfg.canvas))
-    return to_fixed_shapes(canvas_img, size, scale, boxes, record.classes, record.relations,
-                           grasps, record.grasp_owner, index, int(data_cfg.max_objects),
-                           int(data_cfg.max_grasps), rng=rng)
+        image, boxes, grasps, int(data_cfg.short_side), int(data_cfg.max_size), canvas)
+    example = to_fixed_shapes(canvas_img, size, scale, boxes, record.classes,
+                              record.relations, grasps, record.grasp_owner, index,
+                              int(data_cfg.max_objects), int(data_cfg.max_grasps), rng=rng)
+    if masks:
+        example["masks"] = resize_and_pad_masks(packed, size, canvas)
+    return example
 
 
 class _Indexed:
@@ -109,16 +123,20 @@ class _MakeExample:
             for k in ("short_side", "max_size", "canvas", "max_objects", "max_grasps",
                       "augment_flip", "augment_rot90", "augment_photometric")})
         self.augment = augment
+        # The masks are training targets only: evaluation never reads them.
+        self.masks = augment and bool(_get(data_cfg, "object_masks", False))
 
     def __call__(self, element, rng=None):
         index, record = element
         return example_from_record(record, self.cfg, rng=rng, augment=self.augment,
-                                   index=index)
+                                   index=index, masks=self.masks)
 
 
 def stack_examples(examples) -> dict:
-    """Stack per-example dicts into a batch dict (keys ``record.BATCH_KEYS``)."""
-    return {k: np.stack([e[k] for e in examples]) for k in BATCH_KEYS}
+    """Stack per-example dicts into a batch dict (keys ``record.BATCH_KEYS``, then ``masks``
+    when the examples have them)."""
+    keys = BATCH_KEYS + (("masks",) if "masks" in examples[0] else ())
+    return {k: np.stack([e[k] for e in examples]) for k in keys}
 
 
 def _read_options(data_cfg):

@@ -7,11 +7,15 @@ draws 2-5 (up to 9) flat coloured shapes on a textured table, many of them overl
 <root>/Annotations/<id>.xml        VOC: <name>, <bndbox> (1-based), <index>, <father>, <children>
 <root>/JPEGImages/<id>.jpg
 <root>/Grasps/<id>.txt             x1 y1 x2 y2 x3 y3 x4 y4 node_id class_name
+<root>/Masks/<id>.png              16-bit PNG: bit k set where the k-th <object> of the XML lies
 <root>/ImageSets/Main/trainval.txt and test.txt
 <root>/manifest.json               the generator parameters (reuse / regenerate decision)
 ```
 
-which ``data/vmrd.py`` reads back exactly like real VMRD (DESIGN promise 5).
+which ``data/vmrd.py`` reads back exactly like real VMRD (DESIGN promise 5). ``Masks/`` is the
+one extra (real VMRD has no masks): each object's full pixel mask, occluded parts included, for
+the mask supervision of ``model.mask`` (``data.object_masks``); the visible
+part of an object follows from the masks and the stacking (``targets.object_mask_targets``).
 
 Ground truth, by construction:
 
@@ -61,7 +65,7 @@ SYNTHETIC_CLASSES: tuple[str, ...] = (
     BACKGROUND, "bar", "disc", "ring", "triangle", "cross", "l_shape", "ellipse", "star",
 )
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2          # 2: Masks/ (the images and labels are those of version 1)
 MANIFEST = "manifest.json"
 MIN_VISIBLE_FRACTION = 0.5   # of an object's mask that must stay visible
 MAX_GRASP_COVER = 0.2        # of a grasp rectangle that objects on top may cover
@@ -550,7 +554,20 @@ def _write_one(args):
             c = rect_to_corners(g).reshape(-1)
             lines.append(" ".join(f"{v:.1f}" for v in c) + f" {node_ids[i]} {o.cls}")
     (root / "Grasps" / f"{image_id}.txt").write_text("\n".join(lines) + "\n")
+    write_object_masks(root / "Masks" / f"{image_id}.png", [objs[i].mask for i in order])
     return len(objs)
+
+
+def write_object_masks(path, masks) -> None:
+    """Write full object masks as one 16-bit PNG: bit k of a pixel is set where ``masks[k]``
+    ((H, W) bool, in the order of the XML's objects) is; at most 16 objects."""
+    if len(masks) > 16:
+        raise ValueError(f"{path}: {len(masks)} objects; a 16-bit mask file holds at most 16")
+    packed = np.zeros(masks[0].shape, np.uint16)
+    for k, m in enumerate(masks):
+        packed |= (np.asarray(m, bool).astype(np.uint16) << np.uint16(k))
+    if not cv2.imwrite(str(path), packed):
+        raise OSError(f"could not write {path}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -623,7 +640,7 @@ def ensure_dataset(root, num_train=3000, num_test=300, image_size=(320, 320), mi
     tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.tmp-", dir=root.parent))
     try:
         os.chmod(tmp, 0o755)  # mkdtemp makes 0700 directories
-        for sub in ("Annotations", "JPEGImages", "Grasps", "ImageSets/Main"):
+        for sub in ("Annotations", "JPEGImages", "Grasps", "Masks", "ImageSets/Main"):
             (tmp / sub).mkdir(parents=True, exist_ok=True)
         jobs, split_ids = [], {}
         start = 0

@@ -9,6 +9,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
 from mtgrasp_jax.labels import NUM_RELATIONS
@@ -194,6 +195,65 @@ class RegionStatsBranch(nn.Module):
         for i, h in enumerate(self.dims):
             z = nn.relu(nn.Dense(h, kernel_init=he, name=f"fc{i}")(z))
         return z
+
+
+class ObjectMaskHead(nn.Module):
+    """Each object's full (amodal) and visible mask, from its pooled C4 features.
+
+    (R, g, g, C4) -> logits (R, 2g, 2g, 2): channel 0 the full mask (the object's whole extent,
+    parts under other objects included), channel 1 the visible part, on the 2g x 2g grid of
+    the RoI box (cell (p, q) centred at ``x1 + (q + 0.5) w / 2g``, ``y1 + (p + 0.5) h / 2g``).
+    3x3 convs of ``widths`` with ReLU, a 2x bilinear upsampling, one more 3x3 conv of
+    ``widths[-1]`` and a 1x1 conv to the two logits (a light Mask R-CNN mask head, amodal as
+    well). Not in the paper (``model.mask``); it trains on the scenes' masks
+    (``targets.object_mask_targets``) and feeds the relation head :func:`mask_pair_features`.
+    """
+
+    widths: Sequence[int] = (64, 64)
+
+    @nn.compact
+    def __call__(self, x):
+        x = x.astype(jnp.float32)
+        he = nn.initializers.he_normal()
+        for i, w in enumerate(self.widths):
+            x = nn.relu(nn.Conv(w, (3, 3), padding=1, kernel_init=he, name=f"conv{i}")(x))
+        r, g = x.shape[0], x.shape[1]
+        x = jax.image.resize(x, (r, 2 * g, 2 * g, x.shape[-1]), "bilinear")
+        x = nn.relu(nn.Conv(self.widths[-1], (3, 3), padding=1, kernel_init=he,
+                            name="conv_up")(x))
+        return nn.Conv(2, (1, 1), kernel_init=_normal(0.01), name="logits")(x)
+
+
+MASK_PAIR_FEATURES = 7
+
+
+def mask_pair_features(m1, m2, eps: float = 1.0):
+    """Where two objects overlap and which of them is seen there, from their masks.
+
+    m1, m2 (..., s, s, 2): the probabilities (full, visible) of o1 and o2 on one grid (the
+    union box's, ``ops.box_grid.resample_box_grid``). With a = full, v = visible, sums over
+    the s x s cells, the overlap O = sum a1 a2, the areas Ak = sum ak, the share of the overlap
+    where ok is seen Vk = sum (a1 a2 vk) / O and where it is hidden Hk = sum (a1 a2 (ak - vk))
+    / O (``eps`` cells added to each denominator keep empty regions finite):
+    -> (..., 7) = [O / A1, O / A2, V1, V2, V1 - V2, H1 - H2, O / s^2].
+
+    The object on top is the one seen in the overlap: o1 lies on o2 when v1 is high and v2
+    low there.
+    """
+    a1, v1 = m1[..., 0], m1[..., 1]
+    a2, v2 = m2[..., 0], m2[..., 1]
+    overlap = a1 * a2
+    so = jnp.sum(overlap, axis=(-2, -1))
+
+    def share(x):
+        return jnp.sum(overlap * x, axis=(-2, -1)) / (so + eps)
+
+    s1, s2 = share(v1), share(v2)
+    h1, h2 = share(a1 - v1), share(a2 - v2)
+    cells = m1.shape[-3] * m1.shape[-2]
+    return jnp.stack([so / (jnp.sum(a1, axis=(-2, -1)) + eps),
+                      so / (jnp.sum(a2, axis=(-2, -1)) + eps),
+                      s1, s2, s1 - s2, h1 - h2, so / cells], axis=-1)
 
 
 class ObjectHead(nn.Module):

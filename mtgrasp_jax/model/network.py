@@ -35,12 +35,14 @@ from mtgrasp_jax.model.dedup import DuplicateHead, candidate_pairs, pair_geometr
 from mtgrasp_jax.model.heads import (
     GraspHead,
     ObjectHead,
+    ObjectMaskHead,
     PairPixelBranch,
     RegionStatsBranch,
     RelationHead,
     RoIMLP,
     RoIPixelBranch,
     RPNHead,
+    mask_pair_features,
 )
 from mtgrasp_jax.model.resnet import (
     ResNetC4,
@@ -52,6 +54,7 @@ from mtgrasp_jax.model.resnet import (
     out_channels,
 )
 from mtgrasp_jax.ops.anchors import grasp_anchors, rpn_anchors
+from mtgrasp_jax.ops.box_grid import resample_box_grid
 from mtgrasp_jax.ops.nms import class_wise_nms, nms
 from mtgrasp_jax.ops.roi_align import roi_align_gather, roi_align_per_image
 
@@ -91,6 +94,12 @@ def roi_head_kind(section) -> str:
     if kind not in ROI_HEADS:
         raise ValueError(f"head must be one of {ROI_HEADS}, got {kind!r}")
     return kind
+
+
+def mask_config(model_cfg):
+    """The ``model.mask`` section when the object mask head is on, else None."""
+    mk = model_cfg.get("mask", None)
+    return mk if mk is not None and mk.get("enabled", False) else None
 
 
 def dedup_config(model_cfg):
@@ -197,6 +206,9 @@ class MultiTaskNet(nn.Module):
             # 1x1 conv, zero-initialised: the net starts as the plain OP2L union branch.
             self.rel_mask_proj = nn.Conv(backbone_channels(bb)[0], (1, 1),
                                          kernel_init=nn.initializers.zeros)
+        if mask_config(c) is not None:
+            self.rel_masks = ObjectMaskHead(widths=tuple(c.mask.widths))
+            self.rel_mask_fc = nn.Dense(32, name="rel_mask_fc")
         self.rpn = RPNHead(num_anchors=len(c.rpn.scales) * len(c.rpn.ratios),
                            hidden=c.rpn.hidden, dtype=dtype)
         self.object_head = ObjectHead(self.num_classes)
@@ -299,12 +311,16 @@ class MultiTaskNet(nn.Module):
         deltas, logits = self.grasp_head(pooled.reshape((b * f,) + pooled.shape[2:]))
         return deltas.reshape(b, f, -1, 5), logits.reshape(b, f, -1, 2)
 
-    def relation_outputs(self, features, boxes, valid, pixels=None):
+    def relation_outputs(self, features, boxes, valid, pixels=None, return_masks=False):
         """OP2L on every ordered pair of the D object slots.
 
         boxes (B, D, 4), valid (B, D) -> logits (B, D(D-1), 3) on ``ordered_pairs(D)``,
         pair_valid (B, D(D-1)). ``pixels`` (``extract_with_pixels``) are needed only with
-        the pixel branch (``relation.pixel_size > 0``).
+        the pixel branch (``relation.pixel_size > 0``). With ``model.mask`` each slot's
+        full and visible masks (``heads.ObjectMaskHead`` on its pooled C4 features) are moved
+        onto the pair's union box (``mask.pair_grid`` cells a side; no gradient from the
+        relation loss) and their ``heads.mask_pair_features`` join the union branch's vector;
+        ``return_masks`` then also returns the mask logits (B, D, 2g, 2g, 2).
         """
         b, d = boxes.shape[:2]
         pi, pj = ordered_pairs(d)
@@ -327,8 +343,32 @@ class MultiTaskNet(nn.Module):
         if self.cfg.relation.get("pixel_size", 0):
             fp = self.pair_pixel_vectors(pixels, boxes[:, pi], boxes[:, pj], union)
             fu = jnp.concatenate([fu, fp], axis=-1)
+        mask_logits = None
+        if mask_config(self.cfg) is not None:
+            mask_logits = self.rel_masks(pooled)
+            mask_logits = mask_logits.reshape((b, d) + mask_logits.shape[1:])
+            fu = jnp.concatenate([fu, self.mask_pair_vectors(mask_logits, boxes, union)],
+                                 axis=-1)
+        elif return_masks:
+            raise ValueError("return_masks needs model.mask.enabled = True")
         logits = self.relation_head(f1[:, pi], f2[:, pj], fu)
+        if return_masks:
+            return logits, valid[:, pi] & valid[:, pj], mask_logits
         return logits, valid[:, pi] & valid[:, pj]
+
+    def mask_pair_vectors(self, mask_logits, boxes, union):
+        """``model.mask``: mask logits (B, D, S, S, 2) of the slots' boxes (B, D, 4),
+        union boxes (B, P, 4) of ``ordered_pairs(D)`` -> (B, P, 32): ReLU(Dense) of
+        ``heads.mask_pair_features`` of o1's and o2's masks on the union box's grid."""
+        d = boxes.shape[1]
+        pi, pj = ordered_pairs(d)
+        probs = jax.lax.stop_gradient(jax.nn.sigmoid(mask_logits.astype(jnp.float32)))
+        bx = jax.lax.stop_gradient(boxes.astype(jnp.float32))
+        un = jax.lax.stop_gradient(union.astype(jnp.float32))
+        g = int(self.cfg.mask.pair_grid)
+        m1 = resample_box_grid(probs[:, pi], bx[:, pi], un, g)
+        m2 = resample_box_grid(probs[:, pj], bx[:, pj], un, g)
+        return nn.relu(self.rel_mask_fc(mask_pair_features(m1, m2)))
 
     def roi_vectors(self, branch: str, pooled):
         """Pooled RoIs (R, g, g, C4) -> feature vectors (R, F) of one branch ("obj", "rel_o1",
@@ -470,8 +510,10 @@ class MultiTaskNet(nn.Module):
         rel_labels, _ = tgt.relation_targets(batch["relations"][:, :d, :d],
                                              batch["object_valid"][:, :d])
         pi, pj = ordered_pairs(d)
-        rel_logits, rel_valid = self.relation_outputs(
-            feats, batch["boxes"][:, :d], batch["object_valid"][:, :d], pixels)
+        mask_head = mask_config(c) is not None
+        rel = self.relation_outputs(feats, batch["boxes"][:, :d], batch["object_valid"][:, :d],
+                                    pixels, return_masks=mask_head)
+        rel_logits, rel_valid = rel[:2]
         out = dict(
             rpn_logits=rpn_logits, rpn_deltas=rpn_deltas, rpn_targets=rpn_t,
             cls_logits=cls_logits, box_deltas=box_deltas, roi_targets=roi_t,
@@ -480,6 +522,12 @@ class MultiTaskNet(nn.Module):
             rel_logits=rel_logits, rel_labels=rel_labels[:, pi, pj], rel_valid=rel_valid,
             num_proposals=jnp.sum(prop_valid, axis=1),
         )
+        if mask_head:
+            if "masks" not in batch:
+                raise ValueError("model.mask.enabled needs the scenes' object masks in "
+                                 "the batch: set data.object_masks = True (the built-in "
+                                 "synthetic scenes have them; VMRD has none)")
+            out.update(self._mask_train_outputs(rel[2], batch, rois, roi_t, pooled))
         if online_relations:
             det_boxes, det_classes, _, det_valid, _ = self._detections(
                 rois, roi_t["roi_valid"], cls_logits, box_deltas, batch["image_size"],
@@ -496,6 +544,37 @@ class MultiTaskNet(nn.Module):
         if dedup_config(c) is not None and (online_relations or self.is_initializing()):
             out.update(self._dedup_train_outputs(feats, props, prop_valid, batch))
         return out
+
+    def _mask_train_outputs(self, slot_logits, batch, rois, roi_t, pooled):
+        """``model.mask``: the mask logits, targets and valid flags of the loss.
+
+        The relation head's D GT slots always train the head (their logits come from
+        ``relation_outputs``); with ``mask.train_rois = k > 0`` the first k foreground RoI
+        slots of the object head (their pooled C4 features) do too, against the masks of the
+        objects they matched. -> mask_logits (B, D + k, S, S, 2), mask_targets (same),
+        mask_valid (B, D + k) bool.
+        """
+        d = slot_logits.shape[1]
+        b = slot_logits.shape[0]
+        owner = jnp.broadcast_to(jnp.arange(d, dtype=jnp.int32), (b, d))
+        boxes = batch["boxes"][:, :d]
+        logits = slot_logits
+        valid = batch["object_valid"][:, :d]
+        k = int(self.cfg.mask.get("train_rois", 0))
+        if k:
+            nf = int(round(self.cfg.roi.batch_per_image * self.cfg.roi.fg_fraction))
+            k = min(k, nf)
+            x = pooled[:, :k].reshape((b * k,) + pooled.shape[2:])
+            roi_logits = self.rel_masks(x).reshape((b, k) + slot_logits.shape[2:])
+            logits = jnp.concatenate([logits, roi_logits], axis=1)
+            boxes = jnp.concatenate([boxes, rois[:, :k]], axis=1)
+            owner = jnp.concatenate([owner, roi_t["matched_gt"][:, :k].astype(jnp.int32)], 1)
+            valid = jnp.concatenate(
+                [valid, roi_t["is_fg"][:, :k] & roi_t["roi_valid"][:, :k]], axis=1)
+        targets = tgt.object_mask_targets(batch["masks"], boxes, owner, batch["object_valid"],
+                                          batch["relations"], size=slot_logits.shape[2])
+        targets = jnp.where(valid[:, :, None, None, None], targets, 0.0)
+        return dict(mask_logits=logits, mask_targets=targets, mask_valid=valid)
 
     def _dedup_train_outputs(self, feats, props, prop_valid, batch):
         """``model.dedup`` on this step's test-time detections: the first

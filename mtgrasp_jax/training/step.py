@@ -25,7 +25,7 @@ from mtgrasp_jax.training.state import TrainState
 
 LOSS_TERMS = ("rpn_cls", "rpn_box", "rcnn_cls", "rcnn_box", "grasp_cls", "grasp_reg",
               "relation")
-OPTIONAL_LOSS_TERMS = ("dedup",)  # only in the steps of the options that have them
+OPTIONAL_LOSS_TERMS = ("dedup", "mask")  # only in the steps of the options that have them
 
 
 def build_model(config) -> MultiTaskNet:
@@ -51,6 +51,8 @@ def dummy_batch(config, batch_size: int | None = None) -> dict:
         grasp_owner=np.zeros((b, g), np.int32),
         grasp_valid=np.zeros((b, g), bool),
         index=np.zeros((b,), np.int32),
+        **({"masks": np.zeros((b, h, w), np.uint16)}
+           if config.data.get("object_masks", False) else {}),
     )
 
 
@@ -118,6 +120,10 @@ def compute_losses(out, config) -> tuple[jax.Array, dict]:
         terms["dedup"] = losses.duplicate_loss(out["dedup_logits"], out["dedup_labels"],
                                                out["dedup_valid"])
         total = total + lc.get("dedup_weight", 1.0) * terms["dedup"]
+    if "mask_logits" in out:  # model.mask
+        terms["mask"] = losses.object_mask_loss(out["mask_logits"], out["mask_targets"],
+                                                out["mask_valid"])
+        total = total + lc.get("mask_weight", 1.0) * terms["mask"]
     return total, terms
 
 

@@ -21,7 +21,7 @@ def test_deterministic_and_independent_of_workers(tmp_path):
     a = S.ensure_dataset(tmp_path / "a", workers=1, **kw)
     b = S.ensure_dataset(tmp_path / "b", workers=2, **kw)
     fa, fb = _files(a), _files(b)
-    assert len(fa) == 3 * 7 + 2 + 1 and fa == fb
+    assert len(fa) == 4 * 7 + 2 + 1 and fa == fb  # xml, jpg, grasps, masks; splits; manifest
     c = S.ensure_dataset(tmp_path / "c", workers=1, **{**kw, "seed": 4})
     assert _files(c)["JPEGImages/000000.jpg"] != fa["JPEGImages/000000.jpg"]
     # No temporary siblings are left behind.
