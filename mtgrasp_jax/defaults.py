@@ -120,6 +120,8 @@ def paper_config() -> ml_collections.ConfigDict:
                                     # (heads.mask_pair_features on a grid of the union box)
     mk.train_rois = 0               # also train the head on this many foreground RoI slots
                                     # per image (0: only on the relation head's GT slots)
+    mk.pixels = False               # the head also sees the box's pixels at its output grid
+                                    # (relation.pixel_source: RGB or the stem's features)
     m.dedup = dd = ml_collections.ConfigDict()  # learned duplicate suppression (model/dedup.py;
     dd.enabled = False              # not in the paper): rescores cross-class duplicates
     dd.max_detections = 10          # K: pairs among the first K detections (by score)

@@ -203,8 +203,9 @@ class ObjectMaskHead(nn.Module):
     (R, g, g, C4) -> logits (R, 2g, 2g, 2): channel 0 the full mask (the object's whole extent,
     parts under other objects included), channel 1 the visible part, on the 2g x 2g grid of
     the RoI box (cell (p, q) centred at ``x1 + (q + 0.5) w / 2g``, ``y1 + (p + 0.5) h / 2g``).
-    3x3 convs of ``widths`` with ReLU, a 2x bilinear upsampling, one more 3x3 conv of
-    ``widths[-1]`` and a 1x1 conv to the two logits (a light Mask R-CNN mask head, amodal as
+    3x3 convs of ``widths`` with ReLU, a 2x bilinear upsampling (then the RoI's pixels, if
+    given, as more channels), one more 3x3 conv of ``widths[-1]`` and a 1x1 conv to the two
+    logits (a light Mask R-CNN mask head, amodal as
     well). Not in the paper (``model.mask``); it trains on the scenes' masks
     (``targets.object_mask_targets``) and feeds the relation head :func:`mask_pair_features`.
     """
@@ -212,13 +213,17 @@ class ObjectMaskHead(nn.Module):
     widths: Sequence[int] = (64, 64)
 
     @nn.compact
-    def __call__(self, x):
+    def __call__(self, x, pixels=None):
+        """x (R, g, g, C4); ``pixels`` None or (R, 2g, 2g, Cp), the RoI's pixels on the output
+        grid (``model.mask.pixels``), concatenated after the upsampling."""
         x = x.astype(jnp.float32)
         he = nn.initializers.he_normal()
         for i, w in enumerate(self.widths):
             x = nn.relu(nn.Conv(w, (3, 3), padding=1, kernel_init=he, name=f"conv{i}")(x))
         r, g = x.shape[0], x.shape[1]
         x = jax.image.resize(x, (r, 2 * g, 2 * g, x.shape[-1]), "bilinear")
+        if pixels is not None:
+            x = jnp.concatenate([x, pixels.astype(jnp.float32)], axis=-1)
         x = nn.relu(nn.Conv(self.widths[-1], (3, 3), padding=1, kernel_init=he,
                             name="conv_up")(x))
         return nn.Conv(2, (1, 1), kernel_init=_normal(0.01), name="logits")(x)

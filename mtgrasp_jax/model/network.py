@@ -345,8 +345,8 @@ class MultiTaskNet(nn.Module):
             fu = jnp.concatenate([fu, fp], axis=-1)
         mask_logits = None
         if mask_config(self.cfg) is not None:
-            mask_logits = self.rel_masks(pooled)
-            mask_logits = mask_logits.reshape((b, d) + mask_logits.shape[1:])
+            mask_logits = self.object_masks(pooled.reshape((b, d) + pooled.shape[1:]), boxes,
+                                            pixels)
             fu = jnp.concatenate([fu, self.mask_pair_vectors(mask_logits, boxes, union)],
                                  axis=-1)
         elif return_masks:
@@ -397,6 +397,17 @@ class MultiTaskNet(nn.Module):
             raise ValueError("relation.pixel_size > 0 needs the pixels in relation_outputs")
         s = int(self.cfg.relation.pixel_size)
         b, p = union.shape[:2]
+        crops = self.pixel_crops(pixels, union, s)
+        masks = jnp.stack([box_ops.box_coverage_grid(boxes_1, union, s, xp=jnp),
+                           box_ops.box_coverage_grid(boxes_2, union, s, xp=jnp)], axis=-1)
+        x = jnp.concatenate([crops, jax.lax.stop_gradient(masks)], axis=-1)
+        return self.rel_pixels(x.reshape((b * p, s, s, x.shape[-1]))).reshape(b, p, -1)
+
+    def pixel_crops(self, pixels, boxes, size):
+        """Crops of ``extract_with_pixels``'s pixels: boxes (B, N, 4) canvas pixels ->
+        (B, N, size, size, Cp), RoIAligned (sampling ratio 2, aligned) from the normalised
+        image (spatial scale 1, no gradient) or from the stem's features (scale 1/4, which
+        train through the crop)."""
         if pixel_source(self.cfg) == "stem":
             # The stem features train through this crop: the separable form differentiates
             # well on XLA:CPU.
@@ -406,12 +417,23 @@ class MultiTaskNet(nn.Module):
             # values than contracting every row and column of the (Hc, Wc) image.
             x = normalise_image(jax.lax.stop_gradient(pixels), self.cfg.backbone.style, xp=jnp)
             scale, crop = 1.0, roi_align_gather
-        crops = crop(x, jax.lax.stop_gradient(union), output_size=s, spatial_scale=scale,
-                     sampling_ratio=2, aligned=True)
-        masks = jnp.stack([box_ops.box_coverage_grid(boxes_1, union, s, xp=jnp),
-                           box_ops.box_coverage_grid(boxes_2, union, s, xp=jnp)], axis=-1)
-        x = jnp.concatenate([crops, jax.lax.stop_gradient(masks)], axis=-1)
-        return self.rel_pixels(x.reshape((b * p, s, s, x.shape[-1]))).reshape(b, p, -1)
+        return crop(x, jax.lax.stop_gradient(boxes), output_size=size, spatial_scale=scale,
+                    sampling_ratio=2, aligned=True)
+
+    def object_masks(self, pooled, boxes, pixels=None):
+        """``model.mask``: pooled C4 features (B, N, g, g, C4) of boxes (B, N, 4) -> mask
+        logits (B, N, 2g, 2g, 2) (``heads.ObjectMaskHead``); with ``mask.pixels`` the head
+        also sees the boxes' pixels (:meth:`pixel_crops` at 2g x 2g)."""
+        b, n = boxes.shape[:2]
+        g = pooled.shape[2]
+        crops = None
+        if self.cfg.mask.get("pixels", False):
+            if pixels is None:
+                raise ValueError("model.mask.pixels needs the pixels (extract_with_pixels)")
+            crops = self.pixel_crops(pixels, boxes, 2 * g)
+            crops = crops.reshape((b * n,) + crops.shape[2:])
+        logits = self.rel_masks(pooled.reshape((b * n,) + pooled.shape[2:]), crops)
+        return logits.reshape((b, n) + logits.shape[1:])
 
     def add_box_masks(self, pooled_u, boxes_1, boxes_2, union):
         """Mark where o1 and o2 lie in their union RoI (``relation.box_masks``).
@@ -527,7 +549,7 @@ class MultiTaskNet(nn.Module):
                 raise ValueError("model.mask.enabled needs the scenes' object masks in "
                                  "the batch: set data.object_masks = True (the built-in "
                                  "synthetic scenes have them; VMRD has none)")
-            out.update(self._mask_train_outputs(rel[2], batch, rois, roi_t, pooled))
+            out.update(self._mask_train_outputs(rel[2], batch, rois, roi_t, pooled, pixels))
         if online_relations:
             det_boxes, det_classes, _, det_valid, _ = self._detections(
                 rois, roi_t["roi_valid"], cls_logits, box_deltas, batch["image_size"],
@@ -545,7 +567,7 @@ class MultiTaskNet(nn.Module):
             out.update(self._dedup_train_outputs(feats, props, prop_valid, batch))
         return out
 
-    def _mask_train_outputs(self, slot_logits, batch, rois, roi_t, pooled):
+    def _mask_train_outputs(self, slot_logits, batch, rois, roi_t, pooled, pixels):
         """``model.mask``: the mask logits, targets and valid flags of the loss.
 
         The relation head's D GT slots always train the head (their logits come from
@@ -564,8 +586,7 @@ class MultiTaskNet(nn.Module):
         if k:
             nf = int(round(self.cfg.roi.batch_per_image * self.cfg.roi.fg_fraction))
             k = min(k, nf)
-            x = pooled[:, :k].reshape((b * k,) + pooled.shape[2:])
-            roi_logits = self.rel_masks(x).reshape((b, k) + slot_logits.shape[2:])
+            roi_logits = self.object_masks(pooled[:, :k], rois[:, :k], pixels)
             logits = jnp.concatenate([logits, roi_logits], axis=1)
             boxes = jnp.concatenate([boxes, rois[:, :k]], axis=1)
             owner = jnp.concatenate([owner, roi_t["matched_gt"][:, :k].astype(jnp.int32)], 1)

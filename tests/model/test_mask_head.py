@@ -174,6 +174,33 @@ def test_mask_head_trains_and_feeds_the_relation_head(masked):
     assert np.all(np.isfinite(np.asarray(pred["relations"])))
 
 
+def test_mask_pixels_reach_the_head_only_from_inside_the_box(masked):
+    masked.model.mask.pixels = True
+    model = build_model(masked)
+    state, _ = init_state(masked, model)
+    # After the upsampling the head sees widths[-1] channels + the RGB crop.
+    assert state.params["rel_masks"]["conv_up"]["kernel"].shape == (3, 3, 8 + 3, 8)
+    v = {"params": state.params, "frozen": state.frozen}
+    h, w = masked.data.canvas
+    img = np.random.default_rng(3).uniform(0, 255, (1, h, w, 3)).astype(np.float32)
+    boxes = jnp.array([[[20.0, 16, 52, 48]]])
+
+    def masks(m, x):
+        feats = m.extract(jnp.zeros_like(x))   # the same C4 features for every image
+        return m.object_masks(m.pool(feats, boxes).reshape((1, 1) + (7, 7, -1)), boxes, x)
+
+    f = jax.jit(lambda v, x: model.apply(v, x, method=masks))
+    base = np.asarray(f(v, img))
+    outside = img.copy()
+    outside[0, 50:] = 0.0
+    outside[0, :, 55:] = 0.0
+    outside[0, :14] = 0.0
+    np.testing.assert_array_equal(np.asarray(f(v, outside)), base)
+    inside = img.copy()
+    inside[0, 24:44, 24:44] = 255.0 - inside[0, 24:44, 24:44]
+    assert float(np.max(np.abs(np.asarray(f(v, inside)) - base))) > 1e-5
+
+
 def test_mask_head_without_masks_in_the_batch_is_a_clear_error(masked):
     masked.data.object_masks = False
     with pytest.raises(ValueError, match="data.object_masks = True"):
