@@ -210,9 +210,7 @@ def test_mask_head_without_masks_in_the_batch_is_a_clear_error(masked):
 def test_onnx_export_refuses_the_mask_head(masked, tmp_path):
     from mtgrasp_jax.onnx_export import export_onnx
 
-    model = build_model(masked)
-    state, _ = init_state(masked, model)
+    # The option is checked before any graph is built: no weights needed.
     with pytest.raises(ValueError, match="model.mask .the object mask head. is not in the ONNX"):
-        export_onnx(masked, model, {"params": state.params, "frozen": state.frozen},
-                    tmp_path / "onnx")
+        export_onnx(masked, build_model(masked), None, tmp_path / "onnx")
     assert not (tmp_path / "onnx").exists()

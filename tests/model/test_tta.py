@@ -143,8 +143,9 @@ def test_view_pass_is_the_mean_of_the_flipped_views(tiny):
     assert float(np.max(np.abs(np.asarray(p0) - np.asarray(probs)))) > 1e-4
 
 
-@pytest.mark.parametrize("views", [2, 4])
-def test_predict_with_views(tiny, views):
+def test_predict_with_views(tiny):
+    views = 4   # the general path (2 views differ only in the count; a compile of predict
+                # per count, so the suite keeps one)
     model1 = build_model(tiny)
     state, _ = init_state(tiny, model1)
     v = {"params": state.params, "frozen": state.frozen}

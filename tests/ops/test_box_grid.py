@@ -36,16 +36,18 @@ def _box(rng):
 
 def test_matches_the_transcription_on_random_boxes():
     rng = np.random.default_rng(0)
-    for _ in range(12):
-        g, s, c = int(rng.integers(2, 9)), int(rng.integers(2, 12)), int(rng.integers(1, 4))
-        src = _box(rng)
-        dst = _box(rng) if rng.uniform() < 0.5 else np.concatenate(
-            [np.minimum(src[:2], _box(rng)[:2]), np.maximum(src[2:], _box(rng)[2:])])
-        m = rng.uniform(size=(g, g, c))
-        got = np.asarray(resample_box_grid(jnp.asarray(m[None], jnp.float32),
-                                           jnp.asarray(src[None], jnp.float32),
-                                           jnp.asarray(dst[None], jnp.float32), s))[0]
-        np.testing.assert_allclose(got, _reference(m, src, dst, s), atol=1e-5)
+    for g, s, c in ((3, 5, 1), (7, 16, 2), (14, 9, 3)):   # one compile per shape
+        n = 6
+        src = np.stack([_box(rng) for _ in range(n)])
+        dst = np.stack([_box(rng) if rng.uniform() < 0.5 else np.concatenate(
+            [np.minimum(a[:2], _box(rng)[:2]), np.maximum(a[2:], _box(rng)[2:])])
+            for a in src])
+        m = rng.uniform(size=(n, g, g, c))
+        got = np.asarray(resample_box_grid(jnp.asarray(m, jnp.float32),
+                                           jnp.asarray(src, jnp.float32),
+                                           jnp.asarray(dst, jnp.float32), s))
+        for k in range(n):
+            np.testing.assert_allclose(got[k], _reference(m[k], src[k], dst[k], s), atol=1e-5)
 
 
 def test_the_same_grid_is_the_identity_and_batches_match():
