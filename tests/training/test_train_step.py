@@ -92,12 +92,15 @@ def test_grasp_max_rois_caps_the_grasp_heads_rois(tiny):
         tiny.model.grasp.max_rois = cap
         model, state, tx, mesh = _setup(tiny)
         variables = {"params": state.params, "frozen": state.frozen}
-        out = model.apply(variables, batch, jax.random.PRNGKey(0),
-                          method=MultiTaskNet.train_outputs)
+        out = jax.jit(lambda v, b, m=model: m.apply(v, b, jax.random.PRNGKey(0),
+                                                    method=MultiTaskNet.train_outputs))(
+            variables, batch)
         outs[cap] = jax.device_get(out)
-        step = make_train_step(tiny, model, tx, mesh)
-        _, metrics = step(state, shard_batch(batch, mesh))
-        assert np.isfinite(float(metrics["grasp_cls"])) and np.isfinite(float(metrics["loss"]))
+        if cap:  # the uncapped step is every other train-step test's
+            step = make_train_step(tiny, model, tx, mesh)
+            _, metrics = step(state, shard_batch(batch, mesh))
+            assert np.isfinite(float(metrics["grasp_cls"]))
+            assert np.isfinite(float(metrics["loss"]))
     full, capped = outs[0], outs[3]
     assert full["grasp_logits"].shape[1] == 8 and capped["grasp_logits"].shape[1] == 3
     assert capped["cls_logits"].shape == full["cls_logits"].shape        # all 16 RoIs
