@@ -574,7 +574,8 @@ class MultiTaskNet(nn.Module):
         ``relation_outputs``); with ``mask.train_rois = k > 0`` the first k foreground RoI
         slots of the object head (their pooled C4 features) do too, against the masks of the
         objects they matched. -> mask_logits (B, D + k, S, S, 2), mask_targets (same),
-        mask_valid (B, D + k) bool.
+        mask_valid (B, D + k) bool (the loss reads only the valid ones; a background RoI's
+        targets mean nothing).
         """
         d = slot_logits.shape[1]
         b = slot_logits.shape[0]
@@ -594,7 +595,6 @@ class MultiTaskNet(nn.Module):
                 [valid, roi_t["is_fg"][:, :k] & roi_t["roi_valid"][:, :k]], axis=1)
         targets = tgt.object_mask_targets(batch["masks"], boxes, owner, batch["object_valid"],
                                           batch["relations"], size=slot_logits.shape[2])
-        targets = jnp.where(valid[:, :, None, None, None], targets, 0.0)
         return dict(mask_logits=logits, mask_targets=targets, mask_valid=valid)
 
     def _dedup_train_outputs(self, feats, props, prop_valid, batch):
