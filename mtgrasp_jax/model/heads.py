@@ -229,9 +229,6 @@ class ObjectMaskHead(nn.Module):
         return nn.Conv(2, (1, 1), kernel_init=_normal(0.01), name="logits")(x)
 
 
-MASK_PAIR_FEATURES = 7
-
-
 def mask_pair_features(m1, m2, eps: float = 1.0):
     """Where two objects overlap and which of them is seen there, from their masks.
 
