@@ -122,6 +122,11 @@ def paper_config() -> ml_collections.ConfigDict:
                                     # per image (0: only on the relation head's GT slots)
     mk.pixels = False               # the head also sees the box's pixels at its output grid
                                     # (relation.pixel_source: RGB or the stem's features)
+    m.semantic = sm = ml_collections.ConfigDict()  # a dense auxiliary task (not in the
+    sm.enabled = False              # paper): the class of the object seen at each stride-8
+    sm.widths = (32, 32)            # cell (heads.SemanticHead on layer2 + C4, trained on
+                                    # data.object_masks); with feed, its class probabilities
+    sm.feed = True                  # join C4 as channels for every head
     m.dedup = dd = ml_collections.ConfigDict()  # learned duplicate suppression (model/dedup.py;
     dd.enabled = False              # not in the paper): rescores cross-class duplicates
     dd.max_detections = 10          # K: pairs among the first K detections (by score)
@@ -142,6 +147,7 @@ def paper_config() -> ml_collections.ConfigDict:
     lo.relation_weight = 1.0        # beta
     lo.dedup_weight = 1.0           # model.dedup's loss (online phase only)
     lo.mask_weight = 1.0            # model.mask's loss
+    lo.semantic_weight = 1.0        # model.semantic's loss
     lo.rpn_box_beta = 1.0 / 9.0     # smooth-L1 beta (sigma 3), as Faster R-CNN's RPN
     lo.rcnn_box_beta = 1.0
 

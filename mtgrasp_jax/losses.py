@@ -177,3 +177,11 @@ def object_mask_loss(logits, targets, valid):
     slots (0 when there are none). logits, targets (B, D, S, S, 2); valid (B, D) bool."""
     ce = jnp.mean(_bce(logits, targets), axis=(2, 3, 4))
     return _safe_div(jnp.sum(jnp.where(valid, ce, 0.0)), jnp.sum(valid))
+
+
+def semantic_loss(logits, labels, valid):
+    """``model.semantic``: mean softmax cross-entropy over the valid cells (0 when there are
+    none). logits (B, h, w, C); labels (B, h, w) int32; valid (B, h, w) bool
+    (``targets.semantic_targets``)."""
+    ce = _ce(logits, labels)
+    return _safe_div(jnp.sum(jnp.where(valid, ce, 0.0)), jnp.sum(valid))

@@ -1075,6 +1075,10 @@ def export_onnx(config, model, variables, out, extra: dict | None = None,
                          "graphs yet; "
                          "export the whole predict with jax.export instead (export.py, "
                          "`python -m mtgrasp_jax.export`)")
+    if model.cfg.get("semantic", {}).get("enabled", False):
+        raise ValueError("ONNX export: model.semantic (the semantic head) is not in the ONNX "
+                         "graphs yet; export the whole predict with jax.export instead "
+                         "(export.py, `python -m mtgrasp_jax.export`)")
     protos = build_models(model, variables)
     meta = metadata(config, model, protos, class_names or class_list(config))
     meta.update(extra or {})

@@ -341,6 +341,47 @@ def object_mask_targets(masks, boxes, owner, gt_valid, gt_relations, size: int):
     return jnp.where(owner_valid[:, :, None, None, None], out, 0.0)
 
 
+def semantic_targets(masks, classes, gt_valid, gt_relations, image_size, stride: int):
+    """The class of the object seen at each cell of a stride-``stride`` grid
+    (``model.semantic``).
+
+    Args:
+      masks: (B, Hc, Wc) uint16, bit k set where object slot k's full mask lies (the batch's
+        ``masks``, ``data.object_masks``); only the bits of the M slots are read.
+      classes: (B, M) int32 class ids (0 background); gt_valid: (B, M) bool;
+      gt_relations: (B, M, M) int32 (``relations[k, j] == PARENT``: object k lies under j);
+      image_size: (B, 2) int32 valid (h, w) of each image in the canvas;
+      stride: canvas pixels per cell (Hc and Wc are multiples of it).
+    Returns:
+      labels (B, Hc/stride, Wc/stride) int32: at cell (y, x) the canvas pixel
+      (stride y + stride // 2, stride x + stride // 2) is read; its label is the class of the
+      valid object whose full mask holds it and that lies under none of the other valid
+      objects holding it (the one seen there), 0 where no object holds it (several such
+      objects, from inconsistent relations: the highest slot);
+      valid (same shape) bool: the read pixel lies inside the image (not the padding).
+    """
+    m = gt_valid.shape[1]
+    o = stride // 2
+    sub = masks[:, o::stride, o::stride].astype(jnp.int32)                 # (B, h, w)
+    v = jnp.asarray(gt_valid, bool)
+    bits = jnp.bitwise_and(jnp.right_shift(sub[..., None], jnp.arange(m, dtype=jnp.int32)),
+                           1).astype(bool) & v[:, None, None, :]          # (B, h, w, M)
+    above = (gt_relations == rel_labels.PARENT) & v[:, :, None] & v[:, None, :]  # k under j
+    hidden = jnp.einsum("byxj,bkj->byxk", bits.astype(jnp.float32),
+                        above.astype(jnp.float32)) > 0
+    seen = bits & ~hidden
+    top = m - 1 - jnp.argmax(seen[..., ::-1], axis=-1)                     # highest seen slot
+    cls = jnp.take_along_axis(jnp.asarray(classes, jnp.int32)[:, None, :],
+                              top.reshape(top.shape[0], 1, -1), axis=2).reshape(top.shape)
+    labels = jnp.where(jnp.any(seen, axis=-1), cls, 0)
+    h, w = sub.shape[1:]
+    ys = o + stride * jnp.arange(h)
+    xs = o + stride * jnp.arange(w)
+    hw = jnp.asarray(image_size, jnp.int32)
+    valid = (ys[None, :, None] < hw[:, 0, None, None]) & (xs[None, None, :] < hw[:, 1, None, None])
+    return labels.astype(jnp.int32), valid
+
+
 def match_detections(det_boxes, det_classes, det_valid, gt_boxes, gt_classes, gt_valid,
                      iou_threshold=0.5):
     """Match each detection to its max-IoU GT of the same class.

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from mtgrasp_jax.labels import NUM_RELATIONS
+from mtgrasp_jax.model.resnet import groupnorm_groups
 
 _normal = nn.initializers.normal
 
@@ -195,6 +196,39 @@ class RegionStatsBranch(nn.Module):
         for i, h in enumerate(self.dims):
             z = nn.relu(nn.Dense(h, kernel_init=he, name=f"fc{i}")(z))
         return z
+
+
+class SemanticHead(nn.Module):
+    """The class of the object seen at each stride-8 cell (``model.semantic``).
+
+    c3 (B, H/8, W/8, C3) (the backbone's layer2) and c4 (B, H/s, W/s, C4), s = 8 or 16 ->
+    logits (B, H/8, W/8, num_classes) float32, class 0 the background. C4 is brought to the
+    stride-8 grid by repeating each cell (s / 8)^2 times and concatenated to C3; then a 3x3
+    conv, GroupNorm and ReLU per ``widths`` and a 1x1 conv to the logits (a light semantic
+    FPN branch). Not in the paper: a dense auxiliary task that gives the backbone a label at
+    every cell instead of at a few RoIs, trained on the scenes' object masks
+    (``targets.semantic_targets``).
+    """
+
+    num_classes: int
+    widths: Sequence[int] = (32, 32)
+
+    @nn.compact
+    def __call__(self, c3, c4):
+        c3 = c3.astype(jnp.float32)
+        c4 = c4.astype(jnp.float32)
+        f = c3.shape[1] // c4.shape[1]
+        if f * c4.shape[1] != c3.shape[1] or f * c4.shape[2] != c3.shape[2]:
+            raise ValueError(f"SemanticHead: C3 {c3.shape} is not a whole multiple of C4 "
+                             f"{c4.shape}")
+        if f > 1:
+            c4 = jnp.repeat(jnp.repeat(c4, f, axis=1), f, axis=2)
+        x = jnp.concatenate([c3, c4], axis=-1)
+        he = nn.initializers.he_normal()
+        for i, w in enumerate(self.widths):
+            x = nn.Conv(w, (3, 3), padding=1, kernel_init=he, name=f"conv{i}")(x)
+            x = nn.relu(nn.GroupNorm(num_groups=groupnorm_groups(w), name=f"gn{i}")(x))
+        return nn.Conv(self.num_classes, (1, 1), kernel_init=_normal(0.01), name="logits")(x)
 
 
 class ObjectMaskHead(nn.Module):

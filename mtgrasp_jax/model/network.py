@@ -42,6 +42,7 @@ from mtgrasp_jax.model.heads import (
     RoIMLP,
     RoIPixelBranch,
     RPNHead,
+    SemanticHead,
     mask_pair_features,
 )
 from mtgrasp_jax.model.resnet import (
@@ -100,6 +101,24 @@ def mask_config(model_cfg):
     """The ``model.mask`` section when the object mask head is on, else None."""
     mk = model_cfg.get("mask", None)
     return mk if mk is not None and mk.get("enabled", False) else None
+
+
+def semantic_config(model_cfg):
+    """The ``model.semantic`` section when the semantic head is on, else None (also for
+    configs saved before the option existed)."""
+    sm = model_cfg.get("semantic", None)
+    return sm if sm is not None and sm.get("enabled", False) else None
+
+
+SEMANTIC_STRIDE = 8  # input pixels per cell of the semantic head's map (layer2's stride)
+
+
+def feature_channels(model_cfg, num_classes: int) -> int:
+    """The channels of the feature map the heads see: C4, plus the semantic head's class
+    probabilities (num_classes, background included) with ``model.semantic.feed``."""
+    c4 = backbone_channels(model_cfg.backbone)[0]
+    sm = semantic_config(model_cfg)
+    return c4 + (num_classes if sm is not None and sm.get("feed", True) else 0)
 
 
 def dedup_config(model_cfg):
@@ -204,11 +223,15 @@ class MultiTaskNet(nn.Module):
                                                 gated=gated)
         if c.relation.get("box_masks", False) and rel_head == "conv5":
             # 1x1 conv, zero-initialised: the net starts as the plain OP2L union branch.
-            self.rel_mask_proj = nn.Conv(backbone_channels(bb)[0], (1, 1),
+            self.rel_mask_proj = nn.Conv(feature_channels(c, self.num_classes), (1, 1),
                                          kernel_init=nn.initializers.zeros)
         if mask_config(c) is not None:
             self.rel_masks = ObjectMaskHead(widths=tuple(c.mask.widths))
             self.rel_mask_fc = nn.Dense(32, name="rel_mask_fc")
+        sm = semantic_config(c)
+        if sm is not None:
+            self.semantic_head = SemanticHead(num_classes=self.num_classes,
+                                              widths=tuple(sm.widths))
         self.rpn = RPNHead(num_anchors=len(c.rpn.scales) * len(c.rpn.ratios),
                            hidden=c.rpn.hidden, dtype=dtype)
         self.object_head = ObjectHead(self.num_classes)
@@ -227,20 +250,48 @@ class MultiTaskNet(nn.Module):
         return rpn_anchors(h, w, stride=stride, base_size=r.base_size,
                            scales=tuple(r.scales), ratios=tuple(r.ratios))
 
-    def extract(self, images, return_stem: bool = False):
-        """(B, Hc, Wc, 3) RGB 0..255 -> (B, Hc/s, Wc/s, C4) features, s = ``feature_stride``
-        (with ``return_stem`` also the stem's output, ``ResNetC4``)."""
-        x = normalise_image(images, self.cfg.backbone.style, xp=jnp)
-        return self.backbone(x.astype(jnp.dtype(self.cfg.dtype)), return_stem=return_stem)
+    def extract(self, images, return_stem: bool = False, return_semantic: bool = False):
+        """(B, Hc, Wc, 3) RGB 0..255 -> (B, Hc/s, Wc/s, F) features, s = ``feature_stride``,
+        F = ``feature_channels``; with ``return_stem`` also the stem's output (``ResNetC4``),
+        with ``return_semantic`` (``model.semantic`` only) also the semantic logits
+        (B, Hc/8, Wc/8, num_classes): a tuple (features[, stem][, logits]) when either is set.
 
-    def extract_with_pixels(self, images):
-        """``extract`` and the relation pixel branch's input: (features, pixels).
+        With ``model.semantic`` (and its ``feed``, the default) the features are C4 with the
+        semantic head's class probabilities appended as num_classes channels: their mean
+        over each stride-s cell, no gradient (the head trains on its own loss only).
+        """
+        x = normalise_image(images, self.cfg.backbone.style, xp=jnp)
+        sm = semantic_config(self.cfg)
+        if return_semantic and sm is None:
+            raise ValueError("return_semantic needs model.semantic.enabled = True")
+        out = self.backbone(x.astype(jnp.dtype(self.cfg.dtype)), return_stem=return_stem,
+                            return_c3=sm is not None)
+        if sm is None:
+            return out
+        feats, *rest = out
+        c3 = rest.pop()
+        logits = self.semantic_head(c3, feats)
+        if sm.get("feed", True):
+            f = logits.shape[1] // feats.shape[1]
+            probs = jax.lax.stop_gradient(jax.nn.softmax(logits, axis=-1))
+            b, h, w, k = probs.shape
+            probs = probs.reshape(b, h // f, f, w // f, f, k).mean(axis=(2, 4))
+            feats = jnp.concatenate([feats, probs.astype(feats.dtype)], axis=-1)
+        res = (feats, *rest) + ((logits,) if return_semantic else ())
+        return res[0] if len(res) == 1 else res
+
+    def extract_with_pixels(self, images, return_semantic: bool = False):
+        """``extract`` and the relation pixel branch's input: (features, pixels[, semantic
+        logits]).
 
         pixels is ``images`` itself (``relation.pixel_source = "image"``, the default, or no
         pixel branch) or the backbone stem's output (B, Hc/4, Wc/4, stem width) (``"stem"``).
         """
         if uses_stem_pixels(self.cfg):
-            return self.extract(images, return_stem=True)
+            return self.extract(images, return_stem=True, return_semantic=return_semantic)
+        if return_semantic:
+            feats, logits = self.extract(images, return_semantic=True)
+            return feats, images, logits
         return self.extract(images), images
 
     def pool(self, features, boxes):
@@ -497,7 +548,12 @@ class MultiTaskNet(nn.Module):
         """
         c = self.cfg
         k_rpn, k_roi = jax.random.split(key)
-        feats, pixels = self.extract_with_pixels(batch["image"])
+        semantic = semantic_config(c) is not None
+        if semantic:
+            feats, pixels, sem_logits = self.extract_with_pixels(batch["image"],
+                                                                 return_semantic=True)
+        else:
+            feats, pixels = self.extract_with_pixels(batch["image"])
         rpn_logits, rpn_deltas = self.rpn(feats)
         anchors = jnp.asarray(self.anchors())
         rpn_t = tgt.rpn_targets(
@@ -550,6 +606,16 @@ class MultiTaskNet(nn.Module):
                                  "the batch: set data.object_masks = True (the built-in "
                                  "synthetic scenes have them; VMRD has none)")
             out.update(self._mask_train_outputs(rel[2], batch, rois, roi_t, pooled, pixels))
+        if semantic:
+            if "masks" not in batch:
+                raise ValueError("model.semantic.enabled needs the scenes' object masks in "
+                                 "the batch: set data.object_masks = True (the built-in "
+                                 "synthetic scenes have them; VMRD has none)")
+            labels, cell_valid = tgt.semantic_targets(
+                batch["masks"], batch["classes"], batch["object_valid"], batch["relations"],
+                batch["image_size"], stride=SEMANTIC_STRIDE)
+            out.update(semantic_logits=sem_logits, semantic_labels=labels,
+                       semantic_valid=cell_valid)
         if online_relations:
             det_boxes, det_classes, _, det_valid, _ = self._detections(
                 rois, roi_t["roi_valid"], cls_logits, box_deltas, batch["image_size"],

@@ -388,9 +388,11 @@ class ResNetC4(nn.Module):
     feature_stride: int = 16
 
     @nn.compact
-    def __call__(self, x, return_stem: bool = False):
+    def __call__(self, x, return_stem: bool = False, return_c3: bool = False):
         """x (N, H, W, 3) -> C4 (N, H/16, W/16, C4); with ``return_stem`` also the stem's
-        output (N, H/4, W/4, stem width) (the relation pixel branch's ``pixel_source = "stem"``)."""
+        output (N, H/4, W/4, stem width) (the relation pixel branch's ``pixel_source = "stem"``),
+        with ``return_c3`` also layer2's output (N, H/8, W/8, 2 x layer1 width) (the
+        semantic head, ``model.semantic``): a tuple (C4[, stem][, C3]) when either is set."""
         kind, sizes, width = arch_spec(self.depth, self.stage_sizes, self.base_width)
         s1x1 = _check_style(self.style) == "caffe"
         frozen = _check_frozen(self.frozen_stages)
@@ -416,7 +418,11 @@ class ResNetC4(nn.Module):
             )(x)
             if name in frozen:
                 x = jax.lax.stop_gradient(x)
-        return (x, stem) if return_stem else x
+            if i == 1:
+                c3 = x
+        if not (return_stem or return_c3):
+            return x
+        return (x,) + ((stem,) if return_stem else ()) + ((c3,) if return_c3 else ())
 
 
 class ResNetConv5Head(nn.Module):

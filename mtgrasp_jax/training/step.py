@@ -25,7 +25,8 @@ from mtgrasp_jax.training.state import TrainState
 
 LOSS_TERMS = ("rpn_cls", "rpn_box", "rcnn_cls", "rcnn_box", "grasp_cls", "grasp_reg",
               "relation")
-OPTIONAL_LOSS_TERMS = ("dedup", "mask")  # only in the steps of the options that have them
+# only in the steps of the options that have them
+OPTIONAL_LOSS_TERMS = ("dedup", "mask", "semantic")
 
 
 def build_model(config) -> MultiTaskNet:
@@ -124,6 +125,10 @@ def compute_losses(out, config) -> tuple[jax.Array, dict]:
         terms["mask"] = losses.object_mask_loss(out["mask_logits"], out["mask_targets"],
                                                 out["mask_valid"])
         total = total + lc.get("mask_weight", 1.0) * terms["mask"]
+    if "semantic_logits" in out:  # model.semantic
+        terms["semantic"] = losses.semantic_loss(out["semantic_logits"], out["semantic_labels"],
+                                                 out["semantic_valid"])
+        total = total + lc.get("semantic_weight", 1.0) * terms["semantic"]
     return total, terms
 
 
