@@ -1069,13 +1069,14 @@ def export_onnx(config, model, variables, out, extra: dict | None = None,
     ``max_relative_difference``. Returns the metadata.
     """
     from mtgrasp_jax.data.sources import class_list
+    from mtgrasp_jax.model.network import semantic_config
 
     if model.cfg.get("mask", {}).get("enabled", False):
         raise ValueError("ONNX export: model.mask (the object mask head) is not in the ONNX "
                          "graphs yet; "
                          "export the whole predict with jax.export instead (export.py, "
                          "`python -m mtgrasp_jax.export`)")
-    if model.cfg.get("semantic", {}).get("enabled", False):
+    if semantic_config(model.cfg) is not None:
         raise ValueError("ONNX export: model.semantic (the semantic head) is not in the ONNX "
                          "graphs yet; export the whole predict with jax.export instead "
                          "(export.py, `python -m mtgrasp_jax.export`)")

@@ -186,3 +186,12 @@ def test_semantic_head_errors(semantic, tmp_path):
     with pytest.raises(ValueError, match="return_semantic needs model.semantic.enabled"):
         model.init(jax.random.PRNGKey(0), jnp.zeros((1, 96, 96, 3)), return_semantic=True,
                    method=MultiTaskNet.extract)
+
+
+def test_semantic_head_without_feed_leaves_the_features_c4(semantic):
+    semantic.model.semantic.feed = False
+    model = build_model(semantic)
+    state, _ = init_state(semantic, model)
+    assert feature_channels(semantic.model, model.num_classes) == 32
+    assert state.params["rpn"]["conv"]["kernel"].shape[2] == 32
+    assert "semantic_head" in state.params
