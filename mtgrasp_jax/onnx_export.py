@@ -1069,17 +1069,14 @@ def export_onnx(config, model, variables, out, extra: dict | None = None,
     ``max_relative_difference``. Returns the metadata.
     """
     from mtgrasp_jax.data.sources import class_list
-    from mtgrasp_jax.model.network import semantic_config
+    from mtgrasp_jax.model.network import mask_config, semantic_config
 
-    if model.cfg.get("mask", {}).get("enabled", False):
-        raise ValueError("ONNX export: model.mask (the object mask head) is not in the ONNX "
-                         "graphs yet; "
-                         "export the whole predict with jax.export instead (export.py, "
-                         "`python -m mtgrasp_jax.export`)")
-    if semantic_config(model.cfg) is not None:
-        raise ValueError("ONNX export: model.semantic (the semantic head) is not in the ONNX "
-                         "graphs yet; export the whole predict with jax.export instead "
-                         "(export.py, `python -m mtgrasp_jax.export`)")
+    for option, on in (("model.mask (the object mask head)", mask_config),
+                       ("model.semantic (the semantic head)", semantic_config)):
+        if on(model.cfg) is not None:
+            raise ValueError(f"ONNX export: {option} is not in the ONNX graphs yet; export "
+                             "the whole predict with jax.export instead (export.py, "
+                             "`python -m mtgrasp_jax.export`)")
     protos = build_models(model, variables)
     meta = metadata(config, model, protos, class_names or class_list(config))
     meta.update(extra or {})

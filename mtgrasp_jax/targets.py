@@ -304,6 +304,20 @@ def relation_targets(gt_relations, gt_valid):
     return labels.astype(jnp.int32), pair_valid
 
 
+def _mask_planes(masks, m: int):
+    """The packed object masks (B, H, W) uint16 (bit k: object slot k's full mask) ->
+    (B, H, W, M) int32 0/1, one plane per slot."""
+    bits = jnp.right_shift(masks[..., None].astype(jnp.int32), jnp.arange(m, dtype=jnp.int32))
+    return jnp.bitwise_and(bits, 1)
+
+
+def _lies_under(gt_relations, gt_valid):
+    """(B, M, M) bool: object k lies under object j (``relations[k, j] == PARENT``), both
+    valid."""
+    v = jnp.asarray(gt_valid, bool)
+    return (gt_relations == rel_labels.PARENT) & v[:, :, None] & v[:, None, :]
+
+
 def object_mask_targets(masks, boxes, owner, gt_valid, gt_relations, size: int):
     """Full and visible mask targets of GT objects on given boxes (their own, or RoIs).
 
@@ -324,8 +338,7 @@ def object_mask_targets(masks, boxes, owner, gt_valid, gt_relations, size: int):
       box, so only the objects on top hide it. Boxes whose owner is not valid are all zero.
     """
     m = gt_valid.shape[1]
-    bits = jnp.right_shift(masks[..., None].astype(jnp.int32), jnp.arange(m, dtype=jnp.int32))
-    planes = jnp.bitwise_and(bits, 1).astype(jnp.float32)                   # (B, H, W, M)
+    planes = _mask_planes(masks, m).astype(jnp.float32)                      # (B, H, W, M)
     crops = roi_align_gather(planes, jax.lax.stop_gradient(boxes.astype(jnp.float32)),
                              output_size=size, spatial_scale=1.0, sampling_ratio=2,
                              aligned=True)                                   # (B, R, S, S, M)
@@ -333,8 +346,7 @@ def object_mask_targets(masks, boxes, owner, gt_valid, gt_relations, size: int):
     full = jnp.einsum("brpqm,brm->brpq", crops, own)
     v = jnp.asarray(gt_valid, bool)
     owner_valid = jnp.take_along_axis(v, owner, axis=1)                      # (B, R)
-    rel_of_owner = _gather_rows(gt_relations, owner)                         # (B, R, M)
-    above = (rel_of_owner == rel_labels.PARENT) & v[:, None, :] & owner_valid[..., None]
+    above = _gather_rows(_lies_under(gt_relations, v), owner)               # (B, R, M)
     cover = jnp.where(above[:, :, None, None, :], crops, 0.0)
     visible = full * jnp.prod(1.0 - cover, axis=-1)
     out = jnp.stack([full, visible], axis=-1)
@@ -362,11 +374,10 @@ def semantic_targets(masks, classes, gt_valid, gt_relations, image_size, stride:
     """
     m = gt_valid.shape[1]
     o = stride // 2
-    sub = masks[:, o::stride, o::stride].astype(jnp.int32)                 # (B, h, w)
+    sub = masks[:, o::stride, o::stride]                                    # (B, h, w)
     v = jnp.asarray(gt_valid, bool)
-    bits = jnp.bitwise_and(jnp.right_shift(sub[..., None], jnp.arange(m, dtype=jnp.int32)),
-                           1).astype(bool) & v[:, None, None, :]          # (B, h, w, M)
-    above = (gt_relations == rel_labels.PARENT) & v[:, :, None] & v[:, None, :]  # k under j
+    bits = _mask_planes(sub, m).astype(bool) & v[:, None, None, :]          # (B, h, w, M)
+    above = _lies_under(gt_relations, v)                                    # k under j
     hidden = jnp.einsum("byxj,bkj->byxk", bits.astype(jnp.float32),
                         above.astype(jnp.float32)) > 0
     seen = bits & ~hidden

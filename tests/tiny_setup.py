@@ -1,4 +1,5 @@
-"""The tiny config the tests train (importable from tests and their subprocesses)."""
+"""The tiny config the tests train, and a check of an option's head in its train steps
+(importable from tests and their subprocesses)."""
 
 
 def tiny_config(root):
@@ -41,3 +42,20 @@ def tiny_config(root):
     t.checkpoint_every = 2
     t.log_every = 1
     return c
+
+
+def assert_steps_train_head(step, state, it, mesh, term: str, head: str, steps: int = 2):
+    """Run ``steps`` train steps on batches of ``it``: each logs a finite, positive ``term``,
+    and the kernel of ``params[head]["conv0"]`` changes. Returns the trained state."""
+    import jax
+    import numpy as np
+
+    from mtgrasp_jax.training.step import shard_batch
+
+    before = jax.device_get(state.params[head])
+    for _ in range(steps):
+        state, metrics = step(state, shard_batch(next(it), mesh))
+        assert np.isfinite(float(metrics[term])) and float(metrics[term]) > 0
+    after = jax.device_get(state.params[head])
+    assert not np.array_equal(before["conv0"]["kernel"], after["conv0"]["kernel"])
+    return state

@@ -592,6 +592,11 @@ class MultiTaskNet(nn.Module):
         rel = self.relation_outputs(feats, batch["boxes"][:, :d], batch["object_valid"][:, :d],
                                     pixels, return_masks=mask_head)
         rel_logits, rel_valid = rel[:2]
+        for option, on in (("model.mask.enabled", mask_head), ("model.semantic.enabled", semantic)):
+            if on and "masks" not in batch:
+                raise ValueError(f"{option} needs the scenes' object masks in the batch: set "
+                                 "data.object_masks = True (the built-in synthetic scenes "
+                                 "have them; VMRD has none)")
         out = dict(
             rpn_logits=rpn_logits, rpn_deltas=rpn_deltas, rpn_targets=rpn_t,
             cls_logits=cls_logits, box_deltas=box_deltas, roi_targets=roi_t,
@@ -601,16 +606,8 @@ class MultiTaskNet(nn.Module):
             num_proposals=jnp.sum(prop_valid, axis=1),
         )
         if mask_head:
-            if "masks" not in batch:
-                raise ValueError("model.mask.enabled needs the scenes' object masks in "
-                                 "the batch: set data.object_masks = True (the built-in "
-                                 "synthetic scenes have them; VMRD has none)")
             out.update(self._mask_train_outputs(rel[2], batch, rois, roi_t, pooled, pixels))
         if semantic:
-            if "masks" not in batch:
-                raise ValueError("model.semantic.enabled needs the scenes' object masks in "
-                                 "the batch: set data.object_masks = True (the built-in "
-                                 "synthetic scenes have them; VMRD has none)")
             labels, cell_valid = tgt.semantic_targets(
                 batch["masks"], batch["classes"], batch["object_valid"], batch["relations"],
                 batch["image_size"], stride=SEMANTIC_STRIDE)

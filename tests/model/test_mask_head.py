@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tiny_setup import assert_steps_train_head
 
 from mtgrasp_jax.data.sources import load_records
 from mtgrasp_jax.labels import NONE, PARENT
@@ -26,7 +27,6 @@ from mtgrasp_jax.training.step import (
     make_mesh,
     make_train_step,
     place_state,
-    shard_batch,
 )
 
 
@@ -144,12 +144,7 @@ def test_mask_head_trains_and_feeds_the_relation_head(masked):
     t = np.asarray(out["mask_targets"])
     assert t.min() >= 0 and t.max() <= 1 and t[..., 0].max() > 0.9
     assert np.all(t[..., 1] <= t[..., 0] + 1e-6)      # visible is part of the full mask
-    before = jax.device_get(state.params["rel_masks"])
-    for _ in range(2):
-        state, metrics = step(state, shard_batch(next(it), mesh))
-        assert np.isfinite(float(metrics["mask"])) and float(metrics["mask"]) > 0
-    after = jax.device_get(state.params["rel_masks"])
-    assert not np.array_equal(before["conv0"]["kernel"], after["conv0"]["kernel"])
+    state = assert_steps_train_head(step, state, it, mesh, "mask", "rel_masks")
 
     # The relation logits read the mask features: zeroing their Dense changes them.
     v = {"params": jax.device_get(state.params), "frozen": jax.device_get(state.frozen)}

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tiny_setup import assert_steps_train_head
 
 from mtgrasp_jax.data.sources import load_records
 from mtgrasp_jax.labels import CHILD, NONE, PARENT
@@ -28,7 +29,6 @@ from mtgrasp_jax.training.step import (
     make_mesh,
     make_train_step,
     place_state,
-    shard_batch,
 )
 
 
@@ -143,12 +143,7 @@ def test_semantic_head_trains_and_feeds_its_probabilities_to_the_heads(semantic)
     state = place_state(state, mesh)
     step = make_train_step(semantic, model, tx, mesh)
     it = make_train_iterator(semantic, load_records(semantic, "trainval"))
-    before = jax.device_get(state.params["semantic_head"])
-    for _ in range(2):
-        state, metrics = step(state, shard_batch(next(it), mesh))
-        assert np.isfinite(float(metrics["semantic"])) and float(metrics["semantic"]) > 0
-    after = jax.device_get(state.params["semantic_head"])
-    assert not np.array_equal(before["conv0"]["kernel"], after["conv0"]["kernel"])
+    state = assert_steps_train_head(step, state, it, mesh, "semantic", "semantic_head")
 
     v = {"params": jax.device_get(state.params), "frozen": jax.device_get(state.frozen)}
     h, w = semantic.data.canvas
