@@ -80,6 +80,12 @@ def paper_config() -> ml_collections.ConfigDict:
     o.bg_iou_hi = 0.5
     o.bg_iou_lo = 0.0
     o.box_stds = (0.1, 0.1, 0.2, 0.2)
+    o.cls_loss = "softmax"          # "sigmoid" (not in the paper): one-vs-rest per class, a RoI
+                                    # is positive for every class whose GT it overlaps by
+                                    # fg_iou, so two objects sharing a box both score high
+    o.sigmoid_prior = 0.05          # "sigmoid": initial probability of each class
+    o.balance_fg = False            # True (not in the paper): foreground RoIs sampled GT object
+                                    # by GT object in turns, not uniformly (targets.roi_targets)
     o.head = "conv5"                # RoI features: "conv5" (paper: layer4 copy + mean) or "mlp"
     o.mlp_dims = (512, 512)         # widths of the "mlp" RoI head (flattened pooled C4 -> fc)
     o.context_scale = 0.0           # > 0 ("mlp" only): also pool the box scaled by this (not

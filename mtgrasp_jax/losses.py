@@ -75,7 +75,7 @@ def rpn_loss(cls_logits, box_deltas, targets, beta=1.0 / 9.0):
     return cls_loss, box_loss
 
 
-def rcnn_loss(cls_logits, box_deltas, targets, beta=1.0):
+def rcnn_loss(cls_logits, box_deltas, targets, beta=1.0, sigmoid: bool = False):
     """Detection head loss.
 
     Args:
@@ -87,11 +87,26 @@ def rcnn_loss(cls_logits, box_deltas, targets, beta=1.0):
       cls_loss: mean cross-entropy over the valid RoIs;
       box_loss: smooth-L1 of the GT class's deltas, summed over coordinates, on the foreground
         RoIs, divided by the number of valid RoIs.
+    With ``sigmoid`` (``roi.cls_loss = "sigmoid"``; needs the ``class_labels`` and
+    ``class_box_targets`` of ``roi_targets(..., num_classes=C)`` and class-specific deltas):
+      cls_loss: sigmoid cross-entropy of each foreground class's logit (columns 1..C-1; the
+        background column is not trained) against ``class_labels``, summed over the classes,
+        divided by the number of valid RoIs;
+      box_loss: the smooth-L1 above for every (RoI, class) with a class label, against that
+        class's GT, divided by the number of valid RoIs.
     """
     labels = targets["labels"]
     valid = targets["roi_valid"]
     fg = targets["is_fg"] & valid
     n = jnp.sum(valid)
+    if sigmoid:
+        pos = targets["class_labels"][..., 1:] & valid[..., None]
+        bce = jnp.sum(_bce(cls_logits[..., 1:], pos), axis=-1)
+        cls_loss = _safe_div(jnp.sum(jnp.where(valid, bce, 0.0)), n)
+        reg = jnp.sum(smooth_l1(box_deltas[:, :, 1:].astype(jnp.float32)
+                                - targets["class_box_targets"][:, :, 1:], beta), -1)
+        box_loss = _safe_div(jnp.sum(jnp.where(pos, reg, 0.0)), n)
+        return cls_loss, box_loss
     ce = _ce(cls_logits, labels)
     cls_loss = _safe_div(jnp.sum(jnp.where(valid, ce, 0.0)), n)
     if box_deltas.ndim == 4:

@@ -1069,10 +1069,12 @@ def export_onnx(config, model, variables, out, extra: dict | None = None,
     ``max_relative_difference``. Returns the metadata.
     """
     from mtgrasp_jax.data.sources import class_list
-    from mtgrasp_jax.model.network import mask_config, semantic_config
+    from mtgrasp_jax.model.network import mask_config, semantic_config, sigmoid_classes
 
     for option, on in (("model.mask (the object mask head)", mask_config),
-                       ("model.semantic (the semantic head)", semantic_config)):
+                       ("model.semantic (the semantic head)", semantic_config),
+                       ("roi.cls_loss = \"sigmoid\" (one-vs-rest class scores)",
+                        lambda m: True if sigmoid_classes(m) else None)):
         if on(model.cfg) is not None:
             raise ValueError(f"ONNX export: {option} is not in the ONNX graphs yet; export "
                              "the whole predict with jax.export instead (export.py, "

@@ -134,7 +134,8 @@ def rpn_targets(key, anchors, gt_boxes, gt_valid, image_size, positive_iou=0.7,
 
 def roi_targets(key, proposals, proposal_valid, gt_boxes, gt_classes, gt_valid, num_samples=256,
                 fg_fraction=0.25, fg_iou=0.5, bg_iou_hi=0.5, bg_iou_lo=0.0,
-                stds=(0.1, 0.1, 0.2, 0.2)):
+                stds=(0.1, 0.1, 0.2, 0.2), num_classes: int | None = None,
+                balance_fg: bool = False):
     """Sample RoIs for the detection head and assign their targets (Faster R-CNN).
 
     The valid GT boxes are appended to the proposals (as the reference), so every valid GT is a
@@ -143,6 +144,10 @@ def roi_targets(key, proposals, proposal_valid, gt_boxes, gt_classes, gt_valid, 
     ``int(num_samples * fg_fraction)`` foregrounds are sampled, then backgrounds fill up to
     ``num_samples`` as far as there are; unfilled slots are padding (``roi_valid`` False) rather
     than repeats (the PyTorch reference samples with replacement to fill all slots).
+    ``balance_fg`` (``roi.balance_fg``, not in the reference): the foregrounds are sampled
+    GT object by GT object in turns (``ops.sampling.group_balanced_priority`` over the matched
+    GT), not uniformly, so an object with few good proposals (a thin bar) gets as many
+    foreground slots as one that many proposals fit (a disc), as far as it has candidates.
 
     Args:
       key: PRNG key. proposals: (B, P, 4) x1y1x2y2; proposal_valid: (B, P) bool.
@@ -154,6 +159,13 @@ def roi_targets(key, proposals, proposal_valid, gt_boxes, gt_classes, gt_valid, 
       ``boxes.encode(matched GT, roi, stds)``, zero except on foreground slots; matched_gt: (B, R)
       int32 GT slot; is_fg: (B, R) bool; max_iou: (B, R); source: (B, R) int32 index into the
       concatenation ``[proposals, gt_boxes]`` (P + M candidates).
+      With ``num_classes = C`` (``roi.cls_loss = "sigmoid"``) also, per class:
+      class_labels: (B, R, C) bool, slot r is positive for class c >= 1 when it is a sampled
+      foreground and its IoU with some valid GT of class c is ``>= fg_iou`` (column 0 is
+      False): a RoI can be positive for several classes, never for none if it is foreground,
+      and the class of ``labels`` is always one of them; class_box_targets: (B, R, C, 4)
+      ``encode(the class-c GT of highest IoU, roi)`` where class_labels, else 0 (on the
+      ``labels`` class that is ``box_targets``).
     """
     proposals = jnp.asarray(proposals, jnp.float32)
     gt_boxes = jnp.asarray(gt_boxes, jnp.float32)
@@ -168,8 +180,13 @@ def roi_targets(key, proposals, proposal_valid, gt_boxes, gt_classes, gt_valid, 
     bg = cand_valid & ~fg & (max_iou < bg_iou_hi) & (max_iou >= bg_iou_lo)
 
     keys = jax.random.split(key, proposals.shape[0])
-    idx, is_pos, valid = jax.vmap(sampling.sample_indices, in_axes=(0, 0, 0, None, None))(
-        keys, fg, bg, num_samples, fg_fraction)
+    if balance_fg:
+        idx, is_pos, valid = jax.vmap(sampling.sample_indices,
+                                      in_axes=(0, 0, 0, None, None, 0))(
+            keys, fg, bg, num_samples, fg_fraction, matched)
+    else:
+        idx, is_pos, valid = jax.vmap(sampling.sample_indices, in_axes=(0, 0, 0, None, None))(
+            keys, fg, bg, num_samples, fg_fraction)
     rois = _gather_rows(cand_boxes, idx)
     matched_gt = _gather_rows(matched, idx)
     is_fg = is_pos & valid
@@ -177,9 +194,30 @@ def roi_targets(key, proposals, proposal_valid, gt_boxes, gt_classes, gt_valid, 
     labels = jnp.where(is_fg, cls, 0).astype(jnp.int32)
     box_targets = box_ops.encode(_gather_rows(gt_boxes, matched_gt), rois, stds, xp=jnp)
     box_targets = jnp.where(is_fg[..., None], box_targets, 0.0)
-    return dict(rois=rois, roi_valid=valid, labels=labels, box_targets=box_targets,
-                matched_gt=matched_gt, is_fg=is_fg, max_iou=_gather_rows(max_iou, idx),
-                source=idx)
+    out = dict(rois=rois, roi_valid=valid, labels=labels, box_targets=box_targets,
+               matched_gt=matched_gt, is_fg=is_fg, max_iou=_gather_rows(max_iou, idx),
+               source=idx)
+    if num_classes is not None:
+        out.update(_per_class_roi_targets(_gather_rows(iou, idx), is_fg, gt_boxes, gt_classes,
+                                          gt_valid, rois, num_classes, fg_iou, stds))
+    return out
+
+
+def _per_class_roi_targets(iou, is_fg, gt_boxes, gt_classes, gt_valid, rois, num_classes,
+                           fg_iou, stds):
+    """``roi_targets``'s class_labels and class_box_targets from the sampled slots' IoU
+    (B, R, M) with the GT boxes (0 for invalid GT)."""
+    cls = jnp.asarray(gt_classes, jnp.int32)
+    of_class = (cls[:, :, None] == jnp.arange(num_classes)[None, None, :]) & gt_valid[..., None]
+    # (B, R, M, C): the IoU with each GT where the GT is of class c, else -1.
+    iou_c = jnp.where(of_class[:, None], iou[..., None], -1.0)
+    best = jnp.argmax(iou_c, axis=2).astype(jnp.int32)                       # (B, R, C)
+    best_iou = jnp.max(iou_c, axis=2)
+    labels = is_fg[..., None] & (best_iou >= fg_iou) & (jnp.arange(num_classes) >= 1)
+    matched = jax.vmap(lambda g, i: g[i])(gt_boxes, best)                    # (B, R, C, 4)
+    deltas = box_ops.encode(matched, rois[:, :, None, :], stds, xp=jnp)
+    return dict(class_labels=labels,
+                class_box_targets=jnp.where(labels[..., None], deltas, 0.0))
 
 
 # --------------------------------------------------------------------------------------------

@@ -497,3 +497,26 @@ def test_target_functions_compile_once():
         jax.block_until_ready(rel(s["props"][:, :5], s["cls"][:, :1].repeat(5, 1),
                                   s["pvalid"][:, :5], s["gt"], s["cls"], s["valid"], s["rel"]))
     assert (c1[0], c2[0], c3[0], c4[0]) == (1, 1, 1, 1)
+
+
+def test_roi_targets_balance_fg_gives_a_thin_object_its_share():
+    # 30 proposals fit the large object 0, two fit object 1; with the GT boxes appended the
+    # candidates are 31 and 3. 8 foreground slots: in turns, 5 and 3 (uniformly: 8 x 3/34).
+    rng = np.random.default_rng(2)
+    gt = np.array([[[20, 20, 120, 120], [150, 40, 170, 140]]], np.float32)
+    big = gt[0, 0] + rng.uniform(-4, 4, (30, 4))
+    thin = gt[0, 1] + rng.uniform(-1, 1, (2, 4))
+    far = np.array([[200, 200, 260, 260]] * 8, np.float32)
+    props = np.concatenate([big, thin, far])[None].astype(np.float32)
+    args = (props, np.ones((1, 40), bool), gt, np.array([[1, 2]], np.int32),
+            np.ones((1, 2), bool))
+    for seed in range(3):
+        t = targets.roi_targets(jax.random.PRNGKey(seed), *args, num_samples=16, fg_fraction=0.5,
+                        balance_fg=True)
+        fg = np.asarray(t["is_fg"][0])
+        m = np.asarray(t["matched_gt"][0])[fg]
+        assert fg.sum() == 8 and (m == 0).sum() == 5 and (m == 1).sum() == 3
+        assert np.asarray(t["roi_valid"][0]).sum() == 16
+    plain = [np.asarray(targets.roi_targets(jax.random.PRNGKey(s), *args, num_samples=16,
+                                    fg_fraction=0.5)["matched_gt"][0])[:8] for s in range(8)]
+    assert np.mean([(p == 1).sum() for p in plain]) < 2

@@ -6,6 +6,7 @@ C object classes including background, P ordered pairs.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import flax.linen as nn
@@ -294,14 +295,23 @@ def mask_pair_features(m1, m2, eps: float = 1.0):
 
 class ObjectHead(nn.Module):
     """RoI feature vectors (R, F) (conv5 + spatial mean, or ``RoIMLP``) -> class logits (R, C)
-    and class-specific deltas (R, C, 4)."""
+    and class-specific deltas (R, C, 4).
+
+    ``sigmoid_prior = p`` (``roi.cls_loss = "sigmoid"``): the class logits' biases start at
+    log(p / (1 - p)), so each class starts at probability p (RetinaNet's prior), not 0.5."""
 
     num_classes: int
+    sigmoid_prior: float | None = None
 
     @nn.compact
     def __call__(self, x):
         x = x.astype(jnp.float32)
-        logits = nn.Dense(self.num_classes, kernel_init=_normal(0.01), name="cls")(x)
+        bias = nn.initializers.zeros
+        if self.sigmoid_prior is not None:
+            p = float(self.sigmoid_prior)
+            bias = nn.initializers.constant(math.log(p / (1.0 - p)))
+        logits = nn.Dense(self.num_classes, kernel_init=_normal(0.01), bias_init=bias,
+                          name="cls")(x)
         deltas = nn.Dense(self.num_classes * 4, kernel_init=_normal(0.001), name="box")(x)
         return logits, deltas.reshape(x.shape[0], self.num_classes, 4)
 

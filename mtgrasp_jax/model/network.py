@@ -128,6 +128,31 @@ def dedup_config(model_cfg):
     return d if d is not None and d.get("enabled", False) else None
 
 
+CLS_LOSSES = ("softmax", "sigmoid")
+
+
+def sigmoid_classes(model_cfg) -> bool:
+    """Whether the object head scores each class one-vs-rest (``roi.cls_loss = "sigmoid"``)
+    rather than with one softmax over the classes and background (the paper; also for configs
+    saved before the option existed)."""
+    kind = model_cfg.roi.get("cls_loss", "softmax")
+    if kind not in CLS_LOSSES:
+        raise ValueError(f"roi.cls_loss must be one of {CLS_LOSSES}, got {kind!r}")
+    return kind == "sigmoid"
+
+
+def class_probabilities(cls_logits, model_cfg):
+    """Object-head logits (..., C) -> class probabilities (..., C), column 0 background.
+
+    softmax: the paper's. sigmoid: each foreground class's own probability (they need not sum
+    to 1: two objects that share a box can both score high); column 0 is then 1 - the largest
+    of them, so that argmax and "best foreground class" read as with the softmax."""
+    if not sigmoid_classes(model_cfg):
+        return jax.nn.softmax(cls_logits, axis=-1)
+    fg = jax.nn.sigmoid(cls_logits[..., 1:])
+    return jnp.concatenate([1.0 - jnp.max(fg, axis=-1, keepdims=True), fg], axis=-1)
+
+
 STEM_STRIDE = 4  # input pixels per cell of the backbone stem's output
 PIXEL_SOURCES = ("image", "stem")
 
@@ -234,7 +259,9 @@ class MultiTaskNet(nn.Module):
                                               widths=tuple(sm.widths))
         self.rpn = RPNHead(num_anchors=len(c.rpn.scales) * len(c.rpn.ratios),
                            hidden=c.rpn.hidden, dtype=dtype)
-        self.object_head = ObjectHead(self.num_classes)
+        self.object_head = ObjectHead(
+            self.num_classes,
+            sigmoid_prior=float(c.roi.get("sigmoid_prior", 0.05)) if sigmoid_classes(c) else None)
         self.grasp_head = GraspHead(k=c.grasp.k, width=c.grasp.head_width, dtype=dtype)
         self.relation_head = RelationHead(hidden=tuple(c.relation.hidden))
         dd = dedup_config(c)
@@ -568,7 +595,9 @@ class MultiTaskNet(nn.Module):
             k_roi, props, prop_valid, batch["boxes"], batch["classes"], batch["object_valid"],
             num_samples=c.roi.batch_per_image, fg_fraction=c.roi.fg_fraction,
             fg_iou=c.roi.fg_iou, bg_iou_hi=c.roi.bg_iou_hi, bg_iou_lo=c.roi.bg_iou_lo,
-            stds=tuple(c.roi.box_stds))
+            stds=tuple(c.roi.box_stds),
+            num_classes=self.num_classes if sigmoid_classes(c) else None,
+            balance_fg=bool(c.roi.get("balance_fg", False)))
         rois = roi_t["rois"]
         pooled, cls_logits, box_deltas = self.object_outputs(feats, rois, batch["image"])
 
@@ -696,7 +725,7 @@ class MultiTaskNet(nn.Module):
         Returns boxes (B, D, 4), classes (B, D), scores (B, D), valid (B, D), sorted by score,
         and keep_idx (B, D): the RoI each detection came from.
         """
-        probs = jax.nn.softmax(cls_logits, axis=-1)
+        probs = class_probabilities(cls_logits, self.cfg)
         boxes = self._class_boxes(rois, box_deltas, image_size)
         return self._nms_detections(boxes, probs, roi_valid, max_output, score_threshold)
 
@@ -736,7 +765,7 @@ class MultiTaskNet(nn.Module):
             pooled, logits, deltas = self.object_outputs(f, r, im)
             cb = box_ops.flip_boxes(self._class_boxes(r, deltas, image_size), h[..., None],
                                     w[..., None], fx, fy, xp=jnp)
-            p = jax.nn.softmax(logits, axis=-1)
+            p = class_probabilities(logits, self.cfg)
             if pooled0 is None:
                 probs, boxes, pooled0 = p, cb, pooled
             else:

@@ -19,7 +19,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from mtgrasp_jax import losses
 from mtgrasp_jax.data.sources import class_list
-from mtgrasp_jax.model.network import MultiTaskNet
+from mtgrasp_jax.model.network import MultiTaskNet, sigmoid_classes
 from mtgrasp_jax.training.optimizer import make_optimizer
 from mtgrasp_jax.training.state import TrainState
 
@@ -101,7 +101,8 @@ def compute_losses(out, config) -> tuple[jax.Array, dict]:
     rpn_cls, rpn_box = losses.rpn_loss(out["rpn_logits"], out["rpn_deltas"], out["rpn_targets"],
                                        beta=lc.rpn_box_beta)
     rcnn_cls, rcnn_box = losses.rcnn_loss(out["cls_logits"], out["box_deltas"],
-                                          out["roi_targets"], beta=lc.rcnn_box_beta)
+                                          out["roi_targets"], beta=lc.rcnn_box_beta,
+                                          sigmoid=sigmoid_classes(config.model))
     gt = out["grasp_targets"]
     grasp_cls, grasp_reg = losses.grasp_loss(out["grasp_logits"], out["grasp_deltas"],
                                              gt["positive"], gt["deltas"], out["grasp_roi_fg"],

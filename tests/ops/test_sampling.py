@@ -94,3 +94,44 @@ def test_vmap_over_images():
     for b in range(3):
         assert ps[b].sum() == min(pos[b].sum(), 10)
         assert ns[b].sum() == min(neg[b].sum(), 20 - int(ps[b].sum()))
+
+
+def test_group_balanced_priority_matches_a_numpy_rank():
+    rng = np.random.default_rng(11)
+    for _ in range(4):
+        n = 60
+        prio = rng.integers(0, 2**32, n, dtype=np.uint64).astype(np.uint32)
+        prio[:6] = prio[6]                                  # some ties: broken by index
+        eligible = rng.uniform(size=n) < 0.7
+        group = rng.integers(0, 5, n)
+        got = np.asarray(sampling.group_balanced_priority(prio, eligible, group))
+        for i in range(n):
+            rank = sum(1 for j in range(n) if eligible[j] and group[j] == group[i]
+                       and (prio[j] > prio[i] or (prio[j] == prio[i] and j < i)))
+            want = ((255 - min(rank, 255)) << 24) | (int(prio[i]) >> 8)
+            assert int(got[i]) == want
+
+
+def test_balanced_positives_take_each_group_in_turns():
+    # Groups of 20, 3 and 1 positives and a cap of 9: rounds of 3, 2, 2, then 1 and 1 of the
+    # large group -> 5, 3, 1 whatever the key (uniform sampling gives the small ones ~1.5).
+    group = np.array([0] * 20 + [1] * 3 + [2] * 1 + [0] * 16)
+    pos = np.arange(40) < 24
+    neg = ~pos
+    fn = jax.jit(lambda k: sampling.sample_mask(k, pos, neg, 18, 0.5, positive_group=group))
+    counts_uniform = []
+    for trial in range(6):
+        key = jax.random.key(trial)
+        ps, ns = (np.asarray(a) for a in fn(key))
+        assert [int(ps[group == g].sum()) for g in range(3)] == [5, 3, 1]
+        assert ns.sum() == 9 and not (ns & pos).any()
+        # the negatives are those of the unbalanced sample with the same key
+        _, ns0 = sampling.sample_mask(key, pos, neg, 18, 0.5)
+        np.testing.assert_array_equal(ns, np.asarray(ns0))
+        ps0 = np.asarray(sampling.sample_mask(key, pos, neg, 18, 0.5)[0])
+        counts_uniform.append(int(ps0[group == 1].sum() + ps0[group == 2].sum()))
+    assert np.mean(counts_uniform) < 4
+    idx, is_pos, valid = (np.asarray(a) for a in jax.jit(
+        lambda k: sampling.sample_indices(k, pos, neg, 18, 0.5, positive_group=group))(key))
+    assert is_pos.sum() == 9 and valid.all()
+    np.testing.assert_array_equal(np.sort(idx[:9]), np.flatnonzero(ps))
