@@ -1071,11 +1071,12 @@ def export_onnx(config, model, variables, out, extra: dict | None = None,
     from mtgrasp_jax.data.sources import class_list
     from mtgrasp_jax.model.network import mask_config, semantic_config, sigmoid_classes
 
-    for option, on in (("model.mask (the object mask head)", mask_config),
-                       ("model.semantic (the semantic head)", semantic_config),
+    c = model.cfg
+    for option, on in (("model.mask (the object mask head)", mask_config(c) is not None),
+                       ("model.semantic (the semantic head)", semantic_config(c) is not None),
                        ("roi.cls_loss = \"sigmoid\" (one-vs-rest class scores)",
-                        lambda m: True if sigmoid_classes(m) else None)):
-        if on(model.cfg) is not None:
+                        sigmoid_classes(c))):
+        if on:
             raise ValueError(f"ONNX export: {option} is not in the ONNX graphs yet; export "
                              "the whole predict with jax.export instead (export.py, "
                              "`python -m mtgrasp_jax.export`)")

@@ -214,7 +214,7 @@ def _per_class_roi_targets(iou, is_fg, gt_boxes, gt_classes, gt_valid, rois, num
     best = jnp.argmax(iou_c, axis=2).astype(jnp.int32)                       # (B, R, C)
     best_iou = jnp.max(iou_c, axis=2)
     labels = is_fg[..., None] & (best_iou >= fg_iou) & (jnp.arange(num_classes) >= 1)
-    matched = jax.vmap(lambda g, i: g[i])(gt_boxes, best)                    # (B, R, C, 4)
+    matched = _gather_rows(gt_boxes, best)                                   # (B, R, C, 4)
     deltas = box_ops.encode(matched, rois[:, :, None, :], stds, xp=jnp)
     return dict(class_labels=labels,
                 class_box_targets=jnp.where(labels[..., None], deltas, 0.0))

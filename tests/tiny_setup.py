@@ -1,5 +1,5 @@
-"""The tiny config the tests train, and a check of an option's head in its train steps
-(importable from tests and their subprocesses)."""
+"""The tiny config the tests train, a check of an option's head in its train steps, and the
+losses of two train steps on a device mesh (importable from tests and their subprocesses)."""
 
 
 def tiny_config(root):
@@ -59,3 +59,30 @@ def assert_steps_train_head(step, state, it, mesh, term: str, head: str, steps: 
     after = jax.device_get(state.params[head])
     assert not np.array_equal(before["conv0"]["kernel"], after["conv0"]["kernel"])
     return state
+
+
+def two_train_step_losses(cfg, devices):
+    """Two train steps of the tiny config on a mesh of ``devices`` from the seeded init, on
+    its first batch -> (losses, number of devices the batch is sharded over)."""
+    from mtgrasp_jax.data.sources import load_records
+    from mtgrasp_jax.training.loop import make_train_iterator
+    from mtgrasp_jax.training.step import (
+        build_model,
+        init_state,
+        make_mesh,
+        make_train_step,
+        place_state,
+        shard_batch,
+    )
+
+    model = build_model(cfg)
+    batch = next(make_train_iterator(cfg, load_records(cfg, "trainval")))
+    state, tx = init_state(cfg, model)
+    mesh = make_mesh(devices)
+    state = place_state(state, mesh)
+    step = make_train_step(cfg, model, tx, mesh)
+    losses = []
+    for _ in range(2):
+        state, m = step(state, shard_batch(batch, mesh))
+        losses.append(float(m["loss"]))
+    return losses, len(shard_batch(batch, mesh)["image"].sharding.device_set)
