@@ -7,8 +7,23 @@ import pytest
 from tiny_setup import tiny_config
 
 # Many tests build the same tiny train step in fresh jit wrappers; XLA:CPU compiles of the whole
-# network take seconds, so share them through JAX's persistent compilation cache (per run).
-_CACHE = os.environ.get("MTGRASP_TEST_JAX_CACHE") or tempfile.mkdtemp(prefix="mtgrasp-jax-cache-")
+# network take seconds, so share them through JAX's persistent compilation cache (per run). The
+# pytest-xdist workers of one run (``-n 2``, the README's command) share one directory, named by
+# the run's id, so a step compiled by one worker is read back by the other.
+
+
+def _cache_dir() -> str:
+    if os.environ.get("MTGRASP_TEST_JAX_CACHE"):
+        return os.environ["MTGRASP_TEST_JAX_CACHE"]
+    run = os.environ.get("PYTEST_XDIST_TESTRUNUID")
+    if run:
+        path = os.path.join(tempfile.gettempdir(), f"mtgrasp-jax-cache-{run}")
+        os.makedirs(path, exist_ok=True)
+        return path
+    return tempfile.mkdtemp(prefix="mtgrasp-jax-cache-")
+
+
+_CACHE = _cache_dir()
 
 
 def pytest_configure(config):
