@@ -1,5 +1,6 @@
-"""The tiny config the tests train, a check of an option's head in its train steps, and the
-losses of two train steps on a device mesh (importable from tests and their subprocesses)."""
+"""The tiny config the tests train, its train step placed on a device mesh, a check of an
+option's head in its train steps, and the losses of two train steps on a device mesh
+(importable from tests and their subprocesses)."""
 
 
 def tiny_config(root):
@@ -64,25 +65,30 @@ def assert_steps_train_head(step, state, it, mesh, term: str, head: str, steps: 
 def two_train_step_losses(cfg, devices):
     """Two train steps of the tiny config on a mesh of ``devices`` from the seeded init, on
     its first batch -> (losses, number of devices the batch is sharded over)."""
-    from mtgrasp_jax.data.sources import load_records
-    from mtgrasp_jax.training.loop import make_train_iterator
-    from mtgrasp_jax.training.step import (
-        build_model,
-        init_state,
-        make_mesh,
-        make_train_step,
-        place_state,
-        shard_batch,
-    )
+    from mtgrasp_jax.training.step import build_model, init_state, shard_batch
 
     model = build_model(cfg)
-    batch = next(make_train_iterator(cfg, load_records(cfg, "trainval")))
     state, tx = init_state(cfg, model)
-    mesh = make_mesh(devices)
-    state = place_state(state, mesh)
-    step = make_train_step(cfg, model, tx, mesh)
+    state, step, mesh, it = placed_train_step(cfg, model, state, tx, devices)
+    batch = next(it)
     losses = []
     for _ in range(2):
         state, m = step(state, shard_batch(batch, mesh))
         losses.append(float(m["loss"]))
     return losses, len(shard_batch(batch, mesh)["image"].sharding.device_set)
+
+
+def placed_train_step(cfg, model, state, tx, devices=None, online_relations: bool = False):
+    """``cfg``'s train step on a mesh of ``devices`` (default: the first device), with ``state``
+    (``init_state``) placed on it and an iterator over the trainval batches
+    -> (state, step, mesh, iterator). ``online_relations``: the online phase's step."""
+    import jax
+
+    from mtgrasp_jax.data.sources import load_records
+    from mtgrasp_jax.training.loop import make_train_iterator
+    from mtgrasp_jax.training.step import make_mesh, make_train_step, place_state
+
+    mesh = make_mesh(jax.devices()[:1] if devices is None else devices)
+    state = place_state(state, mesh)
+    step = make_train_step(cfg, model, tx, mesh, online_relations=online_relations)
+    return state, step, mesh, make_train_iterator(cfg, load_records(cfg, "trainval"))

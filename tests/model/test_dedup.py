@@ -15,22 +15,14 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tiny_setup import placed_train_step
 
 from mtgrasp_jax import losses
 from mtgrasp_jax import targets as tgt
-from mtgrasp_jax.data.sources import load_records
 from mtgrasp_jax.evaluation.relations import match_detections
 from mtgrasp_jax.model.dedup import NUM_GEOMETRY, candidate_pairs, pair_geometry, rescore
 from mtgrasp_jax.model.network import MultiTaskNet
-from mtgrasp_jax.training.loop import make_train_iterator
-from mtgrasp_jax.training.step import (
-    build_model,
-    init_state,
-    make_mesh,
-    make_train_step,
-    place_state,
-    shard_batch,
-)
+from mtgrasp_jax.training.step import build_model, init_state, shard_batch
 
 
 def _random_boxes(rng, shape, lo=0.0, hi=200.0):
@@ -157,10 +149,7 @@ def test_network_with_dedup_trains_the_head_and_predict_rescores_by_the_formula(
     assert state.params["dedup_head"]["fc0"]["kernel"].shape == (
         2 * 16 + NUM_GEOMETRY + 2 * n_cls, 8)
 
-    mesh = make_mesh(jax.devices()[:1])
-    state = place_state(state, mesh)
-    it = make_train_iterator(tiny, load_records(tiny, "trainval"))
-    online = make_train_step(tiny, model, tx, mesh, online_relations=True)
+    state, online, mesh, it = placed_train_step(tiny, model, state, tx, online_relations=True)
     before = jax.device_get(state.params["dedup_head"])
     for _ in range(2):
         state, m = online(state, shard_batch(next(it), mesh))

@@ -11,21 +11,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tiny_setup import placed_train_step
 
-from mtgrasp_jax.data.sources import load_records
 from mtgrasp_jax.model.network import MultiTaskNet
 from mtgrasp_jax.model.resnet import ResNetC4, feature_size, groupnorm_groups, layer_strides
 from mtgrasp_jax.ops.roi_align import roi_align_per_image
-from mtgrasp_jax.training.loop import make_train_iterator
-from mtgrasp_jax.training.step import (
-    LOSS_TERMS,
-    build_model,
-    init_state,
-    make_mesh,
-    make_train_step,
-    place_state,
-    shard_batch,
-)
+from mtgrasp_jax.training.step import LOSS_TERMS, build_model, init_state, shard_batch
 
 KEY = jax.random.key(0)
 
@@ -123,10 +114,7 @@ def test_stride8_network_anchors_pooling_train_step_and_predict(tiny):
     np.testing.assert_allclose(np.asarray(pooled), np.asarray(want).reshape(pooled.shape),
                                rtol=1e-5, atol=1e-5)
 
-    mesh = make_mesh(jax.devices()[:1])
-    state = place_state(state, mesh)
-    step = make_train_step(tiny, model, tx, mesh)
-    it = make_train_iterator(tiny, load_records(tiny, "trainval"))
+    state, step, mesh, it = placed_train_step(tiny, model, state, tx)
     for _ in range(2):
         state, metrics = step(state, shard_batch(next(it), mesh))
         m = jax.device_get(metrics)

@@ -13,21 +13,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from tiny_setup import assert_steps_train_head
+from tiny_setup import assert_steps_train_head, placed_train_step
 
-from mtgrasp_jax.data.sources import load_records
 from mtgrasp_jax.labels import NONE, PARENT
 from mtgrasp_jax.model.heads import mask_pair_features
 from mtgrasp_jax.model.network import MultiTaskNet
 from mtgrasp_jax.targets import object_mask_targets
-from mtgrasp_jax.training.loop import make_train_iterator
-from mtgrasp_jax.training.step import (
-    build_model,
-    init_state,
-    make_mesh,
-    make_train_step,
-    place_state,
-)
+from mtgrasp_jax.training.step import build_model, init_state
 
 
 def _features_reference(m1, m2, eps=1.0):
@@ -126,10 +118,7 @@ def test_mask_head_trains_and_feeds_the_relation_head(masked):
     g = masked.model.roi.pool_size
     assert state.params["rel_masks"]["logits"]["kernel"].shape == (1, 1, 8, 2)
     assert state.params["rel_mask_fc"]["kernel"].shape == (7, 32)
-    mesh = make_mesh(jax.devices()[:1])
-    state = place_state(state, mesh)
-    step = make_train_step(masked, model, tx, mesh)
-    it = make_train_iterator(masked, load_records(masked, "trainval"))
+    state, step, mesh, it = placed_train_step(masked, model, state, tx)
     batch = next(it)
     assert batch["masks"].shape == (2, 96, 96) and batch["masks"].any()
     out = jax.jit(lambda v, bt: model.apply(v, bt, jax.random.PRNGKey(0), False,

@@ -13,21 +13,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tiny_setup import placed_train_step
 
-from mtgrasp_jax.data.sources import load_records
 from mtgrasp_jax.geometry.boxes import box_coverage_grid, union_box
 from mtgrasp_jax.model.heads import region_comparison
 from mtgrasp_jax.model.network import MultiTaskNet, roi_head_kind
-from mtgrasp_jax.training.loop import make_train_iterator
-from mtgrasp_jax.training.step import (
-    LOSS_TERMS,
-    build_model,
-    init_state,
-    make_mesh,
-    make_train_step,
-    place_state,
-    shard_batch,
-)
+from mtgrasp_jax.training.step import LOSS_TERMS, build_model, init_state, shard_batch
 
 
 def _coverage_by_supersampling(box, frame, grid, n=400):
@@ -123,10 +114,7 @@ def test_variant_modules_train_step_and_predict(variant):
     # The relation classifier sees o1, o2, union (+ pixel 10 + region 7) features.
     assert state.params["relation_head"]["fc0"]["kernel"].shape[0] == 12 * 3 + 10 + 7
 
-    mesh = make_mesh(jax.devices()[:1])
-    state = place_state(state, mesh)
-    step = make_train_step(variant, model, tx, mesh)
-    it = make_train_iterator(variant, load_records(variant, "trainval"))
+    state, step, mesh, it = placed_train_step(variant, model, state, tx)
     before = jax.device_get(state.params["rel_pixels"])
     before_region = jax.device_get(state.params["rel_region"])
     for _ in range(3):
@@ -331,10 +319,7 @@ def test_stem_pixel_source_modules_train_step_and_predict(stem_variant):
     assert set(state.params["rel_pixels"]) == {"embed", "fc0"}
     assert state.params["rel_pixels"]["embed"]["kernel"].shape == (1, 1, stem_width + 2, 6)
 
-    mesh = make_mesh(jax.devices()[:1])
-    state = place_state(state, mesh)
-    step = make_train_step(stem_variant, model, tx, mesh)
-    it = make_train_iterator(stem_variant, load_records(stem_variant, "trainval"))
+    state, step, mesh, it = placed_train_step(stem_variant, model, state, tx)
     before = jax.device_get(state.params)
     state, metrics = step(state, shard_batch(next(it), mesh))
     m = jax.device_get(metrics)
@@ -413,10 +398,7 @@ def test_roi_pixel_branch_modules_train_step_and_predict(roi_pixel_variant):
     assert state.params["obj_mlp"]["fc0"]["kernel"].shape[0] == g * g * (2 * c4 + 8)
     assert state.params["obj_pixels"]["conv0"]["kernel"].shape == (3, 3, 3, 4)
     assert state.params["obj_pixels"]["conv1"]["kernel"].shape == (3, 3, 4, 8)
-    mesh = make_mesh(jax.devices()[:1])
-    state = place_state(state, mesh)
-    step = make_train_step(c, model, tx, mesh)
-    it = make_train_iterator(c, load_records(c, "trainval"))
+    state, step, mesh, it = placed_train_step(c, model, state, tx)
     before = jax.device_get(state.params["obj_pixels"]["conv0"]["kernel"])
     for _ in range(2):
         state, metrics = step(state, shard_batch(next(it), mesh))

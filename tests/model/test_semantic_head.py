@@ -14,22 +14,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from tiny_setup import assert_steps_train_head
+from tiny_setup import assert_steps_train_head, placed_train_step
 
-from mtgrasp_jax.data.sources import load_records
 from mtgrasp_jax.labels import CHILD, NONE, PARENT
 from mtgrasp_jax.losses import semantic_loss
 from mtgrasp_jax.model.network import MultiTaskNet, feature_channels
 from mtgrasp_jax.model.resnet import ResNetC4
 from mtgrasp_jax.targets import semantic_targets
-from mtgrasp_jax.training.loop import make_train_iterator
-from mtgrasp_jax.training.step import (
-    build_model,
-    init_state,
-    make_mesh,
-    make_train_step,
-    place_state,
-)
+from mtgrasp_jax.training.step import build_model, init_state
 
 
 def _targets_reference(packed, classes, valid, rel, image_size, stride):
@@ -139,10 +131,7 @@ def test_semantic_head_trains_and_feeds_its_probabilities_to_the_heads(semantic)
     # layer2 (16 channels) + C4 into the first conv; the RPN reads C4 + the probabilities.
     assert state.params["semantic_head"]["conv0"]["kernel"].shape == (3, 3, 16 + c4, 8)
     assert state.params["rpn"]["conv"]["kernel"].shape[2] == c4 + k
-    mesh = make_mesh(jax.devices()[:1])
-    state = place_state(state, mesh)
-    step = make_train_step(semantic, model, tx, mesh)
-    it = make_train_iterator(semantic, load_records(semantic, "trainval"))
+    state, step, mesh, it = placed_train_step(semantic, model, state, tx)
     state = assert_steps_train_head(step, state, it, mesh, "semantic", "semantic_head")
 
     v = {"params": jax.device_get(state.params), "frozen": jax.device_get(state.frozen)}

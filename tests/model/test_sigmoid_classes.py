@@ -16,21 +16,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tiny_setup import placed_train_step
 
-from mtgrasp_jax.data.sources import load_records
 from mtgrasp_jax.geometry.boxes import encode
 from mtgrasp_jax.losses import rcnn_loss
 from mtgrasp_jax.model.network import MultiTaskNet, class_probabilities, sigmoid_classes
 from mtgrasp_jax.targets import roi_targets
-from mtgrasp_jax.training.loop import make_train_iterator
-from mtgrasp_jax.training.step import (
-    build_model,
-    init_state,
-    make_mesh,
-    make_train_step,
-    place_state,
-    shard_batch,
-)
+from mtgrasp_jax.training.step import build_model, init_state, shard_batch
 
 STDS = (0.1, 0.1, 0.2, 0.2)
 
@@ -172,10 +164,7 @@ def test_sigmoid_head_trains_and_one_roi_gives_two_classes(sigmoid):
     state, tx = init_state(sigmoid, model)
     bias = np.asarray(state.params["object_head"]["cls"]["bias"])
     np.testing.assert_allclose(bias, math.log(0.02 / 0.98), rtol=1e-6)
-    mesh = make_mesh(jax.devices()[:1])
-    state = place_state(state, mesh)
-    step = make_train_step(sigmoid, model, tx, mesh)
-    it = make_train_iterator(sigmoid, load_records(sigmoid, "trainval"))
+    state, step, mesh, it = placed_train_step(sigmoid, model, state, tx)
     before = np.asarray(jax.device_get(state.params["object_head"]["cls"]["kernel"]))
     for _ in range(2):
         state, metrics = step(state, shard_batch(next(it), mesh))
