@@ -70,12 +70,12 @@ def two_train_step_losses(cfg, devices):
     model = build_model(cfg)
     state, tx = init_state(cfg, model)
     state, step, mesh, it = placed_train_step(cfg, model, state, tx, devices)
-    batch = next(it)
+    batch = shard_batch(next(it), mesh)      # the step donates the state only
     losses = []
     for _ in range(2):
-        state, m = step(state, shard_batch(batch, mesh))
+        state, m = step(state, batch)
         losses.append(float(m["loss"]))
-    return losses, len(shard_batch(batch, mesh)["image"].sharding.device_set)
+    return losses, len(batch["image"].sharding.device_set)
 
 
 def placed_train_step(cfg, model, state, tx, devices=None, online_relations: bool = False):
