@@ -64,8 +64,8 @@ def init_state(config, model=None, key=None) -> tuple[TrainState, object]:
     key = jax.random.PRNGKey(config.seed) if key is None else key
     k_init, k_fwd, k_state = jax.random.split(key, 3)
     batch = dummy_batch(config, 1)
-    variables = jax.jit(functools.partial(model.init, method=MultiTaskNet.train_outputs))(
-        k_init, batch, k_fwd)
+    init = jax.jit(functools.partial(model.init, method=MultiTaskNet.train_outputs))
+    variables = _compile_once(init, k_init, batch, k_fwd)(k_init, batch, k_fwd)
     params, frozen = variables["params"], variables.get("frozen", {})
     if not config.model.backbone_weights and config.model.backbone.norm == "frozen_bn":
         import logging
@@ -85,9 +85,29 @@ def init_state(config, model=None, key=None) -> tuple[TrainState, object]:
                                                      config.model.backbone_weights,
                                                      config.model.backbone)
     tx = make_optimizer(params, config.train, config.model.backbone.frozen_stages)
+    opt_state = _compile_once(jax.jit(tx.init), params)(params)
     state = TrainState(step=jnp.zeros((), jnp.int32), params=params, frozen=frozen,
-                       opt_state=tx.init(params), rng=k_state)
+                       opt_state=opt_state, rng=k_state)
     return state, tx
+
+
+def _compile_once(fn, *args):
+    """Compile the jitted ``fn`` for ``args``, for a computation that runs once (the random
+    initialisers, the optimizer's zero state).
+
+    On XLA:CPU its LLVM code is built without optimisation (``xla_backend_optimization_level``
+    0): the threefry and ``erf_inv`` code of the initialisers of the tests' tiny config compiled
+    in 2.4 s instead of 8.9 s and ran in 0.2 s instead of 0.07 s. ``init_state`` took 4.5 s
+    instead of 11.0 s for that config, 5.2 s instead of 10.3 s for ``configs/synthetic.py``, and
+    about the same for ``configs/vmrd.py`` (18.8 s against 18.3 s: the tens of millions of random
+    values take longer to draw with the unoptimised code). Floating-point results may differ in
+    the last bit from an optimised compile (no fast-math either way). Under a
+    transformation (``jax.eval_shape(init_state)`` for the shapes) it is ``fn`` itself.
+    """
+    if (jax.default_backend() != "cpu"
+            or any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(args))):
+        return fn
+    return fn.lower(*args).compile(compiler_options={"xla_backend_optimization_level": 0})
 
 
 def place_state(state: TrainState, mesh: Mesh) -> TrainState:

@@ -106,3 +106,30 @@ def test_grasp_max_rois_caps_the_grasp_heads_rois(tiny):
     assert capped["cls_logits"].shape == full["cls_logits"].shape        # all 16 RoIs
     np.testing.assert_array_equal(capped["grasp_roi_fg"], full["grasp_roi_fg"][:, :3])
     np.testing.assert_allclose(capped["grasp_logits"], full["grasp_logits"][:, :3], atol=1e-5)
+
+
+def test_init_state_matches_a_plain_jit_of_the_initialisers(tiny):
+    # init_state compiles the initialisers without LLVM optimisation on XLA:CPU; the values are
+    # those of an optimised compile of model.init (level 2, XLA's default, which the tests'
+    # XLA_FLAGS would otherwise lower to 0) up to the last bit, and the same on every call.
+    import functools
+
+    from mtgrasp_jax.model.network import MultiTaskNet
+    from mtgrasp_jax.training.step import dummy_batch
+
+    model = build_model(tiny)
+    state, _ = init_state(tiny, model)
+    k_init, k_fwd, _ = jax.random.split(jax.random.PRNGKey(tiny.seed), 3)
+    args = (k_init, dummy_batch(tiny, 1), k_fwd)
+    ref = jax.jit(functools.partial(model.init, method=MultiTaskNet.train_outputs)).lower(
+        *args).compile(compiler_options={"xla_backend_optimization_level": 2})(*args)["params"]
+    leaves, ref_leaves = jax.tree.leaves(state.params), jax.tree.leaves(ref)
+    assert len(leaves) == len(ref_leaves) > 20
+    for a, b in zip(leaves, ref_leaves, strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+    assert any(float(np.std(np.asarray(a))) > 0 for a in leaves)      # random, not all zeros
+    again, _ = init_state(tiny, model)
+    for a, b in zip(leaves, jax.tree.leaves(again.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for a in jax.tree.leaves(state.opt_state):     # the optimizer's state starts at zero
+        assert not np.any(np.asarray(a))
