@@ -108,9 +108,9 @@ def test_grasp_max_rois_caps_the_grasp_heads_rois(tiny):
     np.testing.assert_allclose(capped["grasp_logits"], full["grasp_logits"][:, :3], atol=1e-5)
 
 
-def test_init_state_matches_a_plain_jit_of_the_initialisers(tiny):
+def test_init_state_matches_an_optimised_compile_of_the_initialisers(tiny):
     # init_state compiles the initialisers without LLVM optimisation on XLA:CPU; the values are
-    # those of an optimised compile of model.init (level 2, XLA's default, which the tests'
+    # those of an optimised compile of model.init (level 3, XLA's default, which the tests'
     # XLA_FLAGS would otherwise lower to 0) up to the last bit, and the same on every call.
     import functools
 
@@ -122,7 +122,7 @@ def test_init_state_matches_a_plain_jit_of_the_initialisers(tiny):
     k_init, k_fwd, _ = jax.random.split(jax.random.PRNGKey(tiny.seed), 3)
     args = (k_init, dummy_batch(tiny, 1), k_fwd)
     ref = jax.jit(functools.partial(model.init, method=MultiTaskNet.train_outputs)).lower(
-        *args).compile(compiler_options={"xla_backend_optimization_level": 2})(*args)["params"]
+        *args).compile(compiler_options={"xla_backend_optimization_level": 3})(*args)["params"]
     leaves, ref_leaves = jax.tree.leaves(state.params), jax.tree.leaves(ref)
     assert len(leaves) == len(ref_leaves) > 20
     for a, b in zip(leaves, ref_leaves, strict=True):
