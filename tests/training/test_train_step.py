@@ -1,13 +1,17 @@
 """The jitted train step: one compilation per epoch, frozen parameters, losses falling."""
 
+import functools
+
 import jax
 import numpy as np
 
 from mtgrasp_jax.data.sources import load_records
+from mtgrasp_jax.model.network import MultiTaskNet
 from mtgrasp_jax.training.loop import make_train_iterator
 from mtgrasp_jax.training.step import (
     LOSS_TERMS,
     build_model,
+    dummy_batch,
     init_state,
     make_mesh,
     make_train_step,
@@ -112,11 +116,6 @@ def test_init_state_matches_an_optimised_compile_of_the_initialisers(tiny):
     # init_state compiles the initialisers without LLVM optimisation on XLA:CPU; the values are
     # those of an optimised compile of model.init (level 3, XLA's default, which the tests'
     # XLA_FLAGS would otherwise lower to 0) up to the last bit, and the same on every call.
-    import functools
-
-    from mtgrasp_jax.model.network import MultiTaskNet
-    from mtgrasp_jax.training.step import dummy_batch
-
     model = build_model(tiny)
     state, _ = init_state(tiny, model)
     k_init, k_fwd, _ = jax.random.split(jax.random.PRNGKey(tiny.seed), 3)
