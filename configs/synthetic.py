@@ -39,6 +39,12 @@ def get_config():
     # otherwise get one positive anchor; see README "Architecture").
     m.rpn.positive_top_k = 8
     m.rpn.top_k_min_iou = 0.5
+    # Label every anchor, also those over the image's edge (Detectron2's rule; the paper's
+    # code ignores them). Two anchor shapes (about 314 x 104 px) never lie inside this canvas:
+    # under the paper's rule their outputs never train, and their boxes, scored near 0.5 (above
+    # every trained background anchor), took 116 of the 256 training proposals per image and
+    # 23 of the 100 at test (README "Architecture").
+    m.rpn.allowed_border = -1.0
     m.rpn.pre_nms_train = 2000
     m.rpn.post_nms_train = 256
     m.rpn.pre_nms_test = 1000

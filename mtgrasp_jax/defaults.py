@@ -59,6 +59,8 @@ def paper_config() -> ml_collections.ConfigDict:
     r.hidden = 512
     r.positive_iou = 0.7
     r.negative_iou = 0.3
+    r.allowed_border = 0.0          # px an anchor may cross the image edge and be labelled
+                                    # (the paper's code: 0); < 0: all anchors (Detectron2)
     r.positive_top_k = 0            # > 0: each object's k best anchors (IoU >= negative_iou)
                                     # are positives too (ATSS-style; not in the paper)
     r.top_k_min_iou = 0.3           # the IoU those must reach (below it: never positive)

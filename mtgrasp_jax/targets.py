@@ -48,7 +48,10 @@ def rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou=0
       anchors: (A, 4) x1y1x2y2 canvas pixels (``ops.anchors.rpn_anchors``).
       gt_boxes: (B, M, 4); gt_valid: (B, M) bool.
       image_size: (B, 2) ``(h, w)`` of the valid image inside the canvas.
-      positive_iou, negative_iou: thresholds; allowed_border: pixels an anchor may stick out.
+      positive_iou, negative_iou: thresholds; allowed_border: pixels an anchor may stick out
+        of the valid image and still be labelled (py-faster-rcnn: 0); negative: every anchor
+        is labelled (Detectron2's ``BOUNDARY_THRESH = -1``), which also trains the anchor
+        shapes that cross the boundary wherever they are placed.
       positive_top_k: k > 0 also makes positive, for every valid GT, its k inside anchors of
         highest IoU (all anchors tied with the k-th count) that reach ``negative_iou``; an
         ATSS-style rule (not in the paper) so that an object whose best anchors stay below
@@ -56,8 +59,9 @@ def rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou=0
         instead of one. 0: the paper's rule only. top_k_min_iou: the IoU those anchors must
         reach instead (None: ``negative_iou``).
     Returns dict:
-      inside: (B, A) bool, the anchor lies within ``[-border, w + border] x [-border, h + border]``;
-        anchors that cross the boundary are ignored (neither positive nor negative);
+      inside: (B, A) bool, the anchor lies within ``[-border, w + border] x [-border, h + border]``
+        (all True for a negative border); anchors that cross the boundary are ignored
+        (neither positive nor negative);
       positive: (B, A) bool, inside and (max IoU >= positive_iou, or the anchor attains the
         maximum IoU of some valid GT over the inside anchors; all tied anchors count, as
         py-faster-rcnn; a GT that overlaps no inside anchor (max IoU 0) creates none; or,
@@ -71,9 +75,12 @@ def rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou=0
     size = jnp.asarray(image_size, jnp.float32)
     h = size[:, 0:1]
     w = size[:, 1:2]
-    b = allowed_border
-    inside = ((anchors[None, :, 0] >= -b) & (anchors[None, :, 1] >= -b)
-              & (anchors[None, :, 2] <= w + b) & (anchors[None, :, 3] <= h + b))  # (B, A)
+    b = float(allowed_border)
+    if b < 0:
+        inside = jnp.ones((size.shape[0], anchors.shape[0]), bool)
+    else:
+        inside = ((anchors[None, :, 0] >= -b) & (anchors[None, :, 1] >= -b)
+                  & (anchors[None, :, 2] <= w + b) & (anchors[None, :, 3] <= h + b))  # (B, A)
 
     iou = box_ops.pairwise_iou(anchors[None], gt_boxes, valid_b=gt_valid, xp=jnp)  # (B, A, M)
     max_iou = jnp.max(iou, axis=-1)

@@ -22,9 +22,12 @@ def _iou(a, b):
     return inter / union if union > 0 else 0.0
 
 
-def _rpn_candidates_loop(anchors, gt, valid, h, w, pos_thr=0.7, neg_thr=0.3, top_k=0):
+def _rpn_candidates_loop(anchors, gt, valid, h, w, pos_thr=0.7, neg_thr=0.3, top_k=0,
+                         border=0.0):
     n_a, n_g = len(anchors), len(gt)
-    inside = np.array([a[0] >= 0 and a[1] >= 0 and a[2] <= w and a[3] <= h for a in anchors])
+    inside = np.array([border < 0 or (a[0] >= -border and a[1] >= -border
+                                      and a[2] <= w + border and a[3] <= h + border)
+                       for a in anchors])
     iou = np.zeros((n_a, n_g))
     for i in range(n_a):
         for j in range(n_g):
@@ -145,6 +148,58 @@ def test_rpn_candidates_hand_made():
     # anchor 4 (IoU exactly 0.5 with GT0) is the best inside anchor of nothing: ignored
     assert c["max_iou"][0, 4] == np.float32(0.5)
     np.testing.assert_array_equal(c["matched_gt"][0, [0, 1, 5, 7]], [0, 0, 1, 1])
+
+
+def test_rpn_candidates_allowed_border_hand_made():
+    """allowed_border 1 lets anchor 3 (1 px over the left edge, IoU 0.76) in; a negative
+    border labels every anchor, so GT2 gets its only anchor (8) as a positive, and on the
+    50 px wide image 1 the anchors over its right edge are labelled by their IoU."""
+    anchors, gt, valid, size = _rpn_scene()
+    one = jax.tree.map(np.asarray, _jit(targets.rpn_label_candidates, allowed_border=1.0)(
+        anchors, gt, valid, size))
+    np.testing.assert_array_equal(one["inside"][0], [1, 1, 1, 1, 1, 1, 1, 1, 0])
+    np.testing.assert_array_equal(np.flatnonzero(one["positive"][0]), [0, 1, 3, 5, 7])
+    every = jax.tree.map(np.asarray, _jit(targets.rpn_label_candidates, allowed_border=-1.0)(
+        anchors, gt, valid, size))
+    assert every["inside"].all()
+    np.testing.assert_array_equal(np.flatnonzero(every["positive"][0]), [0, 1, 3, 5, 7, 8])
+    np.testing.assert_array_equal(np.flatnonzero(every["negative"][0]), [2])
+    np.testing.assert_array_equal(every["positive"], every["positive"][[0, 0]])
+    np.testing.assert_array_equal(every["matched_gt"][0, [3, 8]], [0, 2])
+
+
+def _near_best_or_kth(anchors, gt, valid, inside, k, tol=1e-5):
+    """(A,) bool: anchors whose IoU with some valid GT is within ``tol`` of that GT's best or
+    k-th inside IoU. Shapes whose anchors all contain a small GT tie exactly in real numbers,
+    so float32 (the function) and float64 (the loop) can break such ties differently."""
+    iou = np.array([[_iou(a, g) if v else 0.0 for g, v in zip(gt, valid, strict=True)]
+                    for a in anchors])
+    near = np.zeros(len(anchors), bool)
+    for j in np.flatnonzero(valid):
+        ranked = np.sort(iou[inside, j])[::-1]
+        for ref in ranked[[0, min(k, len(ranked)) - 1]]:
+            near |= inside & (np.abs(iou[:, j] - ref) < tol)
+    return near
+
+
+def test_rpn_candidates_allowed_border_vs_loop_on_random_boxes():
+    anchors, gt, valid, size = _random_rpn_scene(7)
+    a64 = anchors.astype(np.float64)
+    for border in (8.0, -1.0):
+        c = jax.tree.map(np.asarray, _jit(targets.rpn_label_candidates, allowed_border=border,
+                                          positive_top_k=4)(anchors, gt, valid, size))
+        plain = _jit(targets.rpn_label_candidates, positive_top_k=4)(anchors, gt, valid, size)
+        assert c["inside"].sum() > np.asarray(plain["inside"]).sum()
+        for i in range(len(gt)):
+            g64 = gt[i].astype(np.float64)
+            inside, pos, neg, _ = _rpn_candidates_loop(a64, g64, valid[i], size[i, 0],
+                                                       size[i, 1], top_k=4, border=border)
+            np.testing.assert_array_equal(c["inside"][i], inside)
+            assert pos.sum() > 0
+            near = _near_best_or_kth(a64, g64, valid[i], inside, 4)
+            for got, want in ((c["positive"][i], pos), (c["negative"][i], neg)):
+                differ = got != want
+                assert near[differ].all() and (got & want).sum() >= 0.5 * want.sum()
 
 
 def test_rpn_candidates_top_k_hand_made():

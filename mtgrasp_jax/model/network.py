@@ -587,6 +587,7 @@ class MultiTaskNet(nn.Module):
             k_rpn, anchors, batch["boxes"], batch["object_valid"], batch["image_size"],
             positive_iou=c.rpn.positive_iou, negative_iou=c.rpn.negative_iou,
             num_samples=c.rpn.batch_per_image, positive_fraction=c.rpn.fg_fraction,
+            allowed_border=float(c.rpn.get("allowed_border", 0.0)),
             positive_top_k=int(c.rpn.get("positive_top_k", 0)),
             top_k_min_iou=c.rpn.get("top_k_min_iou", None))
         props, prop_valid = self.propose(rpn_logits, rpn_deltas, batch["image_size"],

@@ -132,3 +132,43 @@ def test_init_state_matches_an_optimised_compile_of_the_initialisers(tiny):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     for a in jax.tree.leaves(state.opt_state):     # the optimizer's state starts at zero
         assert not np.any(np.asarray(a))
+
+
+def test_rpn_allowed_border_trains_the_anchor_shapes_that_never_fit_inside(tiny):
+    """On the 96 x 96 canvas the 128 px anchors (scale 8) never lie inside the image. With
+    ``rpn.allowed_border = 0`` (the paper's rule) their RPN scores get no gradient at all; with
+    a negative border every anchor is labelled, so they do (here: as background)."""
+    from mtgrasp_jax.ops.anchors import rpn_anchors
+    from mtgrasp_jax.training.step import compute_losses
+
+    tiny.model.rpn.scales = (2, 8)
+    tiny.model.rpn.ratios = (0.5, 1.0, 2.0)
+    h, w = tiny.data.canvas
+    na = 6
+    anchors = rpn_anchors(h // 16, w // 16, stride=16, scales=(2, 8), ratios=(0.5, 1.0, 2.0))
+    inside = ((anchors[:, 0] >= 0) & (anchors[:, 1] >= 0) & (anchors[:, 2] <= w)
+              & (anchors[:, 3] <= h)).reshape(-1, na)
+    never = ~inside.any(axis=0)
+    assert never.sum() == 3 and inside[:, ~never].any(axis=0).all()
+
+    batch = next(make_train_iterator(tiny, load_records(tiny, "trainval")))
+    state, _ = init_state(tiny, build_model(tiny))
+
+    def rpn_cls_bias_grad(border):
+        cfg = tiny.copy_and_resolve_references()
+        cfg.model.rpn.allowed_border = border
+        model = build_model(cfg)
+
+        def rpn_cls(params):
+            out = model.apply({"params": params, "frozen": state.frozen}, batch,
+                              jax.random.key(0), False, method=MultiTaskNet.train_outputs)
+            return compute_losses(out, cfg)[1]["rpn_cls"]
+
+        return np.asarray(jax.jit(jax.grad(rpn_cls))(state.params)["rpn"]["cls"]["bias"])
+
+    grads = {border: rpn_cls_bias_grad(border) for border in (0.0, -1.0)}
+    np.testing.assert_array_equal(grads[0.0][never], 0.0)
+    assert (grads[0.0][~never] != 0).all()
+    assert (grads[-1.0] != 0).all()
+    # labelled as background (IoU < 0.3 with every object): the gradient raises no score
+    assert (grads[-1.0][never] > 0).all()
