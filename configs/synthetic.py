@@ -42,8 +42,8 @@ def get_config():
     # Label every anchor, also those over the image's edge (Detectron2's rule; the paper's
     # code ignores them). Two anchor shapes (about 314 x 104 px) never lie inside this canvas:
     # under the paper's rule their outputs never train, and their boxes, scored near 0.5 (above
-    # every trained background anchor), took 116 of the 256 training proposals per image and
-    # 23 of the 100 at test (README "Architecture").
+    # nearly all trained background anchors), took 116 of the 256 training proposals per image
+    # and 23 of the 100 at test (README "Architecture").
     m.rpn.allowed_border = -1.0
     m.rpn.pre_nms_train = 2000
     m.rpn.post_nms_train = 256
