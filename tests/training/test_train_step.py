@@ -7,10 +7,12 @@ import numpy as np
 
 from mtgrasp_jax.data.sources import load_records
 from mtgrasp_jax.model.network import MultiTaskNet
+from mtgrasp_jax.ops.anchors import rpn_anchors
 from mtgrasp_jax.training.loop import make_train_iterator
 from mtgrasp_jax.training.step import (
     LOSS_TERMS,
     build_model,
+    compute_losses,
     dummy_batch,
     init_state,
     make_mesh,
@@ -138,14 +140,12 @@ def test_rpn_allowed_border_trains_the_anchor_shapes_that_never_fit_inside(tiny)
     """On the 96 x 96 canvas the 128 px anchors (scale 8) never lie inside the image. With
     ``rpn.allowed_border = 0`` (the paper's rule) their RPN scores get no gradient at all; with
     a negative border every anchor is labelled, so they do (here: as background)."""
-    from mtgrasp_jax.ops.anchors import rpn_anchors
-    from mtgrasp_jax.training.step import compute_losses
-
-    tiny.model.rpn.scales = (2, 8)
-    tiny.model.rpn.ratios = (0.5, 1.0, 2.0)
+    r = tiny.model.rpn
+    r.scales = (2, 8)
+    r.ratios = (0.5, 1.0, 2.0)
     h, w = tiny.data.canvas
-    na = 6
-    anchors = rpn_anchors(h // 16, w // 16, stride=16, scales=(2, 8), ratios=(0.5, 1.0, 2.0))
+    na = len(r.scales) * len(r.ratios)
+    anchors = rpn_anchors(h // 16, w // 16, stride=16, scales=r.scales, ratios=r.ratios)
     inside = ((anchors[:, 0] >= 0) & (anchors[:, 1] >= 0) & (anchors[:, 2] <= w)
               & (anchors[:, 3] <= h)).reshape(-1, na)
     never = ~inside.any(axis=0)
