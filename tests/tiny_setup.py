@@ -45,6 +45,35 @@ def tiny_config(root):
     return c
 
 
+def tiny_paper_config(root):
+    """``configs/vmrd.py``'s network layout (caffe-style bottleneck ResNet, frozen BatchNorm,
+    frozen stem and layer1, conv5 object head and three conv5 relation copies) shrunk to a
+    tiny backbone on the tiny synthetic scenes (the tiny config's data and sampling sizes)."""
+    from configs_loader import load_config
+
+    c = load_config("vmrd")
+    small = tiny_config(root)
+    c.data = small.data
+    c.train = small.train
+    m = c.model
+    b = m.backbone
+    b.depth = "50"
+    b.stage_sizes = (1, 1, 1)
+    b.base_width = 4
+    b.conv5_blocks = 1
+    for section in ("rpn", "roi", "test"):
+        for key in ("hidden", "scales", "ratios", "pre_nms_train", "post_nms_train",
+                    "pre_nms_test", "post_nms_test", "batch_per_image", "max_detections"):
+            if key in small.model[section]:
+                m[section][key] = small.model[section][key]
+    m.grasp.head_width = 8
+    m.relation.max_objects = 3
+    m.relation.hidden = (16,)
+    m.relation.online_after_steps = 10**9
+    c.train.lr = 1e-3
+    return c
+
+
 def assert_steps_train_head(step, state, it, mesh, term: str, head: str, steps: int = 2):
     """Run ``steps`` train steps on batches of ``it``: each logs a finite, positive ``term``,
     and the kernel of ``params[head]["conv0"]`` changes. Returns the trained state."""
