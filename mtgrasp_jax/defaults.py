@@ -1,10 +1,16 @@
-"""The paper's defaults (SPEC section 3) as one ml_collections ConfigDict.
+"""The paper's defaults as one ml_collections ConfigDict, and the reader of saved configs.
 
 ``configs/*.py`` start from :func:`paper_config` and override what their experiment changes;
-dotted command-line overrides (``--config.train.lr=0.002``) work on every field.
+dotted command-line overrides (``--config.train.lr=0.002``) work on every field. Every field
+the code reads exists here, so the code reads configs by plain attribute access; the one place
+that fills gaps is :func:`config_from_saved`, which reads a workdir's saved ``config.json``
+onto today's defaults.
 """
 
 from __future__ import annotations
+
+import json
+from pathlib import Path
 
 import ml_collections
 
@@ -27,8 +33,6 @@ def paper_config() -> ml_collections.ConfigDict:
     d.augment_flip = True
     d.augment_rot90 = True
     d.augment_photometric = True
-    d.object_masks = False          # training batches carry the scenes' object masks (Masks/,
-                                    # synthetic scenes only; for model.mask)
     d.num_workers = 2
     d.strict = True
     d.synthetic = s = ml_collections.ConfigDict()
@@ -50,8 +54,6 @@ def paper_config() -> ml_collections.ConfigDict:
     b.stage_sizes = ()              # only for custom small backbones
     b.base_width = 64
     b.conv5_blocks = 3
-    b.feature_stride = 16           # C4 stride; 8: layer3 keeps its input resolution (not in
-                                    # the paper: finer RoI features for small objects)
     m.rpn = r = ml_collections.ConfigDict()
     r.base_size = 16
     r.scales = (8, 16, 32)
@@ -82,18 +84,8 @@ def paper_config() -> ml_collections.ConfigDict:
     o.bg_iou_hi = 0.5
     o.bg_iou_lo = 0.0
     o.box_stds = (0.1, 0.1, 0.2, 0.2)
-    o.cls_loss = "softmax"          # "sigmoid" (not in the paper): one-vs-rest per class, a RoI
-                                    # is positive for every class whose GT it overlaps by
-                                    # fg_iou, so two objects sharing a box both score high
-    o.sigmoid_prior = 0.05          # "sigmoid": initial probability of each class
-    o.balance_fg = False            # True (not in the paper): foreground RoIs sampled GT object
-                                    # by GT object in turns, not uniformly (targets.roi_targets)
     o.head = "conv5"                # RoI features: "conv5" (paper: layer4 copy + mean) or "mlp"
     o.mlp_dims = (512, 512)         # widths of the "mlp" RoI head (flattened pooled C4 -> fc)
-    o.context_scale = 0.0           # > 0 ("mlp" only): also pool the box scaled by this (not
-                                    # in the paper: the object head sees the surroundings)
-    o.pixel_size = 0                # > 0 ("mlp" only): also the RoI's RGB pixels at this size
-    o.pixel_widths = (16, 32, 32)   # through these convs (stride 1, then 2; heads.RoIPixelBranch)
     m.grasp = g = ml_collections.ConfigDict()
     g.k = 4
     g.anchor_size = 12.0
@@ -101,42 +93,24 @@ def paper_config() -> ml_collections.ConfigDict:
     g.neg_ratio = 3
     g.head_width = 256
     g.top_n = 3
-    g.max_rois = 0                  # > 0: the grasp head trains on at most this many of
-                                    # each image's foreground RoI slots (0: all of them)
     m.relation = rel = ml_collections.ConfigDict()
     rel.max_objects = 10            # relation slots (pairs: D(D-1)); VMRD has <= 5 objects
     rel.hidden = (2048, 2048)
     rel.head = "conv5"              # o1 / o2 / union features: "conv5" (paper OP2L) or "mlp"
     rel.mlp_dims = (512,)           # widths of each "mlp" branch
-    rel.box_masks = False           # tell the union branch where o1 and o2 lie (not in paper)
+    # The synthetic default's pair cues (reasoning/pair_cues.py; not in the paper):
+    rel.box_masks = False           # tell the "mlp" union branch where o1 and o2 lie
     rel.pixel_size = 0              # > 0: compare the overlap's pixels with each object's, on
-    rel.pixel_widths = (16, 32)     # the union crop at this size (heads.PairPixelBranch; not
-    rel.pixel_embed = 32            # in the paper): conv widths, embedding channels,
+    rel.pixel_widths = (16, 32)     # the union crop at this size (PairPixelBranch): conv
+    rel.pixel_embed = 32            # widths, embedding channels,
     rel.pixel_dims = (64,)          # fc widths
-    rel.pixel_source = "image"      # what it pools: "image" (RGB) or "stem" (backbone stem)
     rel.region_stats = False        # the same comparison on the union RoI's C4 features
-    rel.region_embed = 32           # (heads.RegionStatsBranch; not in the paper): 1x1 conv
-    rel.region_dims = (64,)         # channels, fc widths
-    rel.gated_regions = False       # both branches: learned per-cell region weights and a
-                                    # cell-by-cell overlap comparison (heads.region_comparison)
+    rel.region_embed = 32           # (RegionStatsBranch): 1x1 conv channels,
+    rel.region_dims = (64,)         # fc widths
     rel.online_after_steps = 2500   # from this step on, also train on pairs of own detections
     rel.score_threshold = 0.5
-    m.mask = mk = ml_collections.ConfigDict()  # object masks (not in the paper): each
-    mk.enabled = False              # object's full and visible mask (heads.ObjectMaskHead,
-    mk.widths = (64, 64)            # trained on data.object_masks) and, per relation pair,
-    mk.pair_grid = 16               # where the two overlap and who is seen there
-                                    # (heads.mask_pair_features on a grid of the union box)
-    mk.train_rois = 0               # also train the head on this many foreground RoI slots
-                                    # per image (0: only on the relation head's GT slots)
-    mk.pixels = False               # the head also sees the box's pixels at its output grid
-                                    # (relation.pixel_source: RGB or the stem's features)
-    m.semantic = sm = ml_collections.ConfigDict()  # a dense auxiliary task (not in the
-    sm.enabled = False              # paper): the class of the object seen at each stride-8
-    sm.widths = (32, 32)            # cell (heads.SemanticHead on layer2 + C4, trained on
-                                    # data.object_masks); with feed, its class probabilities
-    sm.feed = True                  # join C4 as channels for every head
-    m.dedup = dd = ml_collections.ConfigDict()  # learned duplicate suppression (model/dedup.py;
-    dd.enabled = False              # not in the paper): rescores cross-class duplicates
+    m.dedup = dd = ml_collections.ConfigDict()  # learned duplicate suppression (perception/
+    dd.enabled = False              # dedup.py; not in the paper): rescores cross-class duplicates
     dd.max_detections = 10          # K: pairs among the first K detections (by score)
     dd.score_threshold = 0.3        # of both detections of a pair
     dd.obj_dim = 256
@@ -148,14 +122,11 @@ def paper_config() -> ml_collections.ConfigDict:
     t.score_threshold = 0.01
     t.max_detections = 100
     t.refine_boxes = False          # a second object-head pass on its own boxes (not in paper)
-    t.tta_views = 1                 # 2 / 4: average over flipped views (model/tta.py; not in paper)
 
     c.loss = lo = ml_collections.ConfigDict()
     lo.grasp_weight = 1.0           # lambda
     lo.relation_weight = 1.0        # beta
     lo.dedup_weight = 1.0           # model.dedup's loss (online phase only)
-    lo.mask_weight = 1.0            # model.mask's loss
-    lo.semantic_weight = 1.0        # model.semantic's loss
     lo.rpn_box_beta = 1.0 / 9.0     # smooth-L1 beta (sigma 3), as Faster R-CNN's RPN
     lo.rcnn_box_beta = 1.0
 
@@ -180,3 +151,99 @@ def paper_config() -> ml_collections.ConfigDict:
     tr.fit_margin = 0.10            # this share of it free (training/budget.py: the early
                                     # timing was 4-7% below the steps' later pace)
     return c
+
+
+# Options that earlier versions had and that were removed (their code is in the git tag
+# ``experiments-final``; docs/experiments.md has their figures), with the value that meant
+# "off". A saved config with that value reads as today's network; any other value is refused.
+# A section name (``model.mask``) stands for every key under it, keyed by its ``enabled``.
+REMOVED_OPTIONS: dict[str, object] = {
+    "data.object_masks": False,
+    "model.backbone.feature_stride": 16,
+    "model.roi.cls_loss": "softmax",
+    "model.roi.sigmoid_prior": None,
+    "model.roi.balance_fg": False,
+    "model.roi.context_scale": 0.0,
+    "model.roi.pixel_size": 0,
+    "model.roi.pixel_widths": None,
+    "model.grasp.max_rois": 0,
+    "model.relation.pixel_source": "image",
+    "model.relation.gated_regions": False,
+    "model.mask": False,
+    "model.semantic": False,
+    "model.test.tta_views": 1,
+    "loss.mask_weight": None,
+    "loss.semantic_weight": None,
+}
+# (None: any value; the key only mattered with another removed option on.)
+
+
+def _flatten(tree: dict, prefix: str = "") -> dict[str, object]:
+    out = {}
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _tuples(x):
+    if isinstance(x, dict):
+        return {k: _tuples(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return tuple(_tuples(v) for v in x)
+    return x
+
+
+def config_from_saved(saved: dict, source: str = "config.json") -> ml_collections.ConfigDict:
+    """A saved config (the JSON of a training workdir, as a dict) read onto today's defaults.
+
+    Every saved field replaces the default (lists become tuples, as in the configs); fields
+    saved before they existed keep their defaults. A removed option (``REMOVED_OPTIONS``) saved
+    at its "off" value is dropped; at any other value, or a field that today's code does not
+    know, ``ValueError`` names ``source``, the field and the value.
+    """
+    c = paper_config()
+    known = _flatten(c.to_dict())
+    for key, value in _flatten(_tuples(saved)).items():
+        parent = key.rsplit(".", 1)[0]
+        if key in known:
+            node = c
+            *parents, leaf = key.split(".")
+            for p in parents:
+                node = node[p]
+            try:
+                node[leaf] = value
+            except TypeError as e:
+                raise ValueError(f"{source}: {key} = {value!r}: {e}") from None
+            continue
+        if key in REMOVED_OPTIONS:
+            off = REMOVED_OPTIONS[key]
+        elif parent in REMOVED_OPTIONS:
+            off = REMOVED_OPTIONS[parent] if key == f"{parent}.enabled" else None
+        else:
+            raise ValueError(f"{source}: unknown config field {key} = {value!r} (not in "
+                             "mtgrasp_jax/defaults.py)")
+        if off is not None and value != off:
+            raise ValueError(
+                f"{source}: {key} = {value!r}: this option was removed (its code is in the git "
+                "tag experiments-final; docs/experiments.md has its figures); today's network "
+                "cannot run this workdir")
+    return c
+
+
+def load_saved_config(path) -> ml_collections.ConfigDict:
+    """:func:`config_from_saved` of a ``config.json`` file (or a workdir holding one)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "config.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no config.json; is {path.parent} a training workdir?")
+    try:
+        saved = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: not a JSON config ({e})") from None
+    if not isinstance(saved, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(saved).__name__}")
+    return config_from_saved(saved, str(path))

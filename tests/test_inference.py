@@ -8,7 +8,7 @@ import numpy as np
 
 from mtgrasp_jax.inference import Predictor, make_predict_fn, unpad
 from mtgrasp_jax.labels import CHILD, NONE, PARENT, combine_directions
-from mtgrasp_jax.model.network import ordered_pairs, pairs_to_matrix
+from mtgrasp_jax.reasoning.relation import ordered_pairs, pairs_to_matrix
 from mtgrasp_jax.runtime.prediction import relation_matrix
 
 

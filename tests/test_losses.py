@@ -3,7 +3,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mtgrasp_jax import losses
+from mtgrasp_jax.ops.loss_terms import smooth_l1
+from mtgrasp_jax.perception import detection, grasp, rpn
+from mtgrasp_jax.reasoning import relation
 
 
 def _np_smooth_l1(x, beta):
@@ -23,28 +25,24 @@ def _np_ce(logits, labels):
 @pytest.mark.parametrize("beta", [1.0, 1.0 / 9.0, 0.0])
 def test_smooth_l1(beta):
     x = np.linspace(-3, 3, 61).astype(np.float32)
-    np.testing.assert_allclose(losses.smooth_l1(jnp.asarray(x), beta), _np_smooth_l1(x, beta),
+    np.testing.assert_allclose(smooth_l1(jnp.asarray(x), beta), _np_smooth_l1(x, beta),
                                rtol=1e-6, atol=1e-7)
     if beta > 0:  # continuous at |x| = beta with slope 1 beyond
-        assert float(losses.smooth_l1(jnp.float32(beta), beta)) == pytest.approx(0.5 * beta)
+        assert float(smooth_l1(jnp.float32(beta), beta)) == pytest.approx(0.5 * beta)
 
 
-@pytest.mark.parametrize("two_way", [False, True])
-def test_rpn_loss_vs_numpy(two_way):
+def test_rpn_loss_vs_numpy():
     rng = np.random.default_rng(0)
     b, a = 2, 50
     labels = rng.integers(-1, 2, (b, a)).astype(np.int32)
-    logits = rng.normal(size=(b, a, 2) if two_way else (b, a)).astype(np.float32)
+    logits = rng.normal(size=(b, a)).astype(np.float32)
     pred = rng.normal(size=(b, a, 4)).astype(np.float32)
     tgt = rng.normal(size=(b, a, 4)).astype(np.float32) * (labels == 1)[..., None]
-    cls, box = jax.jit(losses.rpn_loss)(logits, pred, dict(labels=labels, deltas=tgt))
+    cls, box = jax.jit(rpn.rpn_loss)(logits, pred, dict(labels=labels, deltas=tgt))
     s = labels >= 0
     y = (labels == 1).astype(np.float64)
-    if two_way:
-        ce = _np_ce(logits.astype(np.float64), (labels == 1).astype(int))
-    else:
-        p = 1 / (1 + np.exp(-logits.astype(np.float64)))
-        ce = -(y * np.log(p) + (1 - y) * np.log(1 - p))
+    p = 1 / (1 + np.exp(-logits.astype(np.float64)))
+    ce = -(y * np.log(p) + (1 - y) * np.log(1 - p))
     np.testing.assert_allclose(cls, ce[s].mean(), rtol=1e-5)
     reg = _np_smooth_l1(pred - tgt, 1 / 9).sum(-1)
     np.testing.assert_allclose(box, reg[labels == 1].sum() / s.sum(), rtol=1e-5)
@@ -60,7 +58,7 @@ def test_rcnn_loss_vs_numpy():
     labels = np.where(fg, rng.integers(1, c, (b, r)), 0).astype(np.int32)
     tgt = rng.normal(size=(b, r, 4)).astype(np.float32) * fg[..., None]
     t = dict(labels=labels, box_targets=tgt, roi_valid=valid, is_fg=fg)
-    cls, box = jax.jit(losses.rcnn_loss)(logits, pred, t)
+    cls, box = jax.jit(detection.rcnn_loss)(logits, pred, t)
     ce = _np_ce(logits.astype(np.float64), labels)
     np.testing.assert_allclose(cls, ce[valid].mean(), rtol=1e-5)
     tot = 0.0
@@ -74,10 +72,10 @@ def test_rcnn_loss_vs_numpy():
 def test_hard_negative_mask_hand_made():
     loss = jnp.array([0.1, 5.0, 0.3, 2.0, 9.0, 4.0, 0.2, 2.0])
     cand = jnp.array([1, 1, 1, 1, 0, 1, 1, 1], bool)  # 9.0 is a positive: not a candidate
-    np.testing.assert_array_equal(np.flatnonzero(losses.hard_negative_mask(loss, cand, 3)),
+    np.testing.assert_array_equal(np.flatnonzero(grasp.hard_negative_mask(loss, cand, 3)),
                                   [1, 3, 5])  # 5, 4 and the first of the tied 2.0
-    np.testing.assert_array_equal(np.flatnonzero(losses.hard_negative_mask(loss, cand, 0)), [])
-    assert losses.hard_negative_mask(loss, cand, 100).sum() == 7
+    np.testing.assert_array_equal(np.flatnonzero(grasp.hard_negative_mask(loss, cand, 0)), [])
+    assert grasp.hard_negative_mask(loss, cand, 100).sum() == 7
 
 
 def _np_grasp_loss(logits, deltas, pos, tgt, roi_fg, ratio=3):
@@ -100,13 +98,13 @@ def test_grasp_loss_vs_numpy():
     tgt = rng.normal(size=(b, f, k, 5)).astype(np.float32)
     pos = rng.uniform(size=(b, f, k)) < 0.1
     roi_fg = np.array([[True, True, False], [True, False, True]])
-    cls, reg = jax.jit(losses.grasp_loss)(logits, deltas, pos, tgt, roi_fg)
+    cls, reg = jax.jit(grasp.grasp_loss)(logits, deltas, pos, tgt, roi_fg)
     ref_cls, ref_reg = _np_grasp_loss(logits, deltas, pos, tgt, roi_fg)
     np.testing.assert_allclose(cls, ref_cls, rtol=1e-5)
     np.testing.assert_allclose(reg, ref_reg, rtol=1e-5)
     # many positives: fewer candidates than 3P -> every candidate is used
     pos2 = rng.uniform(size=(b, f, k)) < 0.6
-    cls2, _ = jax.jit(losses.grasp_loss)(logits, deltas, pos2, tgt, roi_fg)
+    cls2, _ = jax.jit(grasp.grasp_loss)(logits, deltas, pos2, tgt, roi_fg)
     np.testing.assert_allclose(cls2, _np_grasp_loss(logits, deltas, pos2, tgt, roi_fg)[0],
                                rtol=1e-5)
 
@@ -119,7 +117,7 @@ def test_grasp_loss_picks_exactly_the_3p_hardest():
     pos = np.zeros((1, 1, 8), bool)
     pos[0, 0, 0] = True
     z = np.zeros((1, 1, 8, 5), np.float32)
-    cls, reg = jax.jit(losses.grasp_loss)(logits, z, pos, z, np.ones((1, 1), bool))
+    cls, reg = jax.jit(grasp.grasp_loss)(logits, z, pos, z, np.ones((1, 1), bool))
     sp = np.log1p(np.exp(-l1.astype(np.float64)))  # -log p(graspable)
     sn = np.log1p(np.exp(l1.astype(np.float64)))  # -log p(not graspable)
     hardest = [1, 3, 6]  # l1 = 3, 2, 1
@@ -139,18 +137,17 @@ def test_zero_positives_and_all_padding_are_finite():
     rel_ok = jnp.zeros((b, d, d), bool)
 
     def all_losses(params):
-        g_lg, g_d, rpn1, rpn2, rpn_d, rc, rc_d, rel = params
+        g_lg, g_d, rpn1, rpn_d, rc, rc_d, rel = params
         return jnp.stack([
             # P = 0 with foreground RoIs (no negatives either), then all padding
-            *losses.grasp_loss(g_lg, g_d, no_pos, z5, jnp.ones((b, f), bool)),
-            *losses.grasp_loss(g_lg, g_d, no_pos, z5, jnp.zeros((b, f), bool)),
-            *losses.rpn_loss(rpn1, rpn_d, rpn_t),
-            *losses.rpn_loss(rpn2, rpn_d, rpn_t),
-            *losses.rcnn_loss(rc, rc_d, roi_t),
-            losses.relation_loss(rel, rel_lab, rel_ok),
+            *grasp.grasp_loss(g_lg, g_d, no_pos, z5, jnp.ones((b, f), bool)),
+            *grasp.grasp_loss(g_lg, g_d, no_pos, z5, jnp.zeros((b, f), bool)),
+            *rpn.rpn_loss(rpn1, rpn_d, rpn_t),
+            *detection.rcnn_loss(rc, rc_d, roi_t),
+            relation.relation_loss(rel, rel_lab, rel_ok),
         ])
 
-    params = (logits, z5, jnp.zeros((b, a)), jnp.zeros((b, a, 2)), jnp.zeros((b, a, 4)),
+    params = (logits, z5, jnp.zeros((b, a)), jnp.zeros((b, a, 4)),
               jnp.zeros((b, r, c)), jnp.zeros((b, r, c, 4)), jnp.zeros((b, d, d, 3)))
     vals = jax.jit(all_losses)(params)
     np.testing.assert_array_equal(np.asarray(vals), 0.0)
@@ -165,7 +162,7 @@ def test_relation_loss_vs_numpy():
     logits = rng.normal(size=(b, d, d, 3)).astype(np.float32)
     labels = rng.integers(0, 3, (b, d, d)).astype(np.int32)
     valid = rng.uniform(size=(b, d, d)) < 0.5
-    out = jax.jit(losses.relation_loss)(logits, labels, valid)
+    out = jax.jit(relation.relation_loss)(logits, labels, valid)
     np.testing.assert_allclose(out, _np_ce(logits.astype(np.float64), labels)[valid].mean(),
                                rtol=1e-5)
 
@@ -189,5 +186,5 @@ def test_grasp_loss_gradient_equals_fixed_selection():
         return -(jnp.sum(jnp.where(pos, logp[..., 1], 0)) + jnp.sum(jnp.where(sel, logp[..., 0],
                                                                            0))) / (p + sel.sum())
 
-    g = jax.jit(jax.grad(lambda x: losses.grasp_loss(x, z, pos, z, fg)[0]))(logits)
+    g = jax.jit(jax.grad(lambda x: grasp.grasp_loss(x, z, pos, z, fg)[0]))(logits)
     np.testing.assert_allclose(g, jax.jit(jax.grad(fixed))(logits), rtol=1e-5, atol=1e-7)

@@ -5,10 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from mtgrasp_jax import labels as L
-from mtgrasp_jax import targets
 from mtgrasp_jax.geometry import boxes as box_ops
 from mtgrasp_jax.geometry import grasps as grasp_ops
 from mtgrasp_jax.ops import anchors as anchor_ops
+from mtgrasp_jax.perception import detection, grasp, rpn
+from mtgrasp_jax.reasoning import relation
 
 # ---------------------------------------------------------------------------------------------
 # NumPy loop transcriptions
@@ -137,7 +138,7 @@ def _rpn_scene():
 
 def test_rpn_candidates_hand_made():
     anchors, gt, valid, size = _rpn_scene()
-    c = jax.tree.map(np.asarray, _jit(targets.rpn_label_candidates)(anchors, gt, valid, size))
+    c = jax.tree.map(np.asarray, _jit(rpn.rpn_label_candidates)(anchors, gt, valid, size))
     np.testing.assert_array_equal(c["inside"][0], [1, 1, 1, 0, 1, 1, 1, 1, 0])
     np.testing.assert_array_equal(np.flatnonzero(c["positive"][0]), [0, 1, 5, 7])
     np.testing.assert_array_equal(np.flatnonzero(c["negative"][0]), [2])
@@ -155,11 +156,11 @@ def test_rpn_candidates_allowed_border_hand_made():
     border labels every anchor, so GT2 gets its only anchor (8) as a positive, and on the
     50 px wide image 1 the anchors over its right edge are labelled by their IoU."""
     anchors, gt, valid, size = _rpn_scene()
-    one = jax.tree.map(np.asarray, _jit(targets.rpn_label_candidates, allowed_border=1.0)(
+    one = jax.tree.map(np.asarray, _jit(rpn.rpn_label_candidates, allowed_border=1.0)(
         anchors, gt, valid, size))
     np.testing.assert_array_equal(one["inside"][0], [1, 1, 1, 1, 1, 1, 1, 1, 0])
     np.testing.assert_array_equal(np.flatnonzero(one["positive"][0]), [0, 1, 3, 5, 7])
-    every = jax.tree.map(np.asarray, _jit(targets.rpn_label_candidates, allowed_border=-1.0)(
+    every = jax.tree.map(np.asarray, _jit(rpn.rpn_label_candidates, allowed_border=-1.0)(
         anchors, gt, valid, size))
     assert every["inside"].all()
     np.testing.assert_array_equal(np.flatnonzero(every["positive"][0]), [0, 1, 3, 5, 7, 8])
@@ -186,9 +187,9 @@ def test_rpn_candidates_allowed_border_vs_loop_on_random_boxes():
     anchors, gt, valid, size = _random_rpn_scene(7)
     a64 = anchors.astype(np.float64)
     for border in (8.0, -1.0):
-        c = jax.tree.map(np.asarray, _jit(targets.rpn_label_candidates, allowed_border=border,
+        c = jax.tree.map(np.asarray, _jit(rpn.rpn_label_candidates, allowed_border=border,
                                           positive_top_k=4)(anchors, gt, valid, size))
-        plain = _jit(targets.rpn_label_candidates, positive_top_k=4)(anchors, gt, valid, size)
+        plain = _jit(rpn.rpn_label_candidates, positive_top_k=4)(anchors, gt, valid, size)
         assert c["inside"].sum() > np.asarray(plain["inside"]).sum()
         for i in range(len(gt)):
             g64 = gt[i].astype(np.float64)
@@ -206,7 +207,7 @@ def test_rpn_candidates_top_k_hand_made():
     """positive_top_k = 3: GT0's third anchor (4, IoU 0.5) and GT1's (6, 0.538) become
     positives; anchor 3 (outside) stays ignored, GT2 (no inside anchor) still makes none."""
     anchors, gt, valid, size = _rpn_scene()
-    c = jax.tree.map(np.asarray, _jit(targets.rpn_label_candidates, positive_top_k=3)(
+    c = jax.tree.map(np.asarray, _jit(rpn.rpn_label_candidates, positive_top_k=3)(
         anchors, gt, valid, size))
     np.testing.assert_array_equal(np.flatnonzero(c["positive"][0]), [0, 1, 4, 5, 6, 7])
     np.testing.assert_array_equal(np.flatnonzero(c["negative"][0]), [2])
@@ -214,13 +215,13 @@ def test_rpn_candidates_top_k_hand_made():
     np.testing.assert_array_equal(np.flatnonzero(c["positive"][1]), [0, 4])
     np.testing.assert_array_equal(c["matched_gt"][0, [4, 6]], [0, 1])
     # top_k_min_iou 0.52: anchor 4 (IoU 0.5) is left out, anchor 6 (0.538) stays
-    floor = jax.tree.map(np.asarray, _jit(targets.rpn_label_candidates, positive_top_k=3,
+    floor = jax.tree.map(np.asarray, _jit(rpn.rpn_label_candidates, positive_top_k=3,
                                           top_k_min_iou=0.52)(anchors, gt, valid, size))
     np.testing.assert_array_equal(np.flatnonzero(floor["positive"][0]), [0, 1, 5, 6, 7])
     # k = 1 is the paper's rule (the best anchor of each GT is already positive)
-    one = jax.tree.map(np.asarray, _jit(targets.rpn_label_candidates, positive_top_k=1)(
+    one = jax.tree.map(np.asarray, _jit(rpn.rpn_label_candidates, positive_top_k=1)(
         anchors, gt, valid, size))
-    plain = jax.tree.map(np.asarray, _jit(targets.rpn_label_candidates)(anchors, gt, valid, size))
+    plain = jax.tree.map(np.asarray, _jit(rpn.rpn_label_candidates)(anchors, gt, valid, size))
     np.testing.assert_array_equal(one["positive"], plain["positive"])
 
 
@@ -239,9 +240,9 @@ def test_rpn_candidates_top_k_vs_loop_on_random_boxes():
     anchors, gt, valid, size = _random_rpn_scene(4)
     b = len(gt)
     for k in (2, 6):
-        c = jax.tree.map(np.asarray, _jit(targets.rpn_label_candidates, positive_top_k=k)(
+        c = jax.tree.map(np.asarray, _jit(rpn.rpn_label_candidates, positive_top_k=k)(
             anchors, gt, valid, size))
-        plain = _jit(targets.rpn_label_candidates)(anchors, gt, valid, size)
+        plain = _jit(rpn.rpn_label_candidates)(anchors, gt, valid, size)
         assert c["positive"].sum() > np.asarray(plain["positive"]).sum()
         for i in range(b):
             inside, pos, neg, _ = _rpn_candidates_loop(anchors.astype(np.float64),
@@ -253,7 +254,7 @@ def test_rpn_candidates_top_k_vs_loop_on_random_boxes():
 
 def test_rpn_targets_hand_made():
     anchors, gt, valid, size = _rpn_scene()
-    t = jax.tree.map(np.asarray, _jit(targets.rpn_targets, num_samples=16)(
+    t = jax.tree.map(np.asarray, _jit(rpn.rpn_targets, num_samples=16)(
         jax.random.key(0), anchors, gt, valid, size))
     np.testing.assert_array_equal(t["labels"][0], [1, 1, 0, -1, -1, 1, -1, 1, -1])
     np.testing.assert_array_equal(t["labels"][1], [1, -1, -1, -1, -1, -1, -1, -1, -1])
@@ -267,7 +268,7 @@ def test_rpn_candidates_vs_loop_and_sampling_counts():
     anchors, gt, valid, size = _random_rpn_scene(0)
     b = len(gt)
     valid[2] = False  # an image without objects
-    fn = jax.jit(functools.partial(targets.rpn_targets, num_samples=32, positive_fraction=0.5))
+    fn = jax.jit(functools.partial(rpn.rpn_targets, num_samples=32, positive_fraction=0.5))
     t = jax.tree.map(np.asarray, fn(jax.random.key(1), anchors, gt, valid, size))
     for i in range(b):
         inside, pos, neg, max_iou = _rpn_candidates_loop(anchors.astype(np.float64),
@@ -304,7 +305,7 @@ def test_roi_targets_hand_made():
         [0, 0, 5, 5],       # the invalid GT's box: bg (IoU 0 with valid GT)
     ]], np.float32)
     pvalid = np.array([[True, True, False, True, True]])
-    t = jax.tree.map(np.asarray, _jit(targets.roi_targets, num_samples=8, fg_fraction=0.5)(
+    t = jax.tree.map(np.asarray, _jit(detection.roi_targets, num_samples=8, fg_fraction=0.5)(
         jax.random.key(0), props, pvalid, gt, cls, gvalid))
     # candidates: 5 proposals then 3 GT boxes; fg = {0, GT0 (5), GT1 (6)}, bg = {1, 3, 4}
     src = t["source"][0]
@@ -340,7 +341,7 @@ def test_roi_targets_random_gt_appended_and_counts():
                             + rng.normal(0, 6, (b, p // 2, 4)).astype(np.float32)], 1)
     pvalid = rng.uniform(size=(b, p)) < 0.8
     stds = (0.1, 0.1, 0.2, 0.2)
-    fn = jax.jit(functools.partial(targets.roi_targets, num_samples=64, fg_fraction=0.5))
+    fn = jax.jit(functools.partial(detection.roi_targets, num_samples=64, fg_fraction=0.5))
     t = jax.tree.map(np.asarray, fn(jax.random.key(3), props, pvalid, gt, cls, gvalid))
     for i in range(b):
         cand = np.concatenate([props[i], gt[i]])
@@ -407,7 +408,7 @@ def _aidx(iy, ix, a, grid=7, k=4):
 
 def test_grasp_targets_hand_made():
     rois, matched, fg, grasps, owner, gvalid = _grasp_scene()
-    fn = _jit(targets.grasp_targets, grid=7, k=4, anchor_size=12.0, std=0.4)
+    fn = _jit(grasp.grasp_targets, grid=7, k=4, anchor_size=12.0, std=0.4)
     t = jax.tree.map(np.asarray, fn(rois, matched, fg, grasps, owner, gvalid))
     expect = {  # anchor index -> matching GT grasps, for RoI 0 (object 1)
         _aidx(2, 1, 1): [0], _aidx(2, 1, 2): [0, 1],
@@ -448,7 +449,7 @@ def test_grasp_targets_vs_loop_random():
                              rng.uniform(-89.9, 90, (b, g, 1))], -1).astype(np.float32)
     owner = rng.integers(0, m, (b, g)).astype(np.int32)
     gvalid = rng.uniform(size=(b, g)) < 0.9
-    fn = jax.jit(functools.partial(targets.grasp_targets, grid=grid, k=k, anchor_size=24.0,
+    fn = jax.jit(functools.partial(grasp.grasp_targets, grid=grid, k=k, anchor_size=24.0,
                                    std=0.4))
     t = jax.tree.map(np.asarray, fn(rois, matched, fg, grasps, owner, gvalid))
     total = 0
@@ -481,7 +482,7 @@ def _relation_scene():
 
 def test_relation_targets_gt_pairs():
     rel, _, _, valid = _relation_scene()
-    lab, pv = map(np.asarray, _jit(targets.relation_targets)(rel, valid))
+    lab, pv = map(np.asarray, _jit(relation.relation_targets)(rel, valid))
     ref_valid = np.zeros((4, 4), bool)
     ref_valid[:3, :3] = ~np.eye(3, dtype=bool)
     np.testing.assert_array_equal(pv[0], ref_valid)
@@ -504,7 +505,7 @@ def test_relation_targets_for_detections():
     ]], np.float32)
     dcls = np.array([[2, 1, 2, 1, 3, 3, 3]], np.int32)
     dvalid = np.array([[True, True, True, True, False, True, True]])
-    lab, pv = map(np.asarray, _jit(targets.relation_targets_for_detections)(
+    lab, pv = map(np.asarray, _jit(relation.relation_targets_for_detections)(
         det, dcls, dvalid, gt, cls, valid, rel))
     expect = {  # (i, j) -> label; all other pairs invalid
         (0, 1): L.CHILD, (1, 0): L.PARENT, (2, 1): L.CHILD, (1, 2): L.PARENT,
@@ -537,41 +538,18 @@ def test_target_functions_compile_once():
             owner=rng.integers(0, m, (b, g)).astype(np.int32), gvalid=rng.uniform(size=(b, g)) < .9,
             rel=rng.integers(0, 3, (b, m, m)).astype(np.int32))
 
-    rpn, c1 = _count_traces(functools.partial(targets.rpn_targets, num_samples=16))
-    roi, c2 = _count_traces(functools.partial(targets.roi_targets, num_samples=8))
-    grasp, c3 = _count_traces(functools.partial(targets.grasp_targets, grid=3, k=4))
-    rel, c4 = _count_traces(targets.relation_targets_for_detections)
+    rpn_fn, c1 = _count_traces(functools.partial(rpn.rpn_targets, num_samples=16))
+    roi, c2 = _count_traces(functools.partial(detection.roi_targets, num_samples=8))
+    grasp_fn, c3 = _count_traces(functools.partial(grasp.grasp_targets, grid=3, k=4))
+    rel, c4 = _count_traces(relation.relation_targets_for_detections)
     for seed in range(2):
         s = scene()
         key = jax.random.key(seed)
-        jax.block_until_ready(rpn(key, anchors, s["gt"], s["valid"], s["size"]))
+        jax.block_until_ready(rpn_fn(key, anchors, s["gt"], s["valid"], s["size"]))
         rt = roi(key, s["props"], s["pvalid"], s["gt"], s["cls"], s["valid"])
-        jax.block_until_ready(grasp(rt["rois"][:, :2], rt["matched_gt"][:, :2],
+        jax.block_until_ready(grasp_fn(rt["rois"][:, :2], rt["matched_gt"][:, :2],
                                     rt["is_fg"][:, :2], jnp.asarray(s["grasps"]), s["owner"],
                                     s["gvalid"]))
         jax.block_until_ready(rel(s["props"][:, :5], s["cls"][:, :1].repeat(5, 1),
                                   s["pvalid"][:, :5], s["gt"], s["cls"], s["valid"], s["rel"]))
     assert (c1[0], c2[0], c3[0], c4[0]) == (1, 1, 1, 1)
-
-
-def test_roi_targets_balance_fg_gives_a_thin_object_its_share():
-    # 30 proposals fit the large object 0, two fit object 1; with the GT boxes appended the
-    # candidates are 31 and 3. 8 foreground slots: in turns, 5 and 3 (uniformly: 8 x 3/34).
-    rng = np.random.default_rng(2)
-    gt = np.array([[[20, 20, 120, 120], [150, 40, 170, 140]]], np.float32)
-    big = gt[0, 0] + rng.uniform(-4, 4, (30, 4))
-    thin = gt[0, 1] + rng.uniform(-1, 1, (2, 4))
-    far = np.array([[200, 200, 260, 260]] * 8, np.float32)
-    props = np.concatenate([big, thin, far])[None].astype(np.float32)
-    args = (props, np.ones((1, 40), bool), gt, np.array([[1, 2]], np.int32),
-            np.ones((1, 2), bool))
-    for seed in range(3):
-        t = targets.roi_targets(jax.random.PRNGKey(seed), *args, num_samples=16, fg_fraction=0.5,
-                        balance_fg=True)
-        fg = np.asarray(t["is_fg"][0])
-        m = np.asarray(t["matched_gt"][0])[fg]
-        assert fg.sum() == 8 and (m == 0).sum() == 5 and (m == 1).sum() == 3
-        assert np.asarray(t["roi_valid"][0]).sum() == 16
-    plain = [np.asarray(targets.roi_targets(jax.random.PRNGKey(s), *args, num_samples=16,
-                                    fg_fraction=0.5)["matched_gt"][0])[:8] for s in range(8)]
-    assert np.mean([(p == 1).sum() for p in plain]) < 2

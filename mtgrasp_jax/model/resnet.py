@@ -354,8 +354,7 @@ def _check_frozen(frozen_stages: Sequence[str]) -> tuple[str, ...]:
 
 
 class ResNetC4(nn.Module):
-    """ResNet up to conv4 (stem, layer1 stride 1, layer2 stride 2, layer3 stride 2): stride 16
-    (or 8, ``feature_stride``).
+    """ResNet up to conv4 (stem, layer1 stride 1, layer2 stride 2, layer3 stride 2): stride 16.
 
     Input (N, H, W, 3), already normalised (see :func:`normalise_image`); output
     (N, H/16, W/16, C4) in ``dtype`` with C4 = ``out_channels(depth)[0]`` (1024 for 50/101,
@@ -373,8 +372,6 @@ class ResNetC4(nn.Module):
       base_width: override the width of layer1 (doubles per stage; also the stem width).
       stem_pool: 'pytorch' (pad 1, default) or 'caffe' (pad 0, ceil mode), see
         :func:`max_pool_3x3_s2`.
-      feature_stride: 16 (the paper) or 8: layer3 without its stride (:func:`layer_strides`),
-        output (N, H/8, W/8, C4), the same variables.
     """
 
     depth: int | str = 101
@@ -385,14 +382,10 @@ class ResNetC4(nn.Module):
     base_width: int | None = None
     stem_pool: str = "pytorch"
     norm: str = "frozen_bn"
-    feature_stride: int = 16
 
     @nn.compact
-    def __call__(self, x, return_stem: bool = False, return_c3: bool = False):
-        """x (N, H, W, 3) -> C4 (N, H/16, W/16, C4); with ``return_stem`` also the stem's
-        output (N, H/4, W/4, stem width) (the relation pixel branch's ``pixel_source = "stem"``),
-        with ``return_c3`` also layer2's output (N, H/8, W/8, 2 x layer1 width) (the
-        semantic head, ``model.semantic``): a tuple (C4[, stem][, C3]) when either is set."""
+    def __call__(self, x):
+        """x (N, H, W, 3) -> C4 (N, H/16, W/16, C4)."""
         kind, sizes, width = arch_spec(self.depth, self.stage_sizes, self.base_width)
         s1x1 = _check_style(self.style) == "caffe"
         frozen = _check_frozen(self.frozen_stages)
@@ -403,8 +396,7 @@ class ResNetC4(nn.Module):
                  name="stem")(x)
         if "stem" in frozen:
             x = jax.lax.stop_gradient(x)
-        stem = x
-        for i, stride in enumerate(layer_strides(self.feature_stride)):
+        for i, stride in enumerate(LAYER_STRIDES):
             name = f"layer{i + 1}"
             x = ResNetStage(
                 kind=kind,
@@ -418,11 +410,7 @@ class ResNetC4(nn.Module):
             )(x)
             if name in frozen:
                 x = jax.lax.stop_gradient(x)
-            if i == 1:
-                c3 = x
-        if not (return_stem or return_c3):
-            return x
-        return (x,) + ((stem,) if return_stem else ()) + ((c3,) if return_c3 else ())
+        return x
 
 
 class ResNetConv5Head(nn.Module):
@@ -467,15 +455,8 @@ class ResNetConv5Head(nn.Module):
         return x
 
 
-FEATURE_STRIDES = (16, 8)
-
-
-def layer_strides(feature_stride: int = 16) -> tuple[int, int, int]:
-    """The strides of layer1..layer3 for a C4 ``feature_stride``: 16 -> (1, 2, 2) (ResNet, the
-    paper); 8 -> (1, 2, 1) (layer3 keeps layer2's resolution: finer RoI features)."""
-    if feature_stride not in FEATURE_STRIDES:
-        raise ValueError(f"model.backbone.feature_stride: expected 16 or 8, got {feature_stride!r}")
-    return (1, 2, 2) if feature_stride == 16 else (1, 2, 1)
+FEATURE_STRIDE = 16              # input pixels per C4 cell
+LAYER_STRIDES = (1, 2, 2)        # layer1..layer3
 
 
 def stem_size(n: int, stem_pool: str = "pytorch") -> int:
@@ -484,17 +465,18 @@ def stem_size(n: int, stem_pool: str = "pytorch") -> int:
     return int((n - 1) // 2 + 1 if stem_pool == "pytorch" else -(-(n - 3) // 2) + 1)
 
 
-def feature_size(n: int, stem_pool: str = "pytorch", feature_stride: int = 16) -> int:
+def feature_size(n: int, stem_pool: str = "pytorch") -> int:
     """Spatial size of the C4 map for an input side of n pixels (PyTorch conv arithmetic)."""
     n = stem_size(n, stem_pool)
-    for stride in layer_strides(feature_stride)[1:]:  # 3x3 pad 1 and 1x1 pad 0 agree
+    for stride in LAYER_STRIDES[1:]:  # 3x3 pad 1 and 1x1 pad 0 agree
         n = (n - 1) // stride + 1
     return int(n)
 
 
 __all__ = [
     "BN_EPS",
-    "FEATURE_STRIDES",
+    "FEATURE_STRIDE",
+    "LAYER_STRIDES",
     "STAGES",
     "STYLES",
     "BasicBlock",
@@ -508,7 +490,6 @@ __all__ = [
     "arch_spec",
     "canonical_depth",
     "feature_size",
-    "layer_strides",
     "max_pool_3x3_s2",
     "normalise_image",
     "out_channels",

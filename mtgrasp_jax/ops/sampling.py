@@ -27,37 +27,7 @@ def num_positive_cap(num_samples: int, positive_fraction: float) -> int:
     return int(num_samples * positive_fraction)
 
 
-GROUP_RANK_BITS = 8   # the high bits of a balanced positive's priority: 255 - its group rank
-
-
-def group_balanced_priority(priority, eligible, group):
-    """Priorities that take the eligible elements group by group in turns.
-
-    Each eligible element's rank among the eligible elements of its group (by ``priority``,
-    highest first; equal priorities by lower index) goes into the top ``GROUP_RANK_BITS`` bits
-    as ``255 - min(rank, 255)`` and the element's own priority fills the low bits: the
-    highest priorities are then every group's best element (in random order), then every
-    group's second, and so on. So the k best hold ``floor(k / G)`` or ``ceil(k / G)`` of each
-    of G groups that have that many, and a group with fewer gives its share to the others.
-
-    priority (N,) uint32, eligible (N,) bool, group (N,) int -> (N,) uint32. O(N^2).
-    """
-    priority = jnp.asarray(priority, jnp.uint32)
-    eligible = jnp.asarray(eligible, bool)
-    group = jnp.asarray(group)
-    n = priority.shape[0]
-    idx = jnp.arange(n)
-    before = (priority[None, :] > priority[:, None]) | (
-        (priority[None, :] == priority[:, None]) & (idx[None, :] < idx[:, None]))
-    same = (group[None, :] == group[:, None]) & eligible[None, :]
-    rank = jnp.sum((same & before).astype(jnp.int32), axis=1)
-    top = (255 - jnp.minimum(rank, 255)).astype(jnp.uint32)
-    low = jnp.right_shift(priority, jnp.uint32(GROUP_RANK_BITS))
-    return jnp.left_shift(top, jnp.uint32(32 - GROUP_RANK_BITS)) | low
-
-
-def sample_mask(key, positive, negative, num_samples: int, positive_fraction: float,
-                positive_group=None):
+def sample_mask(key, positive, negative, num_samples: int, positive_fraction: float):
     """The sample as masks over the N elements.
 
     Args:
@@ -65,9 +35,6 @@ def sample_mask(key, positive, negative, num_samples: int, positive_fraction: fl
       positive, negative: (N,) bool eligibility masks. An element in both counts as positive.
       num_samples: static total number of slots S.
       positive_fraction: static; at most ``cap = int(S * positive_fraction)`` positives.
-      positive_group: optional (N,) int: the positives are then taken group by group in turns
-        (``group_balanced_priority``; e.g. the GT object each RoI matched, so that a thin
-        object with few good proposals gets as many RoIs as a large one), not uniformly.
     Returns:
       pos_selected, neg_selected: (N,) bool. ``pos_selected.sum() == min(#positive, cap)``;
       ``neg_selected.sum() == min(#negative, num_samples - pos_selected.sum())``; selections are
@@ -76,18 +43,14 @@ def sample_mask(key, positive, negative, num_samples: int, positive_fraction: fl
     positive = jnp.asarray(positive, bool)
     negative = jnp.asarray(negative, bool) & ~positive
     priority = jax.random.bits(key, positive.shape, jnp.uint32)
-    pos_priority = priority
-    if positive_group is not None:
-        pos_priority = group_balanced_priority(priority, positive, positive_group)
-    pos_sel = top_priority_mask(pos_priority, positive,
+    pos_sel = top_priority_mask(priority, positive,
                                 num_positive_cap(num_samples, positive_fraction))
     n_pos = jnp.sum(pos_sel.astype(jnp.int32))
     neg_sel = top_priority_mask(priority, negative, num_samples - n_pos)
     return pos_sel, neg_sel
 
 
-def sample_indices(key, positive, negative, num_samples: int, positive_fraction: float,
-                   positive_group=None):
+def sample_indices(key, positive, negative, num_samples: int, positive_fraction: float):
     """The same sample (``sample_mask``, same key) as a fixed-size list of indices.
 
     Args: as :func:`sample_mask`.
@@ -99,8 +62,7 @@ def sample_indices(key, positive, negative, num_samples: int, positive_fraction:
       valid: (S,) bool, True on the positive and negative slots.
       Here ``n_pos = min(#positive, cap)`` and ``n_neg = min(#negative, S - n_pos)``.
     """
-    pos_sel, neg_sel = sample_mask(key, positive, negative, num_samples, positive_fraction,
-                                   positive_group)
+    pos_sel, neg_sel = sample_mask(key, positive, negative, num_samples, positive_fraction)
     n = pos_sel.shape[0]
     n_pos = jnp.sum(pos_sel.astype(jnp.int32))
     n_neg = jnp.sum(neg_sel.astype(jnp.int32))

@@ -71,3 +71,8 @@ def top_priority_mask(priority, eligible, k):
     room = k - jnp.sum(above.astype(jnp.int32))
     tie_rank = jnp.cumsum(ties.astype(jnp.int32)) - 1
     return above | (ties & (tie_rank < room))
+
+
+def gather_rows(x, idx):
+    """x: (B, N, ...) and idx: (B, ...) int -> x[b, idx[b, ...]] for every image b."""
+    return jax.vmap(lambda a, i: a[i])(x, idx)

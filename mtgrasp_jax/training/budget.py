@@ -66,7 +66,7 @@ def scaled_schedule(config, num_steps: int) -> dict:
     online = int(config.model.relation.online_after_steps)
     out["model.relation.online_after_steps"] = (
         online if online >= old else int(round(online * factor)))
-    if tc.get("lr_schedule", "step") == "step":
+    if tc.lr_schedule == "step":
         out["train.lr_step"] = max(int(round(int(tc.lr_step) * factor)), 1)
     return out
 

@@ -12,37 +12,25 @@ killed mid-save leaves the previous checkpoint intact.
 
 from __future__ import annotations
 
-import json
-import os
 from pathlib import Path
 
 import jax
 import ml_collections
 import orbax.checkpoint as ocp
 
+from mtgrasp_jax.atomic import write_text_atomic
+from mtgrasp_jax.defaults import load_saved_config
+
 
 def save_config(config, workdir) -> None:
-    path = Path(workdir) / "config.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(config.to_json_best_effort(indent=2))
-    os.replace(tmp, path)
+    """``workdir/config.json`` (atomically); read back with :func:`load_config`."""
+    write_text_atomic(Path(workdir) / "config.json", config.to_json_best_effort(indent=2))
 
 
 def load_config(workdir) -> ml_collections.ConfigDict:
-    """The config saved by training in ``workdir`` (lists become tuples, as in the configs)."""
-    path = Path(workdir) / "config.json"
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no config.json; is {workdir} a training workdir?")
-
-    def tuples(x):
-        if isinstance(x, dict):
-            return {k: tuples(v) for k, v in x.items()}
-        if isinstance(x, list):
-            return tuple(tuples(v) for v in x)
-        return x
-
-    return ml_collections.ConfigDict(tuples(json.loads(path.read_text())))
+    """The config saved by training in ``workdir``, on today's defaults
+    (``defaults.load_saved_config``)."""
+    return load_saved_config(workdir)
 
 
 class Checkpointer:

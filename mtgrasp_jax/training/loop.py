@@ -229,12 +229,12 @@ class _BudgetFit:
     @classmethod
     def create(cls, config, workdir: Path, resuming: bool) -> _BudgetFit:
         tc = config.train
-        if not tc.get("fit_to_budget", False):
+        if not tc.fit_to_budget:
             return cls(False, workdir)
         if tc.max_minutes <= 0:
             raise ValueError("train.fit_to_budget needs train.max_minutes > 0 (the budget), got "
                              f"{tc.max_minutes}")
-        n_cal = int(tc.get("fit_calibration_steps", 30))
+        n_cal = int(tc.fit_calibration_steps)
         if n_cal < 2:
             raise ValueError(f"train.fit_calibration_steps must be >= 2, got {n_cal}")
         path = workdir / cls.FILE
@@ -244,7 +244,7 @@ class _BudgetFit:
             _log(f"fit_to_budget: resuming the fitted schedule of {path} "
                  f"({record['values']['train.num_steps']} steps)")
             return cls(False, workdir)
-        return cls(True, workdir, n_cal, float(tc.get("fit_margin", 0.05)))
+        return cls(True, workdir, n_cal, float(tc.fit_margin))
 
     def record(self, seconds: float, online: bool, first_call: bool) -> None:
         if first_call:
@@ -274,7 +274,7 @@ class _BudgetFit:
         # Both step variants compile again with the fitted optimizer.
         recompile_s = self.compile_s + online_compile_s
         budget_s = 60.0 * float(config.train.max_minutes)
-        minimum = max(int(config.train.get("warmup_steps", 0)) + 1, step + 1)
+        minimum = max(int(config.train.warmup_steps) + 1, step + 1)
         n = fit_num_steps(budget_s, elapsed_s + recompile_s, step, offline_s, online_s, frac,
                           self.margin, minimum=minimum)
         values = scaled_schedule(config, n)

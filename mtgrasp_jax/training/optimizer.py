@@ -23,7 +23,7 @@ import optax
 
 def learning_rate_schedule(train_cfg):
     """step (int array) -> learning rate, as the module docstring says."""
-    kind = train_cfg.get("lr_schedule", "step")
+    kind = train_cfg.lr_schedule
     if kind == "step":
         steps = optax.exponential_decay(train_cfg.lr, transition_steps=train_cfg.lr_step,
                                         decay_rate=train_cfg.lr_gamma, staircase=True)
@@ -70,7 +70,7 @@ def make_optimizer(params, train_cfg, frozen_stages) -> optax.GradientTransforma
     parts = []
     if train_cfg.grad_clip > 0:
         parts.append(optax.clip_by_global_norm(train_cfg.grad_clip))
-    name = train_cfg.get("optimizer", "sgd")
+    name = train_cfg.optimizer
     if name == "sgd":
         parts += [
             optax.add_decayed_weights(train_cfg.weight_decay, mask=decay_mask(params)),

@@ -17,16 +17,17 @@ import ml_collections
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from mtgrasp_jax import losses
 from mtgrasp_jax.data.sources import class_list
-from mtgrasp_jax.model.network import MultiTaskNet, sigmoid_classes
+from mtgrasp_jax.model.network import MultiTaskNet
+from mtgrasp_jax.perception import dedup, detection, grasp, rpn
+from mtgrasp_jax.reasoning import relation
 from mtgrasp_jax.training.optimizer import make_optimizer
 from mtgrasp_jax.training.state import TrainState
 
 LOSS_TERMS = ("rpn_cls", "rpn_box", "rcnn_cls", "rcnn_box", "grasp_cls", "grasp_reg",
               "relation")
-# only in the steps of the options that have them
-OPTIONAL_LOSS_TERMS = ("dedup", "mask", "semantic")
+# only in the online steps of configs with model.dedup
+OPTIONAL_LOSS_TERMS = ("dedup",)
 
 
 def build_model(config) -> MultiTaskNet:
@@ -52,8 +53,6 @@ def dummy_batch(config, batch_size: int | None = None) -> dict:
         grasp_owner=np.zeros((b, g), np.int32),
         grasp_valid=np.zeros((b, g), bool),
         index=np.zeros((b,), np.int32),
-        **({"masks": np.zeros((b, h, w), np.uint16)}
-           if config.data.get("object_masks", False) else {}),
     )
 
 
@@ -116,40 +115,32 @@ def place_state(state: TrainState, mesh: Mesh) -> TrainState:
 
 
 def compute_losses(out, config) -> tuple[jax.Array, dict]:
-    """Total loss L_O + lambda L_G + beta L_R and its terms (dict of scalars)."""
+    """Total loss L_O + lambda L_G + beta L_R and its terms (dict of scalars); each term is its
+    head's loss (``perception/``, ``reasoning/``) on the outputs of ``train_outputs``."""
     lc = config.loss
-    rpn_cls, rpn_box = losses.rpn_loss(out["rpn_logits"], out["rpn_deltas"], out["rpn_targets"],
-                                       beta=lc.rpn_box_beta)
-    rcnn_cls, rcnn_box = losses.rcnn_loss(out["cls_logits"], out["box_deltas"],
-                                          out["roi_targets"], beta=lc.rcnn_box_beta,
-                                          sigmoid=sigmoid_classes(config.model))
+    rpn_cls, rpn_box = rpn.rpn_loss(out["rpn_logits"], out["rpn_deltas"], out["rpn_targets"],
+                                    beta=lc.rpn_box_beta)
+    rcnn_cls, rcnn_box = detection.rcnn_loss(out["cls_logits"], out["box_deltas"],
+                                             out["roi_targets"], beta=lc.rcnn_box_beta)
     gt = out["grasp_targets"]
-    grasp_cls, grasp_reg = losses.grasp_loss(out["grasp_logits"], out["grasp_deltas"],
-                                             gt["positive"], gt["deltas"], out["grasp_roi_fg"],
-                                             neg_ratio=config.model.grasp.neg_ratio)
-    relation = losses.relation_loss(out["rel_logits"], out["rel_labels"], out["rel_valid"])
+    grasp_cls, grasp_reg = grasp.grasp_loss(out["grasp_logits"], out["grasp_deltas"],
+                                            gt["positive"], gt["deltas"], out["grasp_roi_fg"],
+                                            neg_ratio=config.model.grasp.neg_ratio)
+    rel = relation.relation_loss(out["rel_logits"], out["rel_labels"], out["rel_valid"])
     if "rel_logits_online" in out:
-        online = losses.relation_loss(out["rel_logits_online"], out["rel_labels_online"],
-                                      out["rel_valid_online"])
+        online = relation.relation_loss(out["rel_logits_online"], out["rel_labels_online"],
+                                        out["rel_valid_online"])
         n_gt = jnp.sum(out["rel_valid"])
         n_on = jnp.sum(out["rel_valid_online"])
-        relation = (relation * n_gt + online * n_on) / jnp.maximum(n_gt + n_on, 1)
+        rel = (rel * n_gt + online * n_on) / jnp.maximum(n_gt + n_on, 1)
     terms = dict(rpn_cls=rpn_cls, rpn_box=rpn_box, rcnn_cls=rcnn_cls, rcnn_box=rcnn_box,
-                 grasp_cls=grasp_cls, grasp_reg=grasp_reg, relation=relation)
+                 grasp_cls=grasp_cls, grasp_reg=grasp_reg, relation=rel)
     total = (rpn_cls + rpn_box + rcnn_cls + rcnn_box
-             + lc.grasp_weight * (grasp_cls + grasp_reg) + lc.relation_weight * relation)
+             + lc.grasp_weight * (grasp_cls + grasp_reg) + lc.relation_weight * rel)
     if "dedup_logits" in out:  # model.dedup, online phase
-        terms["dedup"] = losses.duplicate_loss(out["dedup_logits"], out["dedup_labels"],
-                                               out["dedup_valid"])
-        total = total + lc.get("dedup_weight", 1.0) * terms["dedup"]
-    if "mask_logits" in out:  # model.mask
-        terms["mask"] = losses.object_mask_loss(out["mask_logits"], out["mask_targets"],
-                                                out["mask_valid"])
-        total = total + lc.get("mask_weight", 1.0) * terms["mask"]
-    if "semantic_logits" in out:  # model.semantic
-        terms["semantic"] = losses.semantic_loss(out["semantic_logits"], out["semantic_labels"],
-                                                 out["semantic_valid"])
-        total = total + lc.get("semantic_weight", 1.0) * terms["semantic"]
+        terms["dedup"] = dedup.duplicate_loss(out["dedup_logits"], out["dedup_labels"],
+                                              out["dedup_valid"])
+        total = total + lc.dedup_weight * terms["dedup"]
     return total, terms
 
 

@@ -1,8 +1,8 @@
-"""Learned duplicate suppression (``model.dedup``, ``model/dedup.py``).
+"""Learned duplicate suppression (``model.dedup``, ``perception/dedup.py``).
 
 * ``pair_geometry`` against a loop transcription of its formulas on random boxes;
-* ``targets.greedy_match`` against the evaluation's NumPy matching on random scenes;
-* ``targets.duplicate_targets`` on a hand-made scene, ``rescore`` and ``duplicate_loss`` on
+* ``dedup.greedy_match`` against the evaluation's NumPy matching on random scenes;
+* ``dedup.duplicate_targets`` on a hand-made scene, ``rescore`` and ``duplicate_loss`` on
   hand-worked values;
 * the network with the option on: the head's weights exist, the online train step trains
   them with a finite loss, and ``predict``'s scores follow s_j (1 - max_i p(i, j)) (a NumPy
@@ -17,11 +17,10 @@ import jax.numpy as jnp
 import numpy as np
 from tiny_setup import placed_train_step
 
-from mtgrasp_jax import losses
-from mtgrasp_jax import targets as tgt
 from mtgrasp_jax.evaluation.relations import match_detections
-from mtgrasp_jax.model.dedup import NUM_GEOMETRY, candidate_pairs, pair_geometry, rescore
 from mtgrasp_jax.model.network import MultiTaskNet
+from mtgrasp_jax.perception import dedup
+from mtgrasp_jax.perception.dedup import NUM_GEOMETRY, candidate_pairs, pair_geometry, rescore
 from mtgrasp_jax.training.step import build_model, init_state, shard_batch
 
 
@@ -73,7 +72,7 @@ def test_greedy_match_equals_the_evaluation_matching_on_random_scenes():
     det_cls = np.where(rng.uniform(size=(b, d)) < 0.8, gt_cls[np.arange(b)[:, None], src],
                        rng.integers(1, 4, (b, d)))
     det_valid = rng.uniform(size=(b, d)) < 0.85
-    got = np.asarray(tgt.greedy_match(det, det_cls, det_valid, gt, gt_cls, gt_valid))
+    got = np.asarray(dedup.greedy_match(det, det_cls, det_valid, gt, gt_cls, gt_valid))
     n_matched = 0
     for n in range(b):
         keep = np.nonzero(det_valid[n])[0]
@@ -100,7 +99,7 @@ def test_duplicate_targets_on_a_hand_made_scene():
                      [0, 0, 100, 100]]])     # 6: invalid slot
     det_cls = np.array([[6, 1, 1, 2, 1, 3, 6]])
     det_valid = np.array([[True] * 6 + [False]])
-    labels, valid = tgt.duplicate_targets(det, det_cls, det_valid, gt, gt_cls, gt_valid)
+    labels, valid = dedup.duplicate_targets(det, det_cls, det_valid, gt, gt_cls, gt_valid)
     labels, valid = np.asarray(labels), np.asarray(valid)
     want = np.zeros((7, 7), bool)
     want[0, 2] = True   # the arm box duplicates the L
@@ -110,7 +109,7 @@ def test_duplicate_targets_on_a_hand_made_scene():
     want_valid[:, 6] = False
     np.testing.assert_array_equal(valid[0], want_valid)
     # A higher label_iou drops the arm box (IoU 0.4), keeps the disc (0.73).
-    labels, _ = tgt.duplicate_targets(det, det_cls, det_valid, gt, gt_cls, gt_valid,
+    labels, _ = dedup.duplicate_targets(det, det_cls, det_valid, gt, gt_cls, gt_valid,
                                       label_iou=0.5)
     assert not labels[0, 0, 2] and labels[0, 1, 3]
 
@@ -129,9 +128,9 @@ def test_rescore_and_duplicate_loss_hand_worked():
     labels = jnp.array([[[True, False], [False, True]]])
     pair_valid = jnp.array([[[True, False], [True, False]]])
     want = (math.log(2.0) + math.log1p(math.exp(2.0))) / 2
-    got = float(losses.duplicate_loss(logits, labels, pair_valid))
+    got = float(dedup.duplicate_loss(logits, labels, pair_valid))
     assert abs(got - want) < 1e-6
-    assert float(losses.duplicate_loss(logits, labels, pair_valid & False)) == 0.0
+    assert float(dedup.duplicate_loss(logits, labels, pair_valid & False)) == 0.0
 
 
 def test_network_with_dedup_trains_the_head_and_predict_rescores_by_the_formula(tiny):

@@ -84,36 +84,6 @@ def test_overfitting_one_batch_lowers_every_loss_term(tiny):
         assert last[k] < first[k], (k, first[k], last[k])
 
 
-def test_grasp_max_rois_caps_the_grasp_heads_rois(tiny):
-    """grasp.max_rois: the grasp head (and its targets) see the first k foreground RoI slots,
-    the object head all of them; the step trains with finite losses."""
-    from mtgrasp_jax.model.network import MultiTaskNet
-
-    tiny.model.roi.batch_per_image = 16
-    tiny.model.roi.fg_fraction = 0.5
-    records = load_records(tiny, "trainval")
-    batch = next(make_train_iterator(tiny, records))
-    outs = {}
-    for cap in (0, 3):
-        tiny.model.grasp.max_rois = cap
-        model, state, tx, mesh = _setup(tiny)
-        variables = {"params": state.params, "frozen": state.frozen}
-        out = jax.jit(lambda v, b, m=model: m.apply(v, b, jax.random.PRNGKey(0),
-                                                    method=MultiTaskNet.train_outputs))(
-            variables, batch)
-        outs[cap] = jax.device_get(out)
-        if cap:  # the uncapped step is every other train-step test's
-            step = make_train_step(tiny, model, tx, mesh)
-            _, metrics = step(state, shard_batch(batch, mesh))
-            assert np.isfinite(float(metrics["grasp_cls"]))
-            assert np.isfinite(float(metrics["loss"]))
-    full, capped = outs[0], outs[3]
-    assert full["grasp_logits"].shape[1] == 8 and capped["grasp_logits"].shape[1] == 3
-    assert capped["cls_logits"].shape == full["cls_logits"].shape        # all 16 RoIs
-    np.testing.assert_array_equal(capped["grasp_roi_fg"], full["grasp_roi_fg"][:, :3])
-    np.testing.assert_allclose(capped["grasp_logits"], full["grasp_logits"][:, :3], atol=1e-5)
-
-
 def test_init_state_matches_an_optimised_compile_of_the_initialisers(tiny):
     # init_state compiles the initialisers without LLVM optimisation on XLA:CPU; the values are
     # those of an optimised compile of model.init (level 3, XLA's default, which the tests'

@@ -1,4 +1,4 @@
-"""Learned duplicate suppression (``model.dedup``; not in the paper, off by default).
+"""Learned duplicate suppression (``model.dedup``; not in the paper; the synthetic default's).
 
 After class-wise NMS two detections of DIFFERENT classes can sit on one object (a "bar" on
 an L-shape's arm, an "ellipse" on a disc): NMS never compares them, and class-agnostic NMS
@@ -14,7 +14,7 @@ duplicate of i: j is not an object of its own but lies on the object that i foun
 * :func:`rescore`: s_j <- s_j * (1 - max_i p(i, j)) over the valid pairs i < j, then the
   detections are re-sorted by the new scores.
 
-Training labels (``targets.duplicate_targets``) come from the network's own test-time
+Training labels (:func:`duplicate_targets`) come from the network's own test-time
 detections during the online phase (``relation.online_after_steps``): (i, j) is a duplicate
 pair when i is a true positive under the evaluation's matching, j is not, and j's
 highest-IoU ground-truth box (any class, IoU > ``dedup.label_iou``) is the one i matched.
@@ -25,7 +25,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
+
+from mtgrasp_jax.geometry import boxes as box_ops
+from mtgrasp_jax.ops.loss_terms import safe_div, sigmoid_cross_entropy
 
 NUM_GEOMETRY = 10  # pair_geometry's features besides the two class one-hots
 
@@ -116,3 +120,78 @@ def rescore(scores, valid, dup_prob, pair_valid):
     key = jnp.where(valid, new, -1.0)
     order = jnp.argsort(-key, axis=1, stable=True).astype(jnp.int32)
     return new, order
+
+
+# --------------------------------------------------------------------------------------------
+# targets and loss
+
+
+def greedy_match(det_boxes, det_classes, det_valid, gt_boxes, gt_classes, gt_valid,
+                 iou_threshold=0.5):
+    """The evaluation's one-to-one matching (``evaluation.relations.match_detections``), batched.
+
+    Detections in the given order (by score) each take the not-yet-taken valid GT of their
+    class with the highest IoU, when that IoU is ``> iou_threshold``.
+
+    Args: det_boxes (B, D, 4), det_classes (B, D), det_valid (B, D) bool; gt_boxes (B, M, 4),
+      gt_classes (B, M), gt_valid (B, M) bool.
+    Returns: matched_gt (B, D) int32, the GT slot or -1.
+    """
+    iou = box_ops.pairwise_iou(jnp.asarray(det_boxes, jnp.float32),
+                               jnp.asarray(gt_boxes, jnp.float32),
+                               jnp.asarray(det_valid, bool), jnp.asarray(gt_valid, bool), xp=jnp)
+    return _greedy_match_on_iou(iou, det_classes, det_valid, gt_classes, gt_valid,
+                                iou_threshold)
+
+
+def _greedy_match_on_iou(iou, det_classes, det_valid, gt_classes, gt_valid, iou_threshold):
+    """:func:`greedy_match` given the detections' IoU with the GT boxes (B, D, M)."""
+    same = jnp.asarray(det_classes)[:, :, None] == jnp.asarray(gt_classes)[:, None, :]
+    ok = same & jnp.asarray(det_valid, bool)[:, :, None] & jnp.asarray(gt_valid, bool)[:, None]
+    iou = jnp.where(ok, iou, -1.0)
+    d = iou.shape[1]
+
+    def one(iou_img):
+        def body(i, carry):
+            taken, out = carry
+            row = jnp.where(taken, -1.0, iou_img[i])
+            j = jnp.argmax(row)
+            hit = row[j] > iou_threshold
+            taken = taken.at[j].set(taken[j] | hit)
+            return taken, out.at[i].set(jnp.where(hit, j, -1))
+
+        init = (jnp.zeros(iou_img.shape[1], bool), jnp.full((d,), -1, jnp.int32))
+        return jax.lax.fori_loop(0, d, body, init)[1]
+
+    return jax.vmap(one)(iou).astype(jnp.int32)
+
+
+def duplicate_targets(det_boxes, det_classes, det_valid, gt_boxes, gt_classes, gt_valid,
+                      match_iou=0.5, label_iou=0.3):
+    """Labels of ordered detection pairs for the duplicate head (this module).
+
+    With the matching of :func:`greedy_match` (the evaluation's): (i, j), i < j (i scored
+    higher), is a duplicate pair when i matched a GT, j matched none, and j's highest-IoU
+    valid GT of any class is i's GT with IoU ``> label_iou``.
+
+    Returns: labels (B, D, D) bool; pair_valid (B, D, D) bool: i < j, both valid.
+    """
+    det_valid = jnp.asarray(det_valid, bool)
+    iou = box_ops.pairwise_iou(jnp.asarray(det_boxes, jnp.float32),
+                               jnp.asarray(gt_boxes, jnp.float32),
+                               det_valid, jnp.asarray(gt_valid, bool), xp=jnp)
+    matched = _greedy_match_on_iou(iou, det_classes, det_valid, gt_classes, gt_valid, match_iou)
+    best = jnp.argmax(iou, axis=-1).astype(jnp.int32)
+    near = jnp.max(iou, axis=-1) > label_iou
+    tp = matched >= 0
+    labels = (tp[:, :, None] & ~tp[:, None, :] & near[:, None, :]
+              & (best[:, None, :] == matched[:, :, None]))
+    pair_valid = candidate_pairs(det_valid)
+    return labels & pair_valid, pair_valid
+
+
+def duplicate_loss(logits, labels, pair_valid):
+    """Mean binary cross-entropy over the valid detection pairs (0 when there
+    are none). logits (B, K, K); labels, pair_valid (B, K, K) bool."""
+    ce = sigmoid_cross_entropy(logits, labels.astype(jnp.float32))
+    return safe_div(jnp.sum(jnp.where(pair_valid, ce, 0.0)), jnp.sum(pair_valid))

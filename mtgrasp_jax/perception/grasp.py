@@ -1,0 +1,244 @@
+"""Grasp detection on oriented anchors: the grasp head, its targets, loss and decoding.
+
+Each RoI's pooled C4 features (g x g cells) carry k oriented anchors per cell
+(``ops.anchors.grasp_anchors``: ``anchor_size`` squares at angles ``-90 + 180 i / k``), ordered
+(iy, ix, a). Grasps are ``(cx, cy, w, h, theta)`` in canvas pixels and degrees
+(``docs/conventions.md``); deltas follow the paper's Eq. 1 (``geometry.grasps.encode``).
+The last axis of the grasp logits is (not graspable, graspable).
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from mtgrasp_jax.geometry import grasps as grasp_ops
+from mtgrasp_jax.ops import anchors as anchor_ops
+from mtgrasp_jax.ops.loss_terms import safe_div, smooth_l1, softmax_cross_entropy
+
+NOT_GRASPABLE = 0
+GRASPABLE = 1
+
+_normal = nn.initializers.normal
+
+
+class _Bottleneck(nn.Module):
+    """Plain bottleneck ResBlock (1x1 -> 3x3 -> 1x1, identity shortcut), no normalisation.
+
+    The grasp head is trained from scratch: the blocks have conv biases and no normalisation
+    (the authors' code has train-mode BatchNorm here; docs/architecture.md).
+    """
+
+    width: int
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        c = x.shape[-1]
+        y = nn.relu(nn.Conv(self.width, (1, 1), dtype=self.dtype, name="conv1")(x))
+        y = nn.relu(nn.Conv(self.width, (3, 3), padding=1, dtype=self.dtype, name="conv2")(y))
+        y = nn.Conv(c, (1, 1), dtype=self.dtype, kernel_init=nn.initializers.zeros,
+                    name="conv3")(y)
+        return nn.relu(x + y)
+
+
+class GraspHead(nn.Module):
+    """Pooled RoI features (R, g, g, C4) -> 3 bottlenecks -> grasp deltas and scores.
+
+    Returns deltas (R, g*g*k, 5) (Eq. 1, normalised by the target std) and logits
+    (R, g*g*k, 2) (index 1 = graspable), ordered (iy, ix, a) like ``ops.anchors.grasp_anchors``.
+    """
+
+    k: int = 4
+    width: int = 256
+    num_blocks: int = 3
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, pooled):
+        x = pooled.astype(self.dtype)
+        for i in range(self.num_blocks):
+            x = _Bottleneck(self.width, self.dtype, name=f"block{i}")(x)
+        deltas = nn.Conv(5 * self.k, (3, 3), padding=1, dtype=self.dtype,
+                         kernel_init=_normal(0.001), name="reg")(x)
+        logits = nn.Conv(2 * self.k, (3, 3), padding=1, dtype=self.dtype,
+                         kernel_init=_normal(0.01), name="cls")(x)
+        r = pooled.shape[0]
+        return (deltas.reshape(r, -1, 5).astype(jnp.float32),
+                logits.reshape(r, -1, 2).astype(jnp.float32))
+
+
+# --------------------------------------------------------------------------------------------
+# targets
+
+
+def grasp_match(rois, matched_gt, roi_is_fg, gt_grasps, grasp_owner, grasp_valid, grid=7, k=4,
+                angles=None):
+    """Which GT grasps each oriented anchor of each RoI matches.
+
+    An anchor of a foreground RoI matches a valid GT grasp owned by the RoI's matched object when
+    the grasp centre lies in the anchor's cell and ``|angle_difference(theta_gt, theta_a)| <=
+    90 / k``. Cells are the ``grid x grid`` division of the RoI with half-open intervals
+    ``[x1 + i cw, x1 + (i + 1) cw)`` (a centre on a cell boundary belongs to the cell to its
+    right/below; a centre outside ``[x1, x2) x [y1, y2)`` matches nothing).
+
+    Args:
+      rois: (B, F, 4); matched_gt: (B, F) int32 object slot; roi_is_fg: (B, F) bool.
+      gt_grasps: (B, G, 5); grasp_owner: (B, G) int32 object slot; grasp_valid: (B, G) bool.
+    Returns:
+      (B, F, grid * grid * k, G) bool, anchors ordered (iy, ix, a) as ``ops.anchors``.
+    """
+    if angles is None:
+        angles = anchor_ops.default_grasp_angles(k)
+    rois = jnp.asarray(rois, jnp.float32)
+    g = jnp.asarray(gt_grasps, jnp.float32)
+    bsz, f = rois.shape[:2]
+    n_g = g.shape[1]
+    owner_ok = (jnp.asarray(roi_is_fg, bool)[:, :, None]
+                & jnp.asarray(grasp_valid, bool)[:, None, :]
+                & (jnp.asarray(grasp_owner)[:, None, :] == jnp.asarray(matched_gt)[:, :, None]))
+
+    x1, y1 = rois[..., 0:1], rois[..., 1:2]  # (B, F, 1)
+    cw = (rois[..., 2:3] - x1) / grid
+    ch = (rois[..., 3:4] - y1) / grid
+    pos_ok = (cw > 0) & (ch > 0)
+    cw = jnp.where(pos_ok, cw, 1.0)
+    ch = jnp.where(pos_ok, ch, 1.0)
+    ix = jnp.floor((g[:, None, :, 0] - x1) / cw)  # (B, F, G)
+    iy = jnp.floor((g[:, None, :, 1] - y1) / ch)
+    in_roi = pos_ok & (ix >= 0) & (ix < grid) & (iy >= 0) & (iy < grid)
+    cell = (jnp.clip(iy, 0, grid - 1) * grid + jnp.clip(ix, 0, grid - 1)).astype(jnp.int32)
+    cell_hit = (cell[:, :, None, :] == jnp.arange(grid * grid)[None, None, :, None])
+    cell_hit = cell_hit & (in_roi & owner_ok)[:, :, None, :]  # (B, F, grid*grid, G)
+
+    ang = jnp.asarray(angles, jnp.float32)
+    dth = grasp_ops.angle_difference(g[:, :, 4][:, None, :], ang[None, :, None], xp=jnp)
+    ang_ok = jnp.abs(dth) <= 90.0 / k  # (B, k, G)
+    match = cell_hit[:, :, :, None, :] & ang_ok[:, None, None, :, :]
+    return match.reshape(bsz, f, grid * grid * k, n_g)
+
+
+def grasp_targets(rois, matched_gt, roi_is_fg, gt_grasps, grasp_owner, grasp_valid, grid=7,
+                  k=4, anchor_size=12.0, std=0.4, angles=None):
+    """Oriented-anchor targets of the grasp head (paper Eq. 1).
+
+    Matching as :func:`grasp_match`. An anchor with several matching GT grasps gets the MEAN of
+    their Eq. 1 deltas ``grasps.encode(gt, anchor, k, std)``; this is computed exactly as the
+    encoding of the "mean grasp" (mean centre, geometric-mean sizes, anchor angle plus the mean
+    wrapped angle difference), which needs no (B, F, K, G, 5) tensor.
+
+    Args:
+      rois: (B, F, 4) x1y1x2y2 (e.g. the first F = int(R * fg_fraction) slots of
+        :func:`roi_targets`); matched_gt: (B, F) int32; roi_is_fg: (B, F) bool (background or
+        padding RoIs get no positives).
+      gt_grasps: (B, G, 5); grasp_owner: (B, G) int32; grasp_valid: (B, G) bool.
+      grid, k, anchor_size, angles: the anchors (``ops.anchors.grasp_anchors``); std: Eq. 1 std.
+    Returns dict, K = grid * grid * k:
+      positive: (B, F, K) bool; deltas: (B, F, K, 5) mean target deltas, zero where not positive;
+      anchors: (B, F, K, 5); num_matches: (B, F, K) int32.
+    """
+    if angles is None:
+        angles = anchor_ops.default_grasp_angles(k)
+    rois = jnp.asarray(rois, jnp.float32)
+    g = jnp.asarray(gt_grasps, jnp.float32)
+    anchors = anchor_ops.grasp_anchors(rois, grid, k, anchor_size, angles, xp=jnp)
+    match = grasp_match(rois, matched_gt, roi_is_fg, g, grasp_owner, grasp_valid, grid, k,
+                        angles)
+    wgt = match.astype(jnp.float32)  # (B, F, K, G)
+    n = jnp.sum(wgt, axis=-1)
+    positive = n > 0
+    denom = jnp.maximum(n, 1.0)
+
+    def mean_of(v):  # v: (B, G) -> (B, F, K)
+        return jnp.einsum("bfkg,bg->bfk", wgt, v) / denom
+
+    cx = mean_of(g[..., 0])
+    cy = mean_of(g[..., 1])
+    log_w = mean_of(jnp.log(jnp.maximum(g[..., 2], 1e-6)))
+    log_h = mean_of(jnp.log(jnp.maximum(g[..., 3], 1e-6)))
+    ang = jnp.asarray(angles, jnp.float32)
+    dth = grasp_ops.angle_difference(g[:, :, 4][:, None, :], ang[None, :, None], xp=jnp)  # B,k,G
+    bsz, f, kk = n.shape
+    wgt_a = wgt.reshape(bsz, f, kk // k, k, -1)
+    mean_dth = (jnp.einsum("bfcag,bag->bfca", wgt_a, dth).reshape(bsz, f, kk) / denom)
+    mean_grasp = jnp.stack(
+        [cx, cy, jnp.exp(log_w), jnp.exp(log_h), anchors[..., 4] + mean_dth], axis=-1)
+    deltas = grasp_ops.encode(mean_grasp, anchors, k, std, xp=jnp)
+    deltas = jnp.where(positive[..., None], deltas, 0.0)
+    return dict(positive=positive, deltas=deltas, anchors=anchors,
+                num_matches=n.astype(jnp.int32))
+
+
+# --------------------------------------------------------------------------------------------
+# loss
+
+
+def hard_negative_mask(neg_loss, candidate, num_keep):
+    """Keep the ``num_keep`` highest-loss candidates (static shape, ranking by ``argsort``).
+
+    Args:
+      neg_loss: (...) loss of every element (ranked after ``stop_gradient``).
+      candidate: (...) bool, the elements that may be chosen.
+      num_keep: scalar int (may be traced); at most ``candidate.sum()`` are kept.
+    Returns:
+      (...) bool mask of the chosen elements. Ties are broken by flattened position.
+    """
+    flat = jnp.where(candidate, jax.lax.stop_gradient(neg_loss), -jnp.inf).reshape(-1)
+    order = jnp.argsort(-flat, stable=True)
+    rank = jnp.zeros(flat.shape, jnp.int32).at[order].set(jnp.arange(flat.shape[0],
+                                                                     dtype=jnp.int32))
+    keep = (rank < num_keep).reshape(candidate.shape)
+    return keep & candidate
+
+
+def grasp_loss(cls_logits, deltas, positive, target_deltas, roi_valid_fg, neg_ratio=3,
+               beta=1.0):
+    """Grasp head loss with online hard negative mining (paper Eq. 4-5).
+
+    Args:
+      cls_logits: (B, F, K, 2) logits (not graspable, graspable) per oriented anchor.
+      deltas: (B, F, K, 5) predicted Eq. 1 deltas; target_deltas: (B, F, K, 5)
+        (grasp_targets); positive: (B, F, K) bool.
+      roi_valid_fg: (B, F) bool, the RoI slot holds a foreground RoI (only those anchors count).
+      neg_ratio: negatives per positive (3).
+    Returns:
+      cls_loss: cross-entropy over the P positives (label graspable) and the
+        ``min(neg_ratio * P, #candidates)`` hardest negatives (label not graspable), divided by
+        their number; P counts positives over the whole batch; negatives are the non-positive
+        anchors of foreground RoIs, ranked by their own (not-graspable) cross-entropy, i.e. the
+        ones most confidently called graspable;
+      reg_loss: smooth-L1 summed over the 5 coordinates of the positives, divided by P.
+      Both are 0 when P = 0.
+    """
+    roi_ok = jnp.asarray(roi_valid_fg, bool)[:, :, None]
+    pos = jnp.asarray(positive, bool) & roi_ok
+    cand = roi_ok & ~pos
+    n_pos = jnp.sum(pos.astype(jnp.int32))
+    ce_pos = softmax_cross_entropy(cls_logits, jnp.full(pos.shape, GRASPABLE, jnp.int32))
+    ce_neg = softmax_cross_entropy(cls_logits, jnp.full(pos.shape, NOT_GRASPABLE, jnp.int32))
+    hard = hard_negative_mask(ce_neg, cand, neg_ratio * n_pos)
+    n_neg = jnp.sum(hard.astype(jnp.int32))
+    cls_sum = jnp.sum(jnp.where(pos, ce_pos, 0.0)) + jnp.sum(jnp.where(hard, ce_neg, 0.0))
+    cls_loss = safe_div(cls_sum, n_pos + n_neg)
+    reg = jnp.sum(smooth_l1(deltas.astype(jnp.float32) - target_deltas, beta), axis=-1)
+    reg_loss = safe_div(jnp.sum(jnp.where(pos, reg, 0.0)), n_pos)
+    return cls_loss, reg_loss
+
+
+# --------------------------------------------------------------------------------------------
+# decoding
+
+
+def top_grasps(deltas, logits, rois, grid: int, k: int, anchor_size: float, std: float,
+               top_n: int):
+    """Each RoI's ``top_n`` grasps by graspable probability.
+
+    deltas (B, N, K, 5), logits (B, N, K, 2) of :class:`GraspHead` on rois (B, N, 4) (K = grid *
+    grid * k anchors) -> grasps (B, N, top_n, 5) canvas pixels, scores (B, N, top_n).
+    """
+    anchors = anchor_ops.grasp_anchors(rois, grid=grid, k=k, size=anchor_size, xp=jnp)
+    boxes = grasp_ops.decode(deltas, anchors, k, std, xp=jnp)
+    scores = jax.nn.softmax(logits, axis=-1)[..., 1]
+    top_s, top_i = jax.lax.top_k(scores, top_n)
+    return jnp.take_along_axis(boxes, top_i[..., None], axis=2), top_s

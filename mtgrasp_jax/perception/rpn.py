@@ -1,0 +1,210 @@
+"""The region proposal network: its head, anchor labels, loss and proposals.
+
+Anchors are ``ops.anchors.rpn_anchors`` of the C4 map (stride 16), ordered (y, x, a); boxes
+are x1y1x2y2 canvas pixels (``docs/conventions.md``); the ground truth comes in the padded
+batch layout of ``data/record.py`` (``M`` object slots with ``gt_valid``). All functions are
+static-shape, jit-compatible and batched over B images.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from mtgrasp_jax.geometry import boxes as box_ops
+from mtgrasp_jax.ops import sampling
+from mtgrasp_jax.ops.loss_terms import safe_div, sigmoid_cross_entropy, smooth_l1
+from mtgrasp_jax.ops.nms import nms
+from mtgrasp_jax.ops.selection import gather_rows, kth_largest
+
+RPN_FG = 1
+RPN_BG = 0
+RPN_IGNORE = -1
+
+_normal = nn.initializers.normal
+
+
+class RPNHead(nn.Module):
+    """3x3 conv + ReLU, then 1x1 objectness and 1x1 box deltas.
+
+    features (B, h, w, C4) -> logits (B, h*w*A) (objectness, sigmoid), deltas (B, h*w*A, 4),
+    ordered (y, x, a) like ``ops.anchors.rpn_anchors``.
+    """
+
+    num_anchors: int
+    hidden: int = 512
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, features):
+        x = nn.relu(nn.Conv(self.hidden, (3, 3), padding=1, dtype=self.dtype,
+                            kernel_init=_normal(0.01), name="conv")(features))
+        logits = nn.Conv(self.num_anchors, (1, 1), dtype=self.dtype,
+                         kernel_init=_normal(0.01), name="cls")(x)
+        deltas = nn.Conv(self.num_anchors * 4, (1, 1), dtype=self.dtype,
+                         kernel_init=_normal(0.01), name="box")(x)
+        b = features.shape[0]
+        return (logits.reshape(b, -1).astype(jnp.float32),
+                deltas.reshape(b, -1, 4).astype(jnp.float32))
+
+
+# --------------------------------------------------------------------------------------------
+# targets
+
+
+def rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou=0.7,
+                         negative_iou=0.3, allowed_border=0.0, positive_top_k=0,
+                         top_k_min_iou=None):
+    """RPN anchor labelling before sampling (Faster R-CNN rules), batched.
+
+    Args:
+      anchors: (A, 4) x1y1x2y2 canvas pixels (``ops.anchors.rpn_anchors``).
+      gt_boxes: (B, M, 4); gt_valid: (B, M) bool.
+      image_size: (B, 2) ``(h, w)`` of the valid image inside the canvas.
+      positive_iou, negative_iou: thresholds; allowed_border: pixels an anchor may stick out
+        of the valid image and still be labelled (py-faster-rcnn: 0); negative: every anchor
+        is labelled (Detectron2's ``BOUNDARY_THRESH = -1``), which also trains the anchor
+        shapes that cross the boundary wherever they are placed.
+      positive_top_k: k > 0 also makes positive, for every valid GT, its k inside anchors of
+        highest IoU (all anchors tied with the k-th count) that reach ``negative_iou``; an
+        ATSS-style rule (not in the paper) so that an object whose best anchors stay below
+        ``positive_iou`` (a thin bar between two rows of anchor centres) gets k positives
+        instead of one. 0: the paper's rule only. top_k_min_iou: the IoU those anchors must
+        reach instead (None: ``negative_iou``).
+    Returns dict:
+      inside: (B, A) bool, the anchor lies within ``[-border, w + border] x [-border, h + border]``
+        (all True for a negative border); anchors that cross the boundary are ignored
+        (neither positive nor negative);
+      positive: (B, A) bool, inside and (max IoU >= positive_iou, or the anchor attains the
+        maximum IoU of some valid GT over the inside anchors; all tied anchors count, as
+        py-faster-rcnn; a GT that overlaps no inside anchor (max IoU 0) creates none; or,
+        with ``positive_top_k``, it is one of a GT's top k);
+      negative: (B, A) bool, inside, not positive and max IoU < negative_iou;
+      max_iou: (B, A); matched_gt: (B, A) int32 slot of the max-IoU GT (0 when there is none).
+    """
+    anchors = jnp.asarray(anchors, jnp.float32)
+    gt_boxes = jnp.asarray(gt_boxes, jnp.float32)
+    gt_valid = jnp.asarray(gt_valid, bool)
+    size = jnp.asarray(image_size, jnp.float32)
+    h = size[:, 0:1]
+    w = size[:, 1:2]
+    b = float(allowed_border)
+    if b < 0:
+        inside = jnp.ones((size.shape[0], anchors.shape[0]), bool)
+    else:
+        inside = ((anchors[None, :, 0] >= -b) & (anchors[None, :, 1] >= -b)
+                  & (anchors[None, :, 2] <= w + b) & (anchors[None, :, 3] <= h + b))  # (B, A)
+
+    iou = box_ops.pairwise_iou(anchors[None], gt_boxes, valid_b=gt_valid, xp=jnp)  # (B, A, M)
+    max_iou = jnp.max(iou, axis=-1)
+    matched = jnp.argmax(iou, axis=-1).astype(jnp.int32)
+
+    iou_in = jnp.where(inside[:, :, None], iou, -1.0)
+    gt_max = jnp.max(iou_in, axis=1)  # (B, M) best IoU of each GT over inside anchors
+    gt_ok = gt_valid & (gt_max > 0)
+    best = jnp.any((iou_in == gt_max[:, None, :]) & gt_ok[:, None, :], axis=-1)
+
+    positive = inside & ((max_iou >= positive_iou) | best)
+    if positive_top_k:
+        k = min(int(positive_top_k), anchors.shape[0])
+        kth = kth_largest(jnp.swapaxes(iou_in, 1, 2), k)  # (B, M)
+        floor = negative_iou if top_k_min_iou is None else top_k_min_iou
+        top = (iou_in >= kth[:, None, :]) & (iou_in >= floor) & gt_valid[:, None, :]
+        positive = positive | (inside & jnp.any(top, axis=-1))
+    negative = inside & ~positive & (max_iou < negative_iou)
+    return dict(inside=inside, positive=positive, negative=negative, max_iou=max_iou,
+                matched_gt=matched)
+
+
+def rpn_targets(key, anchors, gt_boxes, gt_valid, image_size, positive_iou=0.7,
+                negative_iou=0.3, num_samples=256, positive_fraction=0.5,
+                stds=(1.0, 1.0, 1.0, 1.0), allowed_border=0.0, positive_top_k=0,
+                top_k_min_iou=None):
+    """Sampled RPN classification labels and box regression targets.
+
+    Args:
+      key: PRNG key (split per image).
+      anchors: (A, 4); gt_boxes: (B, M, 4); gt_valid: (B, M); image_size: (B, 2) ``(h, w)``.
+      See :func:`rpn_label_candidates` for the labelling rules; then per image at most
+      ``int(num_samples * positive_fraction)`` positives are sampled and negatives fill up to
+      ``num_samples`` (as many as available).
+    Returns dict (candidates of :func:`rpn_label_candidates` plus):
+      labels: (B, A) int32, 1 foreground, 0 background, -1 ignored (not sampled);
+      deltas: (B, A, 4) float32 ``boxes.encode(matched GT, anchor, stds)``; zero where
+        ``labels != 1``.
+    """
+    anchors = jnp.asarray(anchors, jnp.float32)
+    gt_boxes = jnp.asarray(gt_boxes, jnp.float32)
+    cand = rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou,
+                                negative_iou, allowed_border, positive_top_k, top_k_min_iou)
+    bsz = gt_boxes.shape[0]
+    keys = jax.random.split(key, bsz)
+    pos_sel, neg_sel = jax.vmap(sampling.sample_mask, in_axes=(0, 0, 0, None, None))(
+        keys, cand["positive"], cand["negative"], num_samples, positive_fraction)
+    labels = jnp.where(pos_sel, RPN_FG, jnp.where(neg_sel, RPN_BG, RPN_IGNORE)).astype(jnp.int32)
+    matched_boxes = gather_rows(gt_boxes, cand["matched_gt"])  # (B, A, 4)
+    deltas = box_ops.encode(matched_boxes, anchors[None], stds, xp=jnp)
+    deltas = jnp.where(pos_sel[..., None], deltas, 0.0)
+    return dict(cand, labels=labels, deltas=deltas)
+
+
+# --------------------------------------------------------------------------------------------
+# loss
+
+
+def rpn_loss(cls_logits, box_deltas, targets, beta=1.0 / 9.0):
+    """RPN objectness and box loss.
+
+    Args:
+      cls_logits: (B, A) objectness logits (sigmoid cross-entropy).
+      box_deltas: (B, A, 4) predicted deltas (same stds as the targets).
+      targets: dict of :func:`rpn_targets`: ``labels`` (B, A) in {1, 0, -1}, ``deltas``
+        (B, A, 4).
+      beta: smooth-L1 beta (1/9 = py-faster-rcnn's sigma 3; ``ops.loss_terms``).
+    Returns:
+      cls_loss: mean cross-entropy over the sampled anchors (label >= 0) of the whole batch;
+      box_loss: smooth-L1 summed over the 4 coordinates of the positive anchors, divided by the
+        number of sampled anchors (py-faster-rcnn's outside weights 1 / num_examples).
+    """
+    labels = targets["labels"]
+    sampled = labels >= 0
+    fg = labels == 1
+    n = jnp.sum(sampled)
+    ce = sigmoid_cross_entropy(cls_logits, fg)
+    cls_loss = safe_div(jnp.sum(jnp.where(sampled, ce, 0.0)), n)
+    reg = jnp.sum(smooth_l1(box_deltas.astype(jnp.float32) - targets["deltas"], beta), axis=-1)
+    box_loss = safe_div(jnp.sum(jnp.where(fg, reg, 0.0)), n)
+    return cls_loss, box_loss
+
+
+# --------------------------------------------------------------------------------------------
+# proposals
+
+
+def propose(rpn_logits, rpn_deltas, anchors, image_size, pre_nms: int, post_nms: int,
+            nms_iou: float, min_size: float):
+    """Proposals per image, no gradient.
+
+    rpn_logits (B, A), rpn_deltas (B, A, 4) of :class:`RPNHead`; anchors (A, 4); image_size
+    (B, 2) valid ``(h, w)``. The deltas decode onto the anchors, the boxes are clipped to the
+    image, those with a side under ``min_size`` are invalid, and NMS at ``nms_iou`` keeps up to
+    ``post_nms`` of the ``pre_nms`` best by objectness. -> boxes (B, post_nms, 4) canvas
+    pixels, by score, and valid (B, post_nms) bool.
+    """
+    anchors = jnp.asarray(anchors)
+    boxes = box_ops.decode(jax.lax.stop_gradient(rpn_deltas), anchors, xp=jnp)
+    hw = image_size.astype(jnp.float32)
+    boxes = box_ops.clip_to_image(boxes, hw[:, 0:1], hw[:, 1:2], xp=jnp)
+    wh = boxes[..., 2:] - boxes[..., :2]
+    valid = jnp.all(wh >= min_size, axis=-1)
+    scores = jax.lax.stop_gradient(rpn_logits)
+    pre = min(pre_nms, anchors.shape[0])
+    post = min(post_nms, pre)
+
+    def one(b, s, v):
+        idx, keep = nms(b, s, nms_iou, post, valid=v, pre_nms_top_k=pre)
+        return b[idx], keep
+
+    props, keep = jax.vmap(one)(boxes, scores, valid)
+    return props, keep
