@@ -2,11 +2,11 @@
 
 Images are (H, W, 3) RGB (uint8 or float32 in [0, 255]); boxes (N, 4) x1y1x2y2 and grasps
 (G, 5) ``(cx, cy, w, h, theta)`` in continuous 0-based pixels of the image they come with
-(``geometry/``). Geometric transforms map every label exactly: a pixel's continuous square
-``[x, x+1) x [y, y+1)`` goes to the transformed pixel's square, boxes are the bounding box of
-their transformed corners (exact for flips and 90-degree turns), grasps are mapped through
-their four corners (``rect_to_corners`` -> point map -> ``corners_to_rect``), so theta is right
-in the one convention. Class ids, grasp owners and relations do not change.
+(``geometry/``, docs/conventions.md). Geometric transforms map every label exactly: a pixel's
+continuous square ``[x, x+1) x [y, y+1)`` goes to the transformed pixel's square, boxes are the
+bounding box of their transformed corners (exact for flips and 90-degree turns), grasps are
+mapped through their four corners (``rect_to_corners`` -> point map -> ``corners_to_rect``), so
+theta is right in the one convention. Class ids, grasp owners and relations do not change.
 
 Randomness comes only from the ``np.random.Generator`` passed in (grain's per-element RNG in the
 training pipeline), so every example is reproducible.
@@ -121,28 +121,21 @@ def photometric(image, rng, brightness=32.0, contrast=(0.6, 1.4), saturation=(0.
     return np.clip(img, 0.0, 255.0).astype(np.float32)
 
 
-def random_augment(image, boxes, grasps, rng, flip=True, rotate=True, photo=True, masks=None):
+def random_augment(image, boxes, grasps, rng, flip=True, rotate=True, photo=True):
     """The training augmentation: flip (p=0.5), rot90 by k ~ U{0..3}, photometric.
 
     Returns (image, boxes, grasps); the image is float32 in [0, 255] when ``photo`` is on,
-    else of the input dtype; its size changes for odd k. With ``masks`` ((H, W) array, e.g.
-    the packed object masks of ``SceneRecord.load_masks``) the same flip and turn are applied
-    to it and it is returned fourth; the random draws are the same with or without it.
+    else of the input dtype; its size changes for odd k.
     """
     if flip and rng.uniform() < 0.5:
         image, boxes, grasps = hflip(image, boxes, grasps)
-        if masks is not None:
-            masks = np.ascontiguousarray(masks[:, ::-1])
     if rotate:
         k = int(rng.integers(4))
         if k:
             image, boxes, grasps = rot90(image, boxes, grasps, k)
-            if masks is not None:
-                masks = np.ascontiguousarray(np.rot90(masks, k))
     if photo:
         image = photometric(image, rng)
-    out = (image, np.asarray(boxes, np.float32), np.asarray(grasps, np.float32))
-    return out if masks is None else (*out, masks)
+    return image, np.asarray(boxes, np.float32), np.asarray(grasps, np.float32)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -185,19 +178,6 @@ def resize_and_pad(image, boxes, grasps, short_side, max_size, canvas):
     grasps = np.asarray(grasps, np.float32).reshape(-1, 5).copy()
     grasps[:, :4] *= np.float32(scale)
     return out, boxes, grasps, scale, (rh, rw)
-
-
-def resize_and_pad_masks(masks, size, canvas):
-    """Packed masks (h, w) (any integer dtype) -> (Hc, Wc) of the same dtype: resized to
-    ``size`` = (rh, rw) of :func:`resize_and_pad` by nearest neighbour (bits cannot be
-    interpolated) and placed top-left in a zero canvas, so they stay on the image's pixels."""
-    rh, rw = (int(v) for v in size)
-    m = np.asarray(masks)
-    if m.shape != (rh, rw):
-        m = cv2.resize(m, (rw, rh), interpolation=cv2.INTER_NEAREST)
-    out = np.zeros(tuple(int(v) for v in canvas), m.dtype)
-    out[:rh, :rw] = m
-    return out
 
 
 def to_fixed_shapes(image, image_size, scale, boxes, classes, relations, grasps, grasp_owner,

@@ -7,7 +7,7 @@ Training::
       .repeat()                         # infinite
       .random_map(make example)         # load JPEG, augment, resize_and_pad, to_fixed_shapes
       .batch(B, drop_remainder=True)    # stacked numpy arrays, the layout of data/record.py
-      .to_iter_dataset(...)             # threads prefetch (data.num_threads)
+      .to_iter_dataset(...)             # READ_THREADS threads prefetch
       [.mp_prefetch(num_workers)]       # optional worker processes (data.num_workers > 0)
 
 The per-element RNG of ``random_map`` is derived by grain from ``seed`` and the element's
@@ -25,13 +25,10 @@ import grain
 import ml_collections
 import numpy as np
 
-from mtgrasp_jax.data.augment import (
-    random_augment,
-    resize_and_pad,
-    resize_and_pad_masks,
-    to_fixed_shapes,
-)
+from mtgrasp_jax.data.augment import random_augment, resize_and_pad, to_fixed_shapes
 from mtgrasp_jax.data.record import BATCH_KEYS, SceneRecord
+
+READ_THREADS = 2  # grain reader threads of every stream (in each worker process, if any)
 
 
 def default_data_config() -> ml_collections.ConfigDict:
@@ -39,10 +36,10 @@ def default_data_config() -> ml_collections.ConfigDict:
 
     Keys: ``short_side`` (int), ``max_size`` (int), ``canvas`` ((H, W), multiples of 16),
     ``max_objects`` (int, GT slots M), ``max_grasps`` (int, GT grasp slots G),
-    ``augment_flip``, ``augment_rot90``, ``augment_photometric`` (bools), ``object_masks``
-    (bool: training batches also carry the packed object masks, ``masks``), ``num_workers``
-    (int, grain worker processes; 0 = in process), ``num_threads`` (int, grain reader threads).
-    For VMRD at the paper's setting use short_side 600, max_size 1000, canvas (608, 800).
+    ``augment_flip``, ``augment_rot90``, ``augment_photometric`` (bools), ``num_workers``
+    (int, grain worker processes; 0 = in process), and the other ``data`` keys of
+    ``defaults.paper_config``. For VMRD at the paper's setting use short_side 600, max_size
+    1000, canvas (608, 800).
     """
     from mtgrasp_jax.defaults import paper_config
 
@@ -50,20 +47,11 @@ def default_data_config() -> ml_collections.ConfigDict:
     c.short_side = c.max_size = 320
     c.canvas = (320, 320)
     c.num_workers = 0
-    c.num_threads = 2
     return c
 
 
-def _get(cfg, key, default):
-    try:
-        v = getattr(cfg, key)
-    except (AttributeError, KeyError):
-        return default
-    return default if v is None else v
-
-
 def example_from_record(record: SceneRecord, data_cfg, image=None, rng=None, augment=False,
-                        index=0, masks=False) -> dict:
+                        index=0) -> dict:
     """One example in the batch-element layout (``data/record.py``, no batch axis).
 
     Args:
@@ -74,30 +62,22 @@ def example_from_record(record: SceneRecord, data_cfg, image=None, rng=None, aug
         the first ``max_grasps`` grasps are kept).
       augment: apply the augmentations enabled in ``data_cfg`` (needs ``rng``).
       index: the record's position in its split (the ``index`` entry).
-      masks: also the ``masks`` entry (``record.load_masks()``, moved with the image).
     """
     if image is None:
         image = record.load_image()
-    packed = record.load_masks() if masks else None
     boxes, grasps = record.boxes, record.grasps
     if augment:
         if rng is None:
             raise ValueError("augment=True needs an rng")
-        out = random_augment(
+        image, boxes, grasps = random_augment(
             image, boxes, grasps, rng, flip=bool(data_cfg.augment_flip),
-            rotate=bool(data_cfg.augment_rot90), photo=bool(data_cfg.augment_photometric),
-            masks=packed)
-        image, boxes, grasps = out[:3]
-        packed = out[3] if masks else None
+            rotate=bool(data_cfg.augment_rot90), photo=bool(data_cfg.augment_photometric))
     canvas = tuple(int(v) for v in data_cfg.canvas)
     canvas_img, boxes, grasps, scale, size = resize_and_pad(
         image, boxes, grasps, int(data_cfg.short_side), int(data_cfg.max_size), canvas)
-    example = to_fixed_shapes(canvas_img, size, scale, boxes, record.classes,
-                              record.relations, grasps, record.grasp_owner, index,
-                              int(data_cfg.max_objects), int(data_cfg.max_grasps), rng=rng)
-    if masks:
-        example["masks"] = resize_and_pad_masks(packed, size, canvas)
-    return example
+    return to_fixed_shapes(canvas_img, size, scale, boxes, record.classes, record.relations,
+                           grasps, record.grasp_owner, index, int(data_cfg.max_objects),
+                           int(data_cfg.max_grasps), rng=rng)
 
 
 class _Indexed:
@@ -123,25 +103,20 @@ class _MakeExample:
             for k in ("short_side", "max_size", "canvas", "max_objects", "max_grasps",
                       "augment_flip", "augment_rot90", "augment_photometric")})
         self.augment = augment
-        # The masks are training targets only: evaluation never reads them.
-        self.masks = augment and bool(_get(data_cfg, "object_masks", False))
 
     def __call__(self, element, rng=None):
         index, record = element
         return example_from_record(record, self.cfg, rng=rng, augment=self.augment,
-                                   index=index, masks=self.masks)
+                                   index=index)
 
 
 def stack_examples(examples) -> dict:
-    """Stack per-example dicts into a batch dict (keys ``record.BATCH_KEYS``, then ``masks``
-    when the examples have them)."""
-    keys = BATCH_KEYS + (("masks",) if "masks" in examples[0] else ())
-    return {k: np.stack([e[k] for e in examples]) for k in keys}
+    """Stack per-example dicts into a batch dict (keys ``record.BATCH_KEYS``)."""
+    return {k: np.stack([e[k] for e in examples]) for k in BATCH_KEYS}
 
 
-def _read_options(data_cfg):
-    threads = int(_get(data_cfg, "num_threads", 2))
-    return grain.ReadOptions(num_threads=threads, prefetch_buffer_size=max(4 * threads, 1))
+def _read_options():
+    return grain.ReadOptions(num_threads=READ_THREADS, prefetch_buffer_size=4 * READ_THREADS)
 
 
 def make_train_dataset(records, data_cfg, batch_size, seed) -> grain.IterDataset:
@@ -164,8 +139,8 @@ def make_train_dataset(records, data_cfg, batch_size, seed) -> grain.IterDataset
           .repeat()
           .random_map(_MakeExample(data_cfg, augment=True), seed=int(seed))
           .batch(int(batch_size), drop_remainder=True, batch_fn=stack_examples))
-    it = ds.to_iter_dataset(_read_options(data_cfg))
-    workers = int(_get(data_cfg, "num_workers", 0))
+    it = ds.to_iter_dataset(_read_options())
+    workers = int(data_cfg.num_workers)
     if workers > 0:
         it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers))
     return it
@@ -180,4 +155,4 @@ def make_eval_dataset(records, data_cfg, batch_size=1) -> grain.IterDataset:
     ds = (grain.MapDataset.source(_Indexed(records))
           .map(_MakeExample(data_cfg, augment=False))
           .batch(int(batch_size), drop_remainder=False, batch_fn=stack_examples))
-    return ds.to_iter_dataset(_read_options(data_cfg))
+    return ds.to_iter_dataset(_read_options())

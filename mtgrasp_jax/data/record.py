@@ -11,9 +11,7 @@ VMRD and for the built-in synthetic scenes alike, in ORIGINAL image pixels:
 * ``grasps``: (G, 5) float32 ``(cx, cy, w, h, theta)`` (``geometry/grasps.py``);
 * ``grasp_owner``: (G,) int32 index into the N objects (not a node id);
 * ``relations``: (N, N) int32, ``relations[i, j]`` is the label of the ordered pair
-  (object i, object j) in ``labels`` ids (PARENT, CHILD, NONE), mirrored, diagonal NONE;
-* ``mask_path``: str or None, the 16-bit PNG of full object masks (bit k = object k) where the
-  dataset has one (the built-in synthetic scenes' ``Masks/``; real VMRD has none).
+  (object i, object j) in ``labels`` ids (PARENT, CHILD, NONE), mirrored, diagonal NONE.
 
 The image itself is loaded on demand (``load_image``), so a whole split's annotations fit in
 memory cheaply.
@@ -31,9 +29,9 @@ pixels (original pixels times ``scale``; the image sits in the top-left corner o
   ``object_valid[i] & object_valid[j] & (i != j)``;
 * ``grasps``: (B, G, 5) float32; ``grasp_owner``: (B, G) int32 object slot (0 in padding);
   ``grasp_valid``: (B, G) bool;
-* ``index``: (B,) int32 position of the record in its split (to find the image id again);
-* ``masks`` (only with ``data.object_masks``, training batches): (B, Hc, Wc) uint16, bit k set
-  where object slot k's full mask lies (canvas pixels, zero padding).
+* ``index``: (B,) int32 position of the record in its split (to find the image id again).
+
+Conventions (boxes, grasps, angle sign, relation labels, canvas): docs/conventions.md.
 """
 
 from __future__ import annotations
@@ -60,7 +58,6 @@ class SceneRecord:
     grasps: np.ndarray
     grasp_owner: np.ndarray
     relations: np.ndarray
-    mask_path: str | None = None
 
     @property
     def num_objects(self) -> int:
@@ -69,23 +66,6 @@ class SceneRecord:
     def load_image(self) -> np.ndarray:
         """(H, W, 3) uint8 RGB. Raises ``ValueError`` naming the file if it cannot be read."""
         return read_rgb(self.image_path)
-
-    def load_masks(self) -> np.ndarray:
-        """(H, W) uint16, bit k set where object k's full mask lies. ``ValueError`` naming the
-        file when the record has none, or it is unreadable or of the wrong size."""
-        import cv2
-
-        if self.mask_path is None:
-            raise ValueError(f"image {self.image_id}: no object mask file (Masks/"
-                             f"{self.image_id}.png); only the built-in synthetic scenes have "
-                             "masks (data.object_masks needs them)")
-        m = cv2.imread(str(self.mask_path), cv2.IMREAD_UNCHANGED)
-        if m is None or m.ndim != 2:
-            raise ValueError(f"{self.mask_path}: unreadable, or not a one-channel mask image")
-        if m.shape != (self.height, self.width):
-            raise ValueError(f"{self.mask_path}: {m.shape[0]}x{m.shape[1]} pixels, expected "
-                             f"the image's {self.height}x{self.width}")
-        return m.astype(np.uint16)
 
 
 def read_rgb(path) -> np.ndarray:

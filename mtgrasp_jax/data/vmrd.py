@@ -194,7 +194,6 @@ class VMRDReader:
         xml_path = self.root / "Annotations" / f"{image_id}.xml"
         jpg_path = self.root / "JPEGImages" / f"{image_id}.jpg"
         grasp_path = self.root / "Grasps" / f"{image_id}.txt"
-        mask_path = self.root / "Masks" / f"{image_id}.png"  # optional (synthetic scenes only)
         missing = [p for p in (xml_path, jpg_path, grasp_path) if not p.is_file()]
         if len(missing) == 3:
             problems.append(f"{xml_path}: missing file (id {image_id!r} is listed in ImageSets "
@@ -228,7 +227,6 @@ class VMRDReader:
             grasps=grasps,
             grasp_owner=owner,
             relations=relations,
-            mask_path=str(mask_path) if mask_path.is_file() else None,
         )
 
     def _parse_xml(self, path, problems):

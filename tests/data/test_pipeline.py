@@ -14,7 +14,6 @@ def cfg():
     c.canvas = (96, 112)
     c.max_objects = 6
     c.max_grasps = 24
-    c.num_threads = 1
     return c
 
 
