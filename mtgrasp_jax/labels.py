@@ -1,11 +1,16 @@
-"""Label conventions: the VMRD object classes and the relation class ids.
+"""Label conventions: the object class lists and the relation class ids.
 
 This module is the one definition of both; everything else imports it.
 JAX-free; NumPy is imported only when an array function needs it.
 
-Object classes: index 0 is ``__background__``; VMRD's 31 classes follow in the order of the
-authors' code (SPEC section 2). A config may replace the list (``data.classes``), e.g. for the
-built-in synthetic scenes, which use their own shape classes.
+Object classes (docs/conventions.md): index 0 is ``__background__`` in every list.
+
+* ``VMRD_CLASSES``: VMRD's 31 classes, in the order of the authors' code (docs/data.md);
+* ``SYNTHETIC_CLASSES``: the 8 shape classes of the built-in synthetic scenes
+  (``data/synthetic.py``, docs/data.md).
+
+A config picks one by name (``data.classes``: ``"vmrd"`` or ``"synthetic"``,
+:func:`class_list_by_name`).
 
 Relation ids, for an ordered pair (o1, o2) of objects:
 
@@ -27,6 +32,22 @@ VMRD_CLASSES: tuple[str, ...] = (
 )
 assert len(VMRD_CLASSES) == 32
 
+SYNTHETIC_CLASSES: tuple[str, ...] = (
+    BACKGROUND, "bar", "disc", "ring", "triangle", "cross", "l_shape", "ellipse", "star",
+)
+
+CLASS_LISTS = ("vmrd", "synthetic")    # the names ``data.classes`` accepts
+CLASS_LIST_TITLES = {"vmrd": "VMRD", "synthetic": "synthetic-scenes"}  # for messages
+
+
+def class_list_by_name(name: str) -> tuple[str, ...]:
+    """The class names (background first) of the list called ``name``: 'vmrd' or 'synthetic'."""
+    if name == "vmrd":
+        return VMRD_CLASSES
+    if name == "synthetic":
+        return SYNTHETIC_CLASSES
+    raise ValueError(f"class list: expected one of {CLASS_LISTS}, got {name!r}")
+
 PARENT = 0
 CHILD = 1
 NONE = 2
@@ -46,8 +67,9 @@ def combine_directions(probs, xp=None):
     """Average every ordered pair with its mirror: ``q[i, j] = (p[i, j] + mirror(p[j, i])) / 2``.
 
     ``mirror`` swaps the PARENT and CHILD entries, so ``q[j, i] == mirror(q[i, j])`` exactly
-    (SPEC section 4: the two directions of a pair are averaged). probs: (..., N, N, 3) with any
-    leading batch dimensions; ``xp``: ``numpy`` (default) or ``jax.numpy``.
+    (the two directions of a pair are averaged; relation labels: docs/conventions.md).
+    probs: (..., N, N, 3) with any leading batch dimensions; ``xp``: ``numpy`` (default) or
+    ``jax.numpy``.
     """
     if xp is None:
         import numpy as xp

@@ -1,6 +1,6 @@
 """Where a config's records come from: a local VMRD copy or the built-in synthetic scenes.
 
-Both go through the same VMRD reader (DESIGN promise 5); the synthetic scenes are generated on
+Both go through the same VMRD reader (docs/data.md); the synthetic scenes are generated on
 first use into ``data.root`` (default ``cache/synthetic_default``) and reused afterwards.
 """
 
@@ -9,6 +9,9 @@ from __future__ import annotations
 from pathlib import Path
 
 from mtgrasp_jax.data.record import SceneRecord
+from mtgrasp_jax.data.synthetic import ensure_dataset
+from mtgrasp_jax.data.vmrd import VMRDReader
+from mtgrasp_jax.labels import class_list_by_name
 
 VMRD_HELP = (
     "VMRD is not downloaded by this project: get VMRD v2 from its authors (Xi'an Jiaotong "
@@ -22,22 +25,6 @@ class DataRootError(FileNotFoundError):
     pass
 
 
-CLASS_LISTS = ("vmrd", "synthetic")
-
-
-def class_list_by_name(name: str) -> tuple[str, ...]:
-    """The class names (background first) of the list called ``name``: 'vmrd' or 'synthetic'."""
-    if name == "vmrd":
-        from mtgrasp_jax.labels import VMRD_CLASSES
-
-        return VMRD_CLASSES
-    if name == "synthetic":
-        from mtgrasp_jax.data.synthetic import SYNTHETIC_CLASSES
-
-        return tuple(SYNTHETIC_CLASSES)
-    raise ValueError(f"class list: expected one of {CLASS_LISTS}, got {name!r}")
-
-
 def class_list(config) -> tuple[str, ...]:
     """The class names (background first) named by ``config.data.classes``."""
     return class_list_by_name(config.data.classes)
@@ -47,8 +34,6 @@ def dataset_root(config) -> Path:
     """The VMRD-layout root of the config's data, generating the synthetic scenes if needed."""
     d = config.data
     if d.dataset == "synthetic":
-        from mtgrasp_jax.data.synthetic import ensure_dataset
-
         s = d.synthetic
         root = Path(d.root or "cache/synthetic_default")
         ensure_dataset(root, num_train=s.num_train, num_test=s.num_test,
@@ -67,8 +52,6 @@ def dataset_root(config) -> Path:
 
 def load_records(config, split: str) -> list[SceneRecord]:
     """All records of ``split`` ('trainval', 'test', ...) of the config's dataset."""
-    from mtgrasp_jax.data.vmrd import VMRDReader
-
     reader = VMRDReader(dataset_root(config), classes=class_list(config),
-                        strict=config.data.get("strict", True))
+                        strict=config.data.strict)
     return reader.read_split(split)

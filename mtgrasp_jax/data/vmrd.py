@@ -1,4 +1,4 @@
-"""The VMRD reader (SPEC section 2) and its command line (``check``, ``show``).
+"""The VMRD reader (docs/data.md) and its command line (``check``, ``show``).
 
 Layout read::
 
@@ -7,7 +7,7 @@ Layout read::
     <root>/Grasps/<id>.txt             one grasp rectangle per line
     <root>/ImageSets/Main/<split>.txt  image ids, one per line
 
-Rules (exactly SPEC section 2):
+Rules (docs/data.md; boxes and grasps: docs/conventions.md):
 
 * ``<name>``: lower-cased and stripped, looked up in ``classes`` (index = class id).
 * ``<bndbox>``: 1-based; 1 is subtracted from every coordinate (``geometry/boxes.py``).
@@ -37,8 +37,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
-import struct
 import sys
 import xml.etree.ElementTree as ET
 from collections import Counter
@@ -46,68 +44,26 @@ from pathlib import Path
 
 import numpy as np
 
+from mtgrasp_jax.data.jpeg import image_size
 from mtgrasp_jax.data.record import SceneRecord
+from mtgrasp_jax.data.synthetic import is_synthetic_root
 from mtgrasp_jax.geometry.grasps import corners_to_rect
-from mtgrasp_jax.labels import CHILD, NONE, PARENT, VMRD_CLASSES, mirror_relation
+from mtgrasp_jax.labels import (
+    CHILD,
+    CLASS_LIST_TITLES,
+    CLASS_LISTS,
+    NONE,
+    PARENT,
+    VMRD_CLASSES,
+    class_list_by_name,
+    mirror_relation,
+)
 
 log = logging.getLogger(__name__)
 
 
 class VMRDFormatError(ValueError):
     """A problem in a VMRD-layout dataset; the message starts with ``file[:line]: ``."""
-
-
-_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
-
-
-def jpeg_size(path) -> tuple[int, int] | None:
-    """(height, width) from a JPEG's SOF header without decoding, or None if not parseable."""
-    try:
-        with open(path, "rb") as f:
-            if f.read(2) != b"\xff\xd8":
-                return None
-            while True:
-                b = f.read(1)
-                if not b:
-                    return None
-                if b != b"\xff":
-                    continue
-                m = f.read(1)
-                while m == b"\xff":
-                    m = f.read(1)
-                if not m:
-                    return None
-                marker = m[0]
-                if marker in (0x01, 0xD8) or 0xD0 <= marker <= 0xD7:
-                    continue
-                if marker == 0xD9:
-                    return None
-                seg = f.read(2)
-                if len(seg) < 2:
-                    return None
-                length = struct.unpack(">H", seg)[0]
-                if marker in _SOF:
-                    data = f.read(5)
-                    if len(data) < 5:
-                        return None
-                    h, w = struct.unpack(">HH", data[1:5])
-                    return (h, w) if h > 0 and w > 0 else None
-                f.seek(length - 2, os.SEEK_CUR)
-    except OSError:
-        return None
-
-
-def image_size(path) -> tuple[int, int] | None:
-    """(height, width) of an image file (JPEG header, else an OpenCV decode), or None."""
-    hw = jpeg_size(path)
-    if hw is not None:
-        return hw
-    import cv2
-
-    img = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        return None
-    return int(img.shape[0]), int(img.shape[1])
 
 
 def _num(text, what, where, problems, cast=float):
@@ -135,21 +91,25 @@ class VMRDReader:
     Args:
       root: the dataset directory.
       classes: class names indexed by class id (``labels.VMRD_CLASSES``, or e.g.
-        ``data.synthetic.SYNTHETIC_CLASSES``).
+        ``labels.SYNTHETIC_CLASSES``).
       strict: raise ``VMRDFormatError`` at the first problem (True), or skip bad images and
         record their problems (False).
+      warn: with ``strict=False``, log one warning line per skipped image.
     Attributes:
       problems: list of str ``file[:line]: what`` (grows with every read).
       skipped: number of images skipped (strict=False only).
+      names_seen: ``Counter`` of every ``<name>`` read (lower-cased, stripped), known or not.
     """
 
-    def __init__(self, root, classes=VMRD_CLASSES, strict=True):
+    def __init__(self, root, classes=VMRD_CLASSES, strict=True, warn=True):
         self.root = Path(root)
         self.classes = tuple(classes)
         self.class_index = {c.lower().strip(): i for i, c in enumerate(self.classes) if i > 0}
         self.strict = strict
+        self.warn = warn
         self.problems: list[str] = []
         self.skipped = 0
+        self.names_seen: Counter[str] = Counter()
 
     # -- splits ---------------------------------------------------------------------------------
 
@@ -185,8 +145,9 @@ class VMRDReader:
                 raise VMRDFormatError(problems[0])
             self.problems.extend(problems)
             self.skipped += 1
-            log.warning("skipping image %s: %s%s", image_id, problems[0],
-                        f" (+{len(problems) - 1} more)" if len(problems) > 1 else "")
+            if self.warn:
+                log.warning("skipping image %s: %s%s", image_id, problems[0],
+                            f" (+{len(problems) - 1} more)" if len(problems) > 1 else "")
             return None
         return rec
 
@@ -242,6 +203,7 @@ class VMRDReader:
             o = {}
             name_el = obj.find("name")
             name = (name_el.text or "").lower().strip() if name_el is not None else ""
+            self.names_seen[name] += 1
             if name not in self.class_index:
                 problems.append(f"{where}: unknown class {name!r}")
             o["cls"] = self.class_index.get(name, 0)
@@ -370,10 +332,26 @@ _REL = {PARENT: "parent", CHILD: "child", NONE: "none"}
 # Command line.
 
 
-def _class_list(name):
-    from mtgrasp_jax.data.sources import class_list_by_name
+def default_class_list(root) -> str:
+    """The class list to check ``root`` with: ``"synthetic"`` when it holds the built-in scenes
+    (their generator's manifest, ``synthetic.read_manifest``), else ``"vmrd"``."""
+    return "synthetic" if is_synthetic_root(root) else "vmrd"
 
-    return class_list_by_name(name)
+
+def wrong_class_list(where, names, classes) -> str | None:
+    """One line when ``classes`` is the wrong list for ``where`` (a root, or an image): some of
+    the class ``names`` read there are not in ``classes`` and every one is in another of
+    ``labels.CLASS_LISTS``; else None."""
+    names = {n for n in names if n}
+    known = {c.lower().strip() for c in classes[1:]}
+    if not names or names <= known:
+        return None
+    for other in CLASS_LISTS:
+        other_known = {c.lower().strip() for c in class_list_by_name(other)[1:]}
+        if other_known != known and names <= other_known:
+            return (f"every class in {where} is a {CLASS_LIST_TITLES[other]} class: "
+                    f"use --classes {other}")
+    return None
 
 
 def _hist(counter, keys=None):
@@ -382,9 +360,13 @@ def _hist(counter, keys=None):
 
 
 def check(root, classes=VMRD_CLASSES, out=None) -> int:
-    """Print a summary of every split and every problem; returns the number of problems."""
+    """Print a summary of every split and every problem; returns the number of problems.
+
+    When ``classes`` is the wrong list for ``root`` (:func:`wrong_class_list`) the problems are
+    counted but not listed: one line says which list to use instead.
+    """
     out = sys.stdout if out is None else out
-    reader = VMRDReader(root, classes=classes, strict=False)
+    reader = VMRDReader(root, classes=classes, strict=False, warn=False)
     splits = reader.splits()
     if not splits:
         reader.problems.append(f"{Path(root) / 'ImageSets' / 'Main'}: missing split files")
@@ -407,6 +389,12 @@ def check(root, classes=VMRD_CLASSES, out=None) -> int:
     print(f"objects per image: {_hist(per_obj)}", file=out)
     print("classes: " + ", ".join(f"{classes[c]}: {per_cls[c]}" for c in sorted(per_cls)),
           file=out)
+    hint = wrong_class_list(root, reader.names_seen, classes)
+    if hint is not None:
+        print(f"problems: {len(reader.problems)} (not listed: the class list does not fit)",
+              file=out)
+        print(hint, file=out)
+        return len(reader.problems)
     print(f"problems: {len(reader.problems)}", file=out)
     for p in reader.problems:
         print(p, file=out)
@@ -421,7 +409,13 @@ def show(root, image_id, out_path, classes=VMRD_CLASSES, split=None, augment_see
     if split is not None and image_id not in reader.split_ids(split):
         raise VMRDFormatError(f"{reader.root / 'ImageSets' / 'Main' / split}.txt: id "
                               f"{image_id!r} not in split {split!r}")
-    rec = reader.read_record(image_id)
+    try:
+        rec = reader.read_record(image_id)
+    except VMRDFormatError as e:
+        hint = wrong_class_list(f"image {image_id}", reader.names_seen, classes)
+        if hint is not None:
+            raise VMRDFormatError(f"{e}; {hint}") from None
+        raise
     image, boxes, grasps = rec.load_image(), rec.boxes, rec.grasps
     if augment_seed is not None:
         from mtgrasp_jax.data.augment import random_augment
@@ -444,30 +438,31 @@ def show(root, image_id, out_path, classes=VMRD_CLASSES, split=None, augment_see
     viz.save_image(out_path, viz.hstack([scene, graph]))
 
 
+CLASSES_HELP = ("the class list (labels.py): default synthetic where ROOT holds the built-in "
+                "synthetic scenes (their manifest.json), else vmrd")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m mtgrasp_jax.data.vmrd", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
     pc = sub.add_parser("check", help="summarise a dataset and list its problems")
     pc.add_argument("root")
-    pc.add_argument("--classes", choices=("vmrd", "synthetic"), default="vmrd")
+    pc.add_argument("--classes", choices=CLASS_LISTS, default=None, help=CLASSES_HELP)
     ps = sub.add_parser("show", help="draw one image's ground truth")
     ps.add_argument("root")
     ps.add_argument("--id", required=True)
     ps.add_argument("--split", default=None)
     ps.add_argument("--augment", type=int, default=None, metavar="SEED",
                     help="apply the random training augmentation with this seed")
-    ps.add_argument("--classes", choices=("vmrd", "synthetic"), default=None,
-                    help="default: synthetic if the root holds a synthetic manifest, else vmrd")
+    ps.add_argument("--classes", choices=CLASS_LISTS, default=None, help=CLASSES_HELP)
     ps.add_argument("--out", required=True)
     a = p.parse_args(argv)
+    classes = class_list_by_name(a.classes or default_class_list(a.root))
     if a.cmd == "check":
-        return 1 if check(a.root, _class_list(a.classes)) else 0
-    cls = a.classes
-    if cls is None:
-        cls = "synthetic" if (Path(a.root) / "manifest.json").is_file() else "vmrd"
+        return 1 if check(a.root, classes) else 0
     try:
-        show(a.root, a.id, a.out, _class_list(cls), a.split, a.augment)
+        show(a.root, a.id, a.out, classes, a.split, a.augment)
     except VMRDFormatError as e:
         print(e, file=sys.stderr)
         return 1

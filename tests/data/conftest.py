@@ -14,7 +14,7 @@ def synthetic_root(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def synthetic_records(synthetic_root):
-    from mtgrasp_jax.data.synthetic import SYNTHETIC_CLASSES
     from mtgrasp_jax.data.vmrd import VMRDReader
+    from mtgrasp_jax.labels import SYNTHETIC_CLASSES
 
     return VMRDReader(synthetic_root, classes=SYNTHETIC_CLASSES).read_split("trainval")

@@ -1,14 +1,17 @@
 """The synthetic scene generator: deterministic, clean under check, relations by construction."""
 
 import json
+import shutil
 
+import cv2
 import numpy as np
 import pytest
 
 from mtgrasp_jax.data import synthetic as S
 from mtgrasp_jax.data import vmrd
+from mtgrasp_jax.data.synthetic_shapes import MIN_VISIBLE_FRACTION
 from mtgrasp_jax.geometry.grasps import rect_to_corners
-from mtgrasp_jax.labels import CHILD, NONE, PARENT
+from mtgrasp_jax.labels import CHILD, NONE, PARENT, SYNTHETIC_CLASSES, VMRD_CLASSES
 
 
 def _files(root):
@@ -51,6 +54,77 @@ def test_check_passes_with_no_problems(synthetic_root, capsys):
     assert vmrd.main(["check", str(synthetic_root), "--classes", "synthetic"]) == 0
     out = capsys.readouterr().out
     assert "split trainval: 12 images (0 skipped)" in out and "problems: 0" in out
+
+
+def test_check_recognises_the_built_in_scenes_by_their_manifest(synthetic_root, capsys):
+    assert S.is_synthetic_root(synthetic_root)
+    assert vmrd.default_class_list(synthetic_root) == "synthetic"
+    assert vmrd.main(["check", str(synthetic_root)]) == 0
+    out = capsys.readouterr().out
+    assert "split trainval: 12 images (0 skipped)" in out and "problems: 0" in out
+    assert "unknown class" not in out
+
+
+def _hint(root, other_title, other):
+    return f"every class in {root} is a {other_title} class: use --classes {other}"
+
+
+def test_check_with_the_vmrd_list_says_so_in_one_line(synthetic_root, tmp_path, capsys):
+    # Asked for explicitly, and for a copy of the scenes without its manifest (the default is
+    # then vmrd): one line names the right list instead of a problem per object.
+    copy = tmp_path / "copy"
+    shutil.copytree(synthetic_root, copy)
+    (copy / S.MANIFEST).unlink()
+    assert not S.is_synthetic_root(copy) and vmrd.default_class_list(copy) == "vmrd"
+    for root, argv in ((synthetic_root, ["--classes", "vmrd"]), (copy, [])):
+        assert vmrd.main(["check", str(root), *argv]) == 1
+        captured = capsys.readouterr()
+        lines = captured.out.splitlines()
+        assert lines[-1] == _hint(root, "synthetic-scenes", "synthetic")
+        assert "split trainval: 0 images (12 skipped)" in captured.out
+        assert "unknown class" not in captured.out + captured.err
+        assert len(lines) == 6, lines    # 2 splits, objects, classes, problems, the hint
+        assert lines[-2].startswith("problems: ") and int(lines[-2].split()[1]) >= 16
+
+
+def test_show_with_the_wrong_list_names_the_right_one(synthetic_root, tmp_path, capsys):
+    out = tmp_path / "x.png"
+    assert vmrd.main(["show", str(synthetic_root), "--id", "000001", "--classes", "vmrd",
+                      "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].endswith(_hint("image 000001", "synthetic-scenes",
+                                                   "synthetic"))
+    assert "unknown class" in err[0] and not out.exists()
+
+
+def test_wrong_class_list_only_when_every_name_is_in_the_other_list():
+    assert vmrd.wrong_class_list("R", {"disc", "bar"}, VMRD_CLASSES) == _hint(
+        "R", "synthetic-scenes", "synthetic")
+    assert vmrd.wrong_class_list("R", {"apple", "pen"}, SYNTHETIC_CLASSES) == _hint(
+        "R", "VMRD", "vmrd")
+    assert vmrd.wrong_class_list("R", {"disc", "bar"}, SYNTHETIC_CLASSES) is None  # right list
+    assert vmrd.wrong_class_list("R", {"disc", "giraffe"}, VMRD_CLASSES) is None   # mixed
+    assert vmrd.wrong_class_list("R", {"disc", "apple"}, VMRD_CLASSES) is None     # mixed
+    assert vmrd.wrong_class_list("R", set(), VMRD_CLASSES) is None
+
+
+def test_masks_hold_each_object_full_mask_in_xml_order(synthetic_records):
+    # Masks/ is written (not read by the package): bit k is the k-th XML object's full mask,
+    # so its extent is that object's box, and objects overlap exactly where they are related.
+    for rec in synthetic_records:
+        packed = cv2.imread(rec.image_path.replace("JPEGImages", "Masks")[:-4] + ".png",
+                            cv2.IMREAD_UNCHANGED)
+        assert packed.dtype == np.uint16 and packed.shape == (rec.height, rec.width)
+        assert int(packed.max()) < 2 ** rec.num_objects
+        for k in range(rec.num_objects):
+            ys, xs = np.nonzero((packed >> k) & 1)
+            np.testing.assert_array_equal([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1],
+                                          rec.boxes[k])
+            for j in range(k + 1, rec.num_objects):
+                both = np.count_nonzero((packed >> k) & (packed >> j) & 1)
+                assert (rec.relations[k, j] != NONE) == (both > 0)
+    with pytest.raises(ValueError, match="at most 16"):
+        S.write_object_masks("/nonexistent/m.png", [np.zeros((2, 2), bool)] * 17)
 
 
 def test_records_are_consistent(synthetic_records):
@@ -102,14 +176,14 @@ def test_stacks_are_common_and_relations_follow_masks():
             for b in range(a + 1, len(objs)):
                 above |= objs[b].mask
             visible = np.count_nonzero(objs[a].mask & ~above)
-            assert visible >= S.MIN_VISIBLE_FRACTION * objs[a].area
+            assert visible >= MIN_VISIBLE_FRACTION * objs[a].area
         with_stack += bool((rel == PARENT).any())
     assert with_stack >= 8
 
 
-def test_classes():
-    assert S.SYNTHETIC_CLASSES[0] == "__background__"
-    assert len(S.SYNTHETIC_CLASSES) >= 9 and len(set(S.SYNTHETIC_CLASSES)) == len(
-        S.SYNTHETIC_CLASSES)
+def test_classes(synthetic_root):
+    assert SYNTHETIC_CLASSES[0] == "__background__"
+    assert len(SYNTHETIC_CLASSES) >= 9 and len(set(SYNTHETIC_CLASSES)) == len(SYNTHETIC_CLASSES)
+    assert S.read_manifest(synthetic_root)["classes"] == list(SYNTHETIC_CLASSES)
     with pytest.raises(ValueError):
         S.ensure_dataset("/nonexistent/never", max_objects=10)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from mtgrasp_jax.data import vmrd
+from mtgrasp_jax.data.jpeg import jpeg_size
 from mtgrasp_jax.data.vmrd import VMRDFormatError, VMRDReader
 from mtgrasp_jax.labels import CHILD, NONE, PARENT
 
@@ -210,6 +211,25 @@ def test_missing_split_file(vmrd_tree):
         VMRDReader(vmrd_tree).read_split("val")
 
 
+def test_check_with_the_synthetic_list_names_the_vmrd_list(vmrd_tree, capsys, caplog):
+    assert vmrd.default_class_list(vmrd_tree) == "vmrd"   # no synthetic manifest
+    assert vmrd.main(["check", str(vmrd_tree), "--classes", "synthetic"]) == 1
+    captured = capsys.readouterr()
+    assert captured.out.splitlines()[-1] == (
+        f"every class in {vmrd_tree} is a VMRD class: use --classes vmrd")
+    assert "unknown class" not in captured.out + captured.err
+    assert not caplog.records        # check lists problems itself: no warning per image
+
+
+def test_check_lists_unknown_classes_that_fit_no_list(vmrd_tree, capsys):
+    xml = vmrd_tree / "Annotations" / "b.xml"
+    xml.write_text(xml.read_text().replace("<name>pen</name>", "<name>giraffe</name>"))
+    assert vmrd.main(["check", str(vmrd_tree)]) == 1
+    out = capsys.readouterr().out
+    assert "problems: 2\n" in out and out.count("unknown class 'giraffe'") == 2  # b: 2 splits
+    assert "--classes" not in out
+
+
 def test_check_clean_tree(vmrd_tree, capsys):
     assert vmrd.main(["check", str(vmrd_tree)]) == 0
     out = capsys.readouterr().out
@@ -233,4 +253,4 @@ def test_png_named_jpg_falls_back_to_opencv(vmrd_tree):
 def test_jpeg_size_reads_header(tmp_path):
     p = tmp_path / "x.jpg"
     write_image(p, 37, 91)
-    assert vmrd.jpeg_size(p) == (37, 91)
+    assert jpeg_size(p) == (37, 91)
