@@ -4,7 +4,9 @@
         --target disc [--depth depth.npy --intrinsics fx,fy,cx,cy] [--out demo.png]
 
 Prints the detections (score > --score), the manipulation relationship tree, what to grasp next
-for the target (and the whole predicted order) and writes an annotated picture. With --depth
+for the target (and the whole predicted order) and writes an annotated picture: --out PATH, by
+default <image stem>_plan.png in the working directory (never beside the image, which may be a
+dataset's JPEGImages/). With --depth
 (an .npy of metres, or a 16-bit PNG of millimetres) and --intrinsics it also turns the grasp
 into a robot grasp (position, approach, closing direction, width) in the camera frame, or in
 the robot frame with --calibration (a JSON {"image_points": [[u, v], ...], "depths": [...],
@@ -32,6 +34,11 @@ def _read_depth(path: str) -> np.ndarray:
     return d.astype(np.float64) / 1000.0
 
 
+def default_out(image: str) -> str:
+    """The picture's path without --out: ``<image stem>_plan.png`` in the working directory."""
+    return Path(image).stem + "_plan.png"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--ckpt", required=True, help="training workdir")
@@ -41,7 +48,8 @@ def main(argv=None) -> int:
     ap.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy of the depth camera")
     ap.add_argument("--calibration", default=None, help="JSON reference points (see above)")
     ap.add_argument("--score", type=float, default=0.5, help="detection score threshold")
-    ap.add_argument("--out", default=None, help="picture (default: <image stem>_plan.png)")
+    ap.add_argument("--out", default=None,
+                    help="picture (default: <image stem>_plan.png in the working directory)")
     a = ap.parse_args(argv)
 
     from mtgrasp_jax.evaluation.model_eval import draw_prediction
@@ -98,7 +106,7 @@ def main(argv=None) -> int:
         g = plan_robot_grasp(det, _read_depth(a.depth), k, transform, a.target, tree=tree,
                              on_missing_depth="nearest")
         print(f"\nrobot grasp ({frame} frame):\n{g}")
-    out = a.out or str(Path(a.image).with_name(Path(a.image).stem + "_plan.png"))
+    out = a.out or default_out(a.image)
     save_image(out, draw_prediction(image, pred, names, a.score))
     print(f"\nwrote {out}")
     return 0

@@ -31,3 +31,19 @@ def test_demo_rejects_unknown_target(tiny_workdir, tiny, capsys):
     assert demo.main(["--ckpt", str(tiny_workdir), "--image", str(image),
                       "--target", "giraffe"]) == 2
     assert "not a class of this model" in capsys.readouterr().err
+
+
+def test_demo_writes_the_picture_in_the_working_directory(tiny, tiny_workdir, tmp_path,
+                                                          monkeypatch, capsys):
+    from pathlib import Path
+
+    image = sorted((Path(tiny.data.root) / "JPEGImages").glob("*.jpg"))[1]
+    beside = image.with_name(image.stem + "_plan.png")
+    run_dir = tmp_path / "here"
+    run_dir.mkdir()
+    monkeypatch.chdir(run_dir)
+    assert demo.main(["--ckpt", str(tiny_workdir), "--image", str(image), "--score", "0.0"]) == 0
+    assert (run_dir / f"{image.stem}_plan.png").stat().st_size > 0
+    assert f"wrote {image.stem}_plan.png" in capsys.readouterr().out
+    assert not beside.exists()                 # the dataset's JPEGImages/ stays untouched
+    assert sorted(p.name for p in run_dir.iterdir()) == [f"{image.stem}_plan.png"]
