@@ -36,14 +36,14 @@ def get_config():
     m.rpn.scales = (2.83, 4.0, 5.66, 8.0, 11.3)
     m.rpn.ratios = (0.33, 0.5, 1.0, 2.0, 3.0)
     # ATSS-style extra positives: each object's 8 best anchors reaching IoU 0.5 (thin bars
-    # otherwise get one positive anchor; see README "Architecture").
+    # otherwise get one positive anchor; docs/experiments.md).
     m.rpn.positive_top_k = 8
     m.rpn.top_k_min_iou = 0.5
     # Label every anchor, also those over the image's edge (Detectron2's rule; the paper's
     # code ignores them). Two anchor shapes (about 314 x 104 px) never lie inside this canvas:
     # under the paper's rule their outputs never train, and their boxes, scored near 0.5 (above
     # nearly all trained background anchors), took 116 of the 256 training proposals per image
-    # and 23 of the 100 at test (README "Architecture").
+    # and 23 of the 100 at test (docs/experiments.md).
     m.rpn.allowed_border = -1.0
     m.rpn.pre_nms_train = 2000
     m.rpn.post_nms_train = 256
@@ -52,7 +52,7 @@ def get_config():
     m.roi.batch_per_image = 32
     m.roi.fg_fraction = 0.5
     m.roi.bg_iou_lo = 0.1      # negatives overlap an object (part boxes: "bar" on an L's arm)
-    # Light RoI heads (not the paper's conv5 copies; see README "Architecture"): on this CPU
+    # Light RoI heads (not the paper's conv5 copies; docs/experiments.md): on this CPU
     # they cost 0.27 s per step instead of 0.35 s and learn the shapes faster.
     m.roi.head = "mlp"
     m.roi.mlp_dims = (512, 512)
@@ -63,11 +63,11 @@ def get_config():
     m.relation.head = "mlp"
     m.relation.mlp_dims = (512,)
     m.relation.box_masks = True
-    m.relation.pixel_size = 24       # the overlap-comparison branch (heads.PairPixelBranch)
+    m.relation.pixel_size = 24       # the overlap-comparison branch (reasoning/pair_cues.py)
     m.relation.region_stats = True   # the same comparison on the union RoI's C4 features
     m.relation.online_after_steps = 2400  # own-detection pairs, and model.dedup, from here on
     # The learned suppression of cross-class duplicates ("bar" on an L-shape's arm): the
-    # extra detections that the top-k positives bring are what it removes (README "Results").
+    # extra detections that the top-k positives bring are what it removes (docs/experiments.md).
     m.dedup.enabled = True
     m.test.max_detections = 20
     m.test.refine_boxes = True       # a second object-head pass on its own boxes

@@ -18,7 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mtgrasp_jax.model.network import MultiTaskNet
+from mtgrasp_jax.labels import class_list_by_name
+from mtgrasp_jax.model.network import MultiTaskNet, build_model
 from mtgrasp_jax.runtime.detections import Detections
 from mtgrasp_jax.runtime.prediction import unpad
 
@@ -43,31 +44,20 @@ class Predictor:
     """
 
     def __init__(self, config, variables, model: MultiTaskNet | None = None):
-        from mtgrasp_jax.data.sources import class_list
-        from mtgrasp_jax.training.step import build_model
-
         self.config = config
         self.model = model or build_model(config)
         self.variables = variables
-        self.class_names = class_list(config)
+        self.class_names = class_list_by_name(config.data.classes)
         self.predict_fn = make_predict_fn(self.model)
         self._relation_fn = None
 
     @classmethod
     def from_workdir(cls, workdir, step: int | None = None) -> Predictor:
-        from mtgrasp_jax.training.checkpoint import Checkpointer, load_config
-        from mtgrasp_jax.training.step import build_model, init_state
+        """The latest (or ``step``'s) checkpoint of a training workdir (``mtgrasp_jax.workdir``)."""
+        from mtgrasp_jax.workdir import restore_workdir
 
-        config = load_config(workdir)
-        config.model.backbone_weights = ""  # the checkpoint holds every weight
-        model = build_model(config)
-        abstract = jax.eval_shape(lambda: init_state(config, model)[0])
-        ckpt = Checkpointer(workdir, keep=config.train.keep_checkpoints)
-        try:
-            state, _ = ckpt.restore(abstract, step)
-        finally:
-            ckpt.close()
-        return cls(config, {"params": state.params, "frozen": state.frozen}, model)
+        config, model, variables = restore_workdir(workdir, step)
+        return cls(config, variables, model)
 
     def prepare(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
         """(H, W, 3) uint8 RGB -> canvas (Hc, Wc, 3) float32, image_size (2,) int32, scale."""
@@ -112,8 +102,8 @@ class Predictor:
 
 
 def make_relation_fn(model: MultiTaskNet):
-    """The jitted relation head on given boxes (``MultiTaskNet.relations_on_boxes``, over the
-    same test-time views as ``predict``): ``(variables, images, image_size, boxes, valid) ->``
+    """The jitted relation head on given boxes (``MultiTaskNet.relations_on_boxes``, as
+    ``predict`` runs it): ``(variables, images, image_size, boxes, valid) ->``
     (B, D, D, 3) probabilities, both directions averaged (``labels.combine_directions``).
     images (B, Hc, Wc, 3) RGB 0..255; image_size (B, 2) valid (h, w); boxes (B, D, 4) canvas
     pixels; valid (B, D) bool."""

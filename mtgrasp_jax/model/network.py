@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mtgrasp_jax.geometry import boxes as box_ops
-from mtgrasp_jax.labels import combine_directions
+from mtgrasp_jax.labels import class_list_by_name, combine_directions
 from mtgrasp_jax.model.resnet import (
     FEATURE_STRIDE,
     ResNetC4,
@@ -72,6 +72,16 @@ def backbone_channels(backbone_cfg) -> tuple[int, int]:
     counts only with custom ``stage_sizes``)."""
     width = backbone_cfg.base_width if backbone_cfg.stage_sizes else None
     return out_channels(backbone_cfg.depth, width)
+
+
+def build_model(config) -> MultiTaskNet:
+    """The network of a whole config: its ``model`` section (frozen), the number of classes of
+    ``data.classes`` (background included) and the ``data.canvas``."""
+    import ml_collections
+
+    return MultiTaskNet(cfg=ml_collections.FrozenConfigDict(config.model),
+                        num_classes=len(class_list_by_name(config.data.classes)),
+                        canvas=tuple(config.data.canvas))
 
 
 class MultiTaskNet(nn.Module):

@@ -13,12 +13,10 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import ml_collections
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from mtgrasp_jax.data.sources import class_list
-from mtgrasp_jax.model.network import MultiTaskNet
+from mtgrasp_jax.model.network import MultiTaskNet, build_model
 from mtgrasp_jax.perception import dedup, detection, grasp, rpn
 from mtgrasp_jax.reasoning import relation
 from mtgrasp_jax.training.optimizer import make_optimizer
@@ -28,12 +26,6 @@ LOSS_TERMS = ("rpn_cls", "rpn_box", "rcnn_cls", "rcnn_box", "grasp_cls", "grasp_
               "relation")
 # only in the online steps of configs with model.dedup
 OPTIONAL_LOSS_TERMS = ("dedup",)
-
-
-def build_model(config) -> MultiTaskNet:
-    frozen_cfg = ml_collections.FrozenConfigDict(config.model)
-    return MultiTaskNet(cfg=frozen_cfg, num_classes=len(class_list(config)),
-                        canvas=tuple(config.data.canvas))
 
 
 def dummy_batch(config, batch_size: int | None = None) -> dict:

@@ -1,0 +1,157 @@
+"""Export a trained network's dense parts to ONNX graphs and their metadata.
+
+    python -m mtgrasp_jax.onnx_export --ckpt DIR --out FOLDER [--step N] [--verify]
+
+(or ``python -m mtgrasp_jax.onnx``) writes ``backbone_rpn.onnx``, ``object_grasp_heads.onnx``,
+``relation_head.onnx`` (and ``dedup_head.onnx`` with ``model.dedup``) into FOLDER, each file
+atomically, then ``metadata.json``: the graphs and the host-side steps between them are in
+``docs/onnx.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from mtgrasp_jax.onnx.graph import OPSET
+
+FORMAT = "mtgrasp_jax.onnx/2"
+
+
+def _io_spec(values) -> dict:
+    from onnx import TensorProto
+
+    out = {}
+    for v in values:
+        t = v.type.tensor_type
+        out[v.name] = {"shape": [d.dim_param or d.dim_value for d in t.shape.dim],
+                       "dtype": TensorProto.DataType.Name(t.elem_type).lower()}
+    return out
+
+
+def metadata(config, model, protos: dict, class_names) -> dict:
+    """``metadata.json``: every parameter the host-side steps of ``docs/onnx.md`` need, and
+    each graph's inputs and outputs."""
+    from mtgrasp_jax.labels import RELATION_NAMES
+    from mtgrasp_jax.model.resnet import FEATURE_STRIDE
+
+    c = model.cfg
+    bb, rel = c.backbone, c.relation
+    hc, wc = model.canvas
+    return {
+        "format": FORMAT,
+        "opset": OPSET,
+        "class_names": list(class_names),
+        "canvas": [hc, wc],
+        "short_side": config.data.short_side,
+        "max_size": config.data.max_size,
+        "input": "image (1, Hc, Wc, 3) float32 RGB in [0, 255]: the image resized (bilinear) "
+                 "by scale = min(short_side / min(h, w), max_size / max(h, w), Hc / h, Wc / w) "
+                 "and placed top-left in a zero canvas",
+        "backbone": {"depth": str(bb.depth), "style": bb.style, "norm": bb.norm},
+        "feature_stride": FEATURE_STRIDE,
+        "rpn": {"base_size": c.rpn.base_size, "scales": list(c.rpn.scales),
+                "ratios": list(c.rpn.ratios), "num_anchors": len(c.rpn.scales) * len(c.rpn.ratios),
+                "pre_nms": c.rpn.pre_nms_test, "post_nms": c.rpn.post_nms_test,
+                "nms_iou": c.rpn.nms_iou, "min_size": c.rpn.min_size},
+        "roi": {"pool_size": c.roi.pool_size, "spatial_scale": 1.0 / FEATURE_STRIDE,
+                "sampling_ratio": c.roi.sampling_ratio, "aligned": bool(c.roi.aligned),
+                "box_stds": list(c.roi.box_stds), "head": c.roi.head},
+        "test": {"nms_iou": c.test.nms_iou, "score_threshold": c.test.score_threshold,
+                 "max_detections": c.test.max_detections,
+                 "refine_boxes": bool(c.test.refine_boxes)},
+        "grasp": {"k": c.grasp.k, "anchor_size": c.grasp.anchor_size, "std": c.grasp.std,
+                  "top_n": c.grasp.top_n},
+        "relation": {"max_objects": rel.max_objects, "score_threshold": rel.score_threshold,
+                     "head": rel.head, "box_masks": bool(rel.box_masks),
+                     "region_stats": bool(rel.region_stats),
+                     # the pixel branch (off at 0): its input crop size s and its layers
+                     "pixel_size": int(rel.pixel_size),
+                     "pixel_widths": list(rel.pixel_widths),
+                     "pixel_embed": rel.pixel_embed,
+                     "pixel_dims": list(rel.pixel_dims),
+                     "pixel_roi_align": {"spatial_scale": 1.0, "sampling_ratio": 2,
+                                         "aligned": True}},
+        "dedup": _dedup_metadata(c),
+        "relation_ids": {name: i for i, name in enumerate(RELATION_NAMES)},
+        "models": {name: {"file": f"{name}.onnx", "inputs": _io_spec(p.graph.input),
+                          "outputs": _io_spec(p.graph.output)}
+                   for name, p in protos.items()},
+    }
+
+
+def _dedup_metadata(c) -> dict:
+    """``metadata.json`` ``dedup``: off, or what the dedup step of the recipe needs."""
+    from mtgrasp_jax.perception.dedup import NUM_GEOMETRY
+
+    dd = c.dedup
+    if not dd.enabled:
+        return {"enabled": False}
+    return {"enabled": True, "max_detections": int(dd.max_detections),
+            "score_threshold": float(dd.score_threshold), "num_geometry": NUM_GEOMETRY}
+
+
+def export_onnx(config, model, variables, out, extra: dict | None = None,
+                class_names=None, verify: bool = False) -> dict:
+    """Build, check and write the graphs (``parts.model_names``) and ``metadata.json`` into
+    folder ``out``.
+
+    ``verify``: first run onnxruntime against JAX on random inputs
+    (``verify.compare_with_onnxruntime``) and store the differences in the metadata under
+    ``max_relative_difference``. Returns the metadata.
+    """
+    from mtgrasp_jax.atomic import write_bytes_atomic, write_json_atomic
+    from mtgrasp_jax.data.sources import class_list
+    from mtgrasp_jax.onnx.parts import build_models
+    from mtgrasp_jax.onnx.verify import compare_with_onnxruntime
+
+    protos = build_models(model, variables)
+    meta = metadata(config, model, protos, class_names or class_list(config))
+    meta.update(extra or {})
+    if verify:
+        meta["max_relative_difference"] = compare_with_onnxruntime(model, variables, protos)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    for name, proto in protos.items():
+        write_bytes_atomic(out / f"{name}.onnx", proto.SerializeToString())
+    write_json_atomic(out / "metadata.json", meta)
+    return meta
+
+
+def export_workdir(workdir, out, step: int | None = None, verify: bool = False) -> dict:
+    """Export the (latest or given) checkpoint of a training workdir to folder ``out``."""
+    from mtgrasp_jax.inference import Predictor
+
+    t0 = time.perf_counter()
+    p = Predictor.from_workdir(workdir, step=step)
+    meta = export_onnx(p.config, p.model, p.variables, out,
+                       extra={"checkpoint": str(Path(workdir).absolute()),
+                              "step": "latest" if step is None else int(step)},
+                       class_names=p.class_names, verify=verify)
+    meta["export_seconds"] = time.perf_counter() - t0
+    return meta
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m mtgrasp_jax.onnx_export",
+                                 description=__doc__.split("\n\n")[0])
+    ap.add_argument("--ckpt", required=True, help="training workdir")
+    ap.add_argument("--out", required=True, help="output folder")
+    ap.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
+    ap.add_argument("--verify", action="store_true",
+                    help="also run onnxruntime against JAX on random inputs; the max relative "
+                         "differences are printed and stored in metadata.json")
+    a = ap.parse_args(argv)
+    try:
+        meta = export_workdir(a.ckpt, a.out, a.step, verify=a.verify)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    size = sum((Path(a.out) / f"{n}.onnx").stat().st_size for n in meta["models"]) / 2**20
+    print(f"exported {a.ckpt} -> {a.out} ({size:.1f} MiB, {meta['export_seconds']:.1f}s, "
+          f"opset {OPSET})")
+    for name, diffs in meta.get("max_relative_difference", {}).items():
+        print(f"  {name}: " + ", ".join(f"{k} {v:.2e}" for k, v in diffs.items()))
+    return 0

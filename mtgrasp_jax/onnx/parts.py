@@ -1,0 +1,263 @@
+"""The per-part ONNX graphs of ``MultiTaskNet``, built node by node from its Flax variables.
+
+``backbone_rpn``, ``object_grasp_heads``, ``relation_head`` and, with ``model.dedup``,
+``dedup_head``: what each takes and returns, and the host-side steps between them, are in
+``docs/onnx.md``.
+"""
+
+from __future__ import annotations
+
+from mtgrasp_jax.onnx import graph as ops
+from mtgrasp_jax.onnx.graph import Graph, value_info
+from mtgrasp_jax.onnx.pair_cues import pair_pixels, region_stats
+
+MODEL_NAMES = ("backbone_rpn", "object_grasp_heads", "relation_head")
+PIXEL_CHANNELS = 3  # the pixel branch's crops: the normalised RGB canvas (+ 2 mask channels)
+
+
+def _c4(model) -> int:
+    from mtgrasp_jax.model.network import backbone_channels
+
+    return backbone_channels(model.cfg.backbone)[0]
+
+
+def relation_input_names(model) -> tuple[str, ...]:
+    """The inputs of ``relation_head.onnx``, in order (``union_masks`` with box masks or
+    region statistics only, ``pair_pixels`` with the pixel branch only)."""
+    rel = model.cfg.relation
+    names = ("pooled_objects", "pooled_unions", "first", "second")
+    names += ("union_masks",) if rel.box_masks or rel.region_stats else ()
+    return names + (("pair_pixels",) if rel.pixel_size else ())
+
+
+def build_backbone_rpn(model, variables):
+    """``image`` (N, Hc, Wc, 3) RGB 0..255 -> ``features``, ``rpn_logits``, ``rpn_deltas``."""
+    from mtgrasp_jax.model.resnet import (
+        LAYER_STRIDES,
+        arch_spec,
+        feature_size,
+        pixel_normalisation,
+    )
+
+    m = model.bind(variables)
+    params, frozen = ops.split_variables(variables)
+    bb = m.backbone
+    hc, wc = model.canvas
+    kind, sizes, width = arch_spec(bb.depth, bb.stage_sizes, bb.base_width)
+    pbb, fbb = params["backbone"], frozen.get("backbone", {})
+    g = Graph("backbone_rpn")
+
+    # normalise_image, in its own order of operations, on NHWC
+    n = pixel_normalisation(bb.style)
+    x = "image"
+    if n.channel_order == "BGR":
+        x = g.op("Gather", [x, g.ints([2, 1, 0], "norm/bgr")], "norm/to_bgr", axis=3)
+    if n.scale != 1.0:
+        x = g.op("Mul", [x, g.const(n.scale, "norm/scale")], "norm/scaled")
+    x = g.op("Sub", [x, g.const(n.mean, "norm/mean")], "norm/centred")
+    if n.std != (1.0, 1.0, 1.0):
+        x = g.op("Div", [x, g.const(n.std, "norm/std")], "norm/standardised")
+    x = ops.nhwc_to_nchw(g, x, "norm/nchw")
+
+    s1x1 = bb.style == "caffe"
+    x = ops.conv_norm(g, x, pbb["stem"], fbb.get("stem", {}), "conv1", "bn1", bb.norm, 2, True,
+                      "backbone/stem")
+    ph, pw = ((v + 2 * 3 - 7) // 2 + 1 for v in (hc, wc))
+    x = ops.max_pool_3x3_s2(g, x, ph, pw, bb.stem_pool, "backbone/stem/pool")
+    for i, stride in enumerate(LAYER_STRIDES):
+        name = f"layer{i + 1}"
+        x = ops.stage(g, x, kind, pbb[name], fbb.get(name, {}), sizes[i], stride, s1x1, bb.norm,
+                      f"backbone/{name}")
+    features = g.op("Transpose", [x], "features", perm=[0, 2, 3, 1])
+
+    rpn = params["rpn"]
+    a = m.rpn.num_anchors
+    y = ops.conv(g, x, rpn["conv"]["kernel"], rpn["conv"]["bias"], 1, 1, "rpn/conv")
+    y = g.op("Relu", [y], "rpn/relu")
+    cls = ops.conv(g, y, rpn["cls"]["kernel"], rpn["cls"]["bias"], 1, 0, "rpn/cls")
+    box = ops.conv(g, y, rpn["box"]["kernel"], rpn["box"]["bias"], 1, 0, "rpn/box")
+    h, w = (feature_size(v, bb.stem_pool) for v in (hc, wc))
+    logits = g.op("Reshape", [ops.nchw_to_nhwc(g, cls, "rpn/cls_nhwc"),
+                              g.ints([0, h * w * a], "rpn/cls_shape")], "rpn_logits")
+    deltas = g.op("Reshape", [ops.nchw_to_nhwc(g, box, "rpn/box_nhwc"),
+                              g.ints([0, h * w * a, 4], "rpn/box_shape")], "rpn_deltas")
+    c4 = width * 4 * (4 if kind == "bottleneck" else 1)
+    return g.model(
+        [value_info("image", ["N", hc, wc, 3])],
+        [value_info(features, ["N", h, w, c4]), value_info(logits, ["N", h * w * a]),
+         value_info(deltas, ["N", h * w * a, 4])],
+        doc="MultiTaskNet.extract + rpn: RGB 0..255 canvas -> C4 features (NHWC), RPN logits "
+            "and deltas ordered (y, x, a).")
+
+
+def build_object_grasp_heads(model, variables):
+    """``pooled`` (R, g, g, C4) -> ``cls_logits``, ``box_deltas``, ``grasp_deltas``,
+    ``grasp_logits``; the object branch is ``obj_conv5`` + spatial mean or ``obj_mlp``
+    (``roi.head``)."""
+    m = model.bind(variables)
+    params, frozen = ops.split_variables(variables)
+    gs = int(model.cfg.roi.pool_size)
+    c4 = _c4(model)
+    nc = model.num_classes
+    k = m.grasp_head.k
+    g = Graph("object_grasp_heads")
+    x = ops.nhwc_to_nchw(g, "pooled", "pooled_nchw")
+
+    kind = model.cfg.roi.head
+    if kind == "conv5":
+        y = ops.conv5(g, x, m.obj_conv5, params["obj_conv5"], frozen.get("obj_conv5", {}),
+                      "obj_conv5")
+        y = ops.spatial_mean(g, y, "object_head/mean")
+    else:
+        y = ops.roi_mlp(g, "pooled", c4, gs, m.obj_mlp, params["obj_mlp"], "obj_mlp")
+    ph = params["object_head"]
+    cls = g.op("Identity", [ops.dense(g, y, ph["cls"], "object_head/cls")], "cls_logits")
+    box = g.op("Reshape", [ops.dense(g, y, ph["box"], "object_head/box"),
+                           g.ints([0, nc, 4], "object_head/box_shape")], "box_deltas")
+
+    pg = params["grasp_head"]
+    z = x
+    for i in range(m.grasp_head.num_blocks):
+        p, name = pg[f"block{i}"], f"grasp_head/block{i}"
+        t = g.op("Relu", [ops.conv(g, z, p["conv1"]["kernel"], p["conv1"]["bias"], 1, 0,
+                                   f"{name}/conv1")], f"{name}/relu1")
+        t = g.op("Relu", [ops.conv(g, t, p["conv2"]["kernel"], p["conv2"]["bias"], 1, 1,
+                                   f"{name}/conv2")], f"{name}/relu2")
+        t = ops.conv(g, t, p["conv3"]["kernel"], p["conv3"]["bias"], 1, 0, f"{name}/conv3")
+        z = g.op("Relu", [g.op("Add", [z, t], f"{name}/residual")], f"{name}/out")
+    reg = ops.conv(g, z, pg["reg"]["kernel"], pg["reg"]["bias"], 1, 1, "grasp_head/reg")
+    gcl = ops.conv(g, z, pg["cls"]["kernel"], pg["cls"]["bias"], 1, 1, "grasp_head/cls")
+    n = gs * gs * k
+    gd = g.op("Reshape", [ops.nchw_to_nhwc(g, reg, "grasp_head/reg_nhwc"),
+                          g.ints([0, n, 5], "grasp_head/reg_shape")], "grasp_deltas")
+    gl = g.op("Reshape", [ops.nchw_to_nhwc(g, gcl, "grasp_head/cls_nhwc"),
+                          g.ints([0, n, 2], "grasp_head/cls_shape")], "grasp_logits")
+    return g.model(
+        [value_info("pooled", ["R", gs, gs, c4])],
+        [value_info(cls, ["R", nc]), value_info(box, ["R", nc, 4]),
+         value_info(gd, ["R", n, 5]), value_info(gl, ["R", n, 2])],
+        doc=f"object_head(roi_vectors('obj', pooled)) (obj_{kind}) and grasp_head(pooled) on "
+            "RoIAligned C4 features.")
+
+
+def build_relation_head(model, variables):
+    """``pooled_objects`` (D, g, g, C4), ``pooled_unions`` (P, g, g, C4), ``first``,
+    ``second`` (P,) int64 [, ``union_masks`` (P, g, g, 2) with ``relation.box_masks`` or
+    ``relation.region_stats``] [, ``pair_pixels`` (P, s, s, 5) with ``relation.pixel_size =
+    s > 0``] -> ``relation_logits`` (P, 3): ``MultiTaskNet.relation_logits`` for one image."""
+    from onnx import TensorProto
+
+    from mtgrasp_jax.labels import NUM_RELATIONS
+
+    m = model.bind(variables)
+    params, frozen = ops.split_variables(variables)
+    gs = int(model.cfg.roi.pool_size)
+    c4 = _c4(model)
+    rel = model.cfg.relation
+    kind = rel.head
+    masks, region, s = bool(rel.box_masks), bool(rel.region_stats), int(rel.pixel_size)
+    g = Graph("relation_head")
+    xo, xu, cu = "pooled_objects", "pooled_unions", c4
+    if kind == "conv5":  # (network.check_model_config: no box masks with conv5 branches)
+        xo = ops.nhwc_to_nchw(g, xo, "objects_nchw")
+        xu = ops.nhwc_to_nchw(g, xu, "unions_nchw")
+    elif masks:  # the masks are two extra channels of the union branch (NHWC, last axis)
+        xu = g.op("Concat", [xu, "union_masks"], "unions_masked", axis=3)
+        cu = c4 + 2
+    feats = []
+    for suffix, x, idx in (("o1", xo, "first"), ("o2", xo, "second"), ("union", xu, None)):
+        branch = f"rel_{kind}_{suffix}"
+        if kind == "conv5":
+            y = ops.conv5(g, x, getattr(m, branch), params[branch], frozen.get(branch, {}),
+                          branch)
+            y = ops.spatial_mean(g, y, f"{branch}/mean")
+        else:
+            y = ops.roi_mlp(g, x, cu if idx is None else c4, gs, getattr(m, branch),
+                            params[branch], branch)
+        if idx is not None:
+            y = g.op("Gather", [y, idx], f"{branch}/gather", axis=0)
+        feats.append(y)
+    if region:  # the union vector: [union branch, region statistics, pixel branch]
+        feats.append(region_stats(g, "pooled_unions", "union_masks", m.rel_region,
+                                  params["rel_region"], "rel_region"))
+    if s > 0:
+        feats.append(pair_pixels(g, "pair_pixels", PIXEL_CHANNELS + 2, m.rel_pixels,
+                                 params["rel_pixels"], "rel_pixels"))
+    x = g.op("Concat", feats, "relation_head/concat", axis=1)
+    pr = params["relation_head"]
+    x = ops.dense_relu_stack(g, x, pr, len(m.relation_head.hidden), "relation_head")
+    out = g.op("Identity", [ops.dense(g, x, pr["cls"], "relation_head/cls")], "relation_logits")
+    inputs = [value_info("pooled_objects", ["D", gs, gs, c4]),
+              value_info("pooled_unions", ["P", gs, gs, c4]),
+              value_info("first", ["P"], TensorProto.INT64),
+              value_info("second", ["P"], TensorProto.INT64)]
+    if masks or region:
+        inputs.append(value_info("union_masks", ["P", gs, gs, 2]))
+    if s > 0:
+        inputs.append(value_info("pair_pixels", ["P", s, s, PIXEL_CHANNELS + 2]))
+    assert [i.name for i in inputs] == list(relation_input_names(model))
+    return g.model(
+        inputs, [value_info(out, ["P", NUM_RELATIONS])],
+        doc=f"OP2L relation head: o1 / o2 {kind} branches per object gathered by first / "
+            "second, union branch per pair" + (" (with the o1 / o2 box masks)" if masks else "")
+            + (", region statistics per pair (union RoI + masks)" if region else "")
+            + (", pixel branch per pair (union crop + masks)" if s > 0 else "")
+            + ", concat, MLP.")
+
+
+def build_dedup_head(model, variables):
+    """``pooled_detections`` (K, g, g, C4), ``pair_geometry`` (P, G) float32
+    (``perception.dedup.pair_geometry`` rows of the pairs), ``first``, ``second`` (P,) int64 ->
+    ``duplicate_logits`` (P,): ``dedup.DuplicateHead`` with its per-detection Dense run once
+    per detection and gathered by ``first`` / ``second``."""
+    from onnx import TensorProto
+
+    from mtgrasp_jax.perception.dedup import NUM_GEOMETRY
+
+    m = model.bind(variables)
+    params, _ = ops.split_variables(variables)
+    p = params["dedup_head"]
+    gs = int(model.cfg.roi.pool_size)
+    c4 = _c4(model)
+    geo = NUM_GEOMETRY + 2 * model.num_classes
+    g = Graph("dedup_head")
+    x = g.op("Reshape", ["pooled_detections", g.ints([-1, gs * gs * c4], "dedup/flat_shape")],
+             "dedup/flat")
+    v = g.op("Relu", [ops.dense(g, x, p["obj"], "dedup/obj")], "dedup/obj_relu")
+    vi = g.op("Gather", [v, "first"], "dedup/first", axis=0)
+    vj = g.op("Gather", [v, "second"], "dedup/second", axis=0)
+    z = g.op("Concat", [vi, vj, "pair_geometry"], "dedup/concat", axis=1)
+    z = ops.dense_relu_stack(g, z, p, len(m.dedup_head.dims), "dedup")
+    logit = ops.dense(g, z, p["out"], "dedup/out")
+    out = g.op("Reshape", [logit, g.ints([-1], "dedup/out_shape")], "duplicate_logits")
+    inputs = [value_info("pooled_detections", ["K", gs, gs, c4]),
+              value_info("pair_geometry", ["P", geo]),
+              value_info("first", ["P"], TensorProto.INT64),
+              value_info("second", ["P"], TensorProto.INT64)]
+    return g.model(inputs, [value_info(out, ["P"])],
+                   doc="model.dedup: per-detection Dense + ReLU, gathered per pair, concat with "
+                       "the pair geometry, MLP -> a logit of 'second duplicates first'.")
+
+
+BUILDERS = {"backbone_rpn": build_backbone_rpn, "object_grasp_heads": build_object_grasp_heads,
+            "relation_head": build_relation_head, "dedup_head": build_dedup_head}
+
+
+def model_names(model) -> tuple[str, ...]:
+    """The graphs exported for ``model``: ``MODEL_NAMES``, + ``dedup_head`` with
+    ``model.dedup``."""
+    return MODEL_NAMES + (("dedup_head",) if model.cfg.dedup.enabled else ())
+
+
+def build_models(model, variables, check: bool = True) -> dict:
+    """The ``onnx.ModelProto`` of :func:`model_names` (``docs/onnx.md``), validated by
+    onnx.checker unless ``check`` is False."""
+    import onnx
+
+    out = {}
+    for name in model_names(model):
+        proto = BUILDERS[name](model, variables)
+        if check:
+            onnx.checker.check_model(proto, full_check=True)
+        out[name] = proto
+    return out

@@ -1,0 +1,30 @@
+"""A trained workdir as a model: its saved config, the network and a checkpoint's variables.
+
+What the command lines and ``inference.Predictor.from_workdir`` load; the one place that knows
+how training lays out a workdir (``config.json`` read by ``defaults.load_saved_config``,
+``checkpoints/`` written by ``training.checkpoint.Checkpointer``).
+"""
+
+from __future__ import annotations
+
+import jax
+
+from mtgrasp_jax.model.network import MultiTaskNet, build_model
+from mtgrasp_jax.training.checkpoint import Checkpointer, load_config
+from mtgrasp_jax.training.step import init_state
+
+
+def restore_workdir(workdir, step: int | None = None) -> tuple[object, MultiTaskNet, dict]:
+    """(config, model, variables) of ``workdir``'s latest checkpoint (or ``step``'s);
+    variables = ``{"params": ..., "frozen": ...}``. The config's ``model.backbone_weights`` is
+    cleared: the checkpoint holds every weight."""
+    config = load_config(workdir)
+    config.model.backbone_weights = ""
+    model = build_model(config)
+    abstract = jax.eval_shape(lambda: init_state(config, model)[0])
+    ckpt = Checkpointer(workdir, keep=config.train.keep_checkpoints)
+    try:
+        state, _ = ckpt.restore(abstract, step)
+    finally:
+        ckpt.close()
+    return config, model, {"params": state.params, "frozen": state.frozen}
