@@ -1,4 +1,4 @@
-"""Evaluate with the paper's metrics (SPEC section 4); the logic is in ``mtgrasp_jax/evaluation``.
+"""Evaluate with the paper's metrics (docs/metrics.md); the logic is in ``mtgrasp_jax/evaluation``.
 
 Two modes:
 
@@ -11,8 +11,11 @@ Two modes:
 ``--data-root`` is given), prints Tables I and II, and writes ``DIR/eval/metrics.json`` (or
 ``--out``), ``DIR/eval/predictions.json`` and pictures of a few images under ``DIR/eval/``.
 
-The prediction JSON format is documented in ``mtgrasp_jax/evaluation/predictions.py``. Prints
-Tables I and II and writes the metrics JSON (default: ``metrics.json`` beside the predictions).
+``--predictions`` scores a prediction JSON (format in ``mtgrasp_jax/evaluation/predictions.py``)
+on the split of ``--data-root`` (layout in docs/data.md). The class list is ``--classes``, by
+default the synthetic one for the built-in synthetic scenes (the generator's manifest is at
+their root) and VMRD's otherwise. Prints Tables I and II and writes the metrics JSON (default:
+``metrics.json`` beside the predictions).
 Exit status: 0 on success, 2 for bad arguments or malformed input (the message names the file,
 the image and the field).
 """
@@ -25,22 +28,26 @@ import sys
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from mtgrasp_jax.evaluation.relations import RELATION_SCORE_THRESHOLD
+
     p = argparse.ArgumentParser(
         description="Score saved predictions (JSON) on a VMRD-layout split: detection mAP, "
-                    "mAP with grasp, relationship metrics (SPEC section 4).")
+                    "mAP with grasp, relationship metrics (docs/metrics.md).")
     mode = p.add_mutually_exclusive_group(required=True)
     mode.add_argument("--ckpt", help="training workdir: evaluate its latest checkpoint")
     mode.add_argument("--predictions", help="prediction JSON to score")
     p.add_argument("--step", type=int, default=None, help="--ckpt: checkpoint step (latest)")
     p.add_argument("--pictures", type=int, default=6, help="--ckpt: images to draw (6)")
     p.add_argument("--data-root", default=None,
-                   help="VMRD-layout dataset root (required with --predictions; with --ckpt it "
-                        "replaces the data of the training config)")
+                   help="VMRD-layout dataset root, docs/data.md (required with --predictions; "
+                        "with --ckpt it replaces the data of the training config)")
     p.add_argument("--split", default="test", help="ImageSets/Main/<split>.txt (default test)")
-    p.add_argument("--classes", choices=("vmrd", "synthetic"), default="vmrd",
-                   help="class list (default vmrd)")
-    p.add_argument("--relation-score-threshold", type=float, default=0.5,
-                   help="relationship metrics use detections with score > this (default 0.5)")
+    p.add_argument("--classes", choices=("vmrd", "synthetic"), default=None,
+                   help="--predictions: class list (default: synthetic for the built-in "
+                        "synthetic scenes, else vmrd)")
+    p.add_argument("--relation-score-threshold", type=float, default=RELATION_SCORE_THRESHOLD,
+                   help="relationship metrics use detections with score > this (default "
+                        f"{RELATION_SCORE_THRESHOLD})")
     p.add_argument("--reference-gt-counting", action="store_true",
                    help="mAP with grasp: count a class's GT only in images with a detection of "
                         "that class (the authors' code)")
@@ -59,15 +66,12 @@ def read_records(data_root: str, split: str, classes):
 
 
 def score_predictions(args) -> int:
-    from mtgrasp_jax.data.sources import class_list_by_name
+    from mtgrasp_jax.atomic import write_json_atomic
     from mtgrasp_jax.evaluation.predictions import PredictionFormatError
-    from mtgrasp_jax.evaluation.report import (
-        evaluate_prediction_file,
-        format_report,
-        write_json_atomic,
-    )
+    from mtgrasp_jax.evaluation.report import format_report
+    from mtgrasp_jax.evaluation.scoring import class_list_for_root, evaluate_prediction_file
 
-    classes = class_list_by_name(args.classes)
+    classes_name, classes = class_list_for_root(args.data_root, args.classes)
     try:
         records = read_records(args.data_root, args.split, classes)
     except (OSError, ValueError) as e:
@@ -83,7 +87,7 @@ def score_predictions(args) -> int:
     metrics["predictions"] = os.path.abspath(args.predictions)
     metrics["data_root"] = os.path.abspath(args.data_root)
     metrics["split"] = args.split
-    metrics["classes"] = args.classes
+    metrics["classes"] = classes_name
     out = args.out or os.path.join(os.path.dirname(os.path.abspath(args.predictions)),
                                    "metrics.json")
     print(format_report(metrics, setting=os.path.basename(args.predictions)))
@@ -93,9 +97,10 @@ def score_predictions(args) -> int:
 
 
 def evaluate_model(args) -> int:
+    from mtgrasp_jax.atomic import write_json_atomic
     from mtgrasp_jax.data.sources import DataRootError
     from mtgrasp_jax.evaluation.model_eval import evaluate_checkpoint
-    from mtgrasp_jax.evaluation.report import format_report, write_json_atomic
+    from mtgrasp_jax.evaluation.report import format_report
 
     if not os.path.isdir(args.ckpt):
         print(f"error: --ckpt {args.ckpt}: no such directory", file=sys.stderr)

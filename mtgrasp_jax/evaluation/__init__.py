@@ -1,4 +1,4 @@
-"""Evaluation: detection AP, mAP with grasp, relationship metrics, reports (SPEC section 4).
+"""Evaluation: detection AP, mAP with grasp, relationship metrics, reports (docs/metrics.md).
 
 Main entry: ``evaluate_predictions(records, predictions, class_names, ...)`` on
 ``{image_id: ImagePrediction}``; ``predictions.load_predictions`` reads the JSON form.

@@ -1,6 +1,6 @@
 """Detection AP (PASCAL VOC), mAP with grasp (paper Table I) and the main entry point.
 
-Conventions (SPEC section 4):
+Conventions (docs/metrics.md defines the metrics; boxes and grasps as in docs/conventions.md):
 
 * Boxes are x1y1x2y2 0-based continuous pixels; IoU is ``geometry/boxes.pairwise_iou`` (no
   "+1" in widths, unlike the VOC devkit). A match needs IoU **strictly greater** than 0.5.
@@ -37,11 +37,13 @@ import numpy as np
 
 from mtgrasp_jax.data.record import SceneRecord
 from mtgrasp_jax.evaluation.predictions import ImagePrediction
-from mtgrasp_jax.evaluation.relations import relation_metrics
+from mtgrasp_jax.evaluation.relations import (
+    IOU_THRESHOLD,
+    RELATION_SCORE_THRESHOLD,
+    relation_metrics,
+)
 from mtgrasp_jax.geometry.boxes import pairwise_iou
 from mtgrasp_jax.geometry.jaccard import grasp_is_correct
-
-IOU_THRESHOLD = 0.5
 
 
 def ap_voc07(recall: np.ndarray, precision: np.ndarray) -> float:
@@ -170,9 +172,9 @@ def detection_metrics(records: Sequence[SceneRecord],
 def evaluate_predictions(records: Sequence[SceneRecord],
                          predictions: Mapping[str, ImagePrediction],
                          class_names: Sequence[str],
-                         relation_score_threshold: float = 0.5,
+                         relation_score_threshold: float = RELATION_SCORE_THRESHOLD,
                          reference_gt_counting: bool = False) -> dict:
-    """All of SPEC section 4 except speed, on ``records`` (one split).
+    """Every metric of docs/metrics.md except speed, on ``records`` (one split).
 
     Args:
       records: the split's GT. predictions: ``{image_id: ImagePrediction}``; an image of the

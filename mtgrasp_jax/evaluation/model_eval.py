@@ -21,9 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
+from mtgrasp_jax.atomic import write_json_atomic
 from mtgrasp_jax.evaluation.metrics import evaluate_predictions
 from mtgrasp_jax.evaluation.predictions import ImagePrediction, save_predictions
-from mtgrasp_jax.evaluation.report import write_json_atomic
+from mtgrasp_jax.evaluation.relations import RELATION_SCORE_THRESHOLD, gt_box_relation_scores
 from mtgrasp_jax.runtime.prediction import relation_matrix
 
 
@@ -57,8 +58,6 @@ def relations_on_gt_boxes(predictor, records, log=None) -> dict:
     """``evaluation.relations.gt_box_relation_scores`` of the model's relation head run on each
     image's ground-truth boxes (images with more objects than relation slots are skipped and
     counted in ``skipped_images``)."""
-    from mtgrasp_jax.evaluation.relations import gt_box_relation_scores
-
     d = int(predictor.config.model.relation.max_objects)
     rels, skipped = {}, 0
     for rec in records:
@@ -76,7 +75,8 @@ def relations_on_gt_boxes(predictor, records, log=None) -> dict:
 
 
 def evaluate_checkpoint(workdir, split: str | None = None, data_root: str | None = None,
-                        out_dir=None, relation_score_threshold: float = 0.5,
+                        out_dir=None,
+                        relation_score_threshold: float = RELATION_SCORE_THRESHOLD,
                         reference_gt_counting: bool = False, num_pictures: int = 6,
                         step: int | None = None, gt_box_relations: bool = False,
                         log=None) -> dict:

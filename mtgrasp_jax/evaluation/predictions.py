@@ -1,7 +1,7 @@
 """The per-image prediction structure the metrics consume, and its JSON form.
 
 ``ImagePrediction`` holds one image's detections in ORIGINAL image pixels (the same frame as
-``SceneRecord``):
+``SceneRecord``; coordinates, grasps and relation labels as in docs/conventions.md):
 
 * ``boxes``: (D, 4) float64 x1y1x2y2, 0-based continuous (``geometry/boxes.py``);
 * ``classes``: (D,) int64 class ids 1..C (0, background, is rejected);
@@ -45,6 +45,7 @@ from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 
+from mtgrasp_jax.atomic import write_json_atomic
 from mtgrasp_jax.geometry.grasps import corners_to_rect, rect_to_corners
 from mtgrasp_jax.labels import BACKGROUND, CHILD, NONE, PARENT, RELATION_NAMES, mirror_relation
 
@@ -280,7 +281,5 @@ def predictions_to_json(predictions: Mapping[str, ImagePrediction],
 
 def save_predictions(path: str | os.PathLike, predictions: Mapping[str, ImagePrediction],
                      class_names: Sequence[str]) -> None:
-    """Write ``predictions_to_json`` to ``path`` atomically (temp file, then ``os.replace``)."""
-    from mtgrasp_jax.evaluation.report import write_json_atomic
-
+    """Write ``predictions_to_json`` to ``path`` atomically (``mtgrasp_jax.atomic``)."""
     write_json_atomic(path, predictions_to_json(predictions, class_names))

@@ -1,6 +1,6 @@
 """Relationship metrics (paper Table II): Obj. Rec., Obj. Prec., Image Acc.
 
-Per image (SPEC section 4):
+Per image (docs/metrics.md):
 
 1. keep the detections with score strictly above ``score_threshold``;
 2. visit them by score, descending (stable: ties keep detection order); each takes the unmatched
@@ -35,7 +35,8 @@ from mtgrasp_jax.evaluation.predictions import ImagePrediction
 from mtgrasp_jax.geometry.boxes import pairwise_iou
 from mtgrasp_jax.labels import NONE
 
-IOU_THRESHOLD = 0.5
+IOU_THRESHOLD = 0.5  # a detection matches a GT box of its class at IoU strictly above this
+RELATION_SCORE_THRESHOLD = 0.5  # relations are scored on detections with score above this
 PAPER_COUNTS = (2, 3, 4, 5)
 
 
@@ -66,7 +67,8 @@ def match_detections(pred_boxes, pred_classes, gt_boxes, gt_classes,
 
 
 def kept_and_matched(record: SceneRecord, prediction: ImagePrediction | None,
-                     score_threshold: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+                     score_threshold: float = RELATION_SCORE_THRESHOLD
+                     ) -> tuple[np.ndarray, np.ndarray]:
     """Steps 1-2 of the module docstring: the kept detections (indices into the prediction,
     by score) and the GT index each matched (-1: none), both (K,) int64."""
     if prediction is None or prediction.num_detections == 0:
@@ -79,7 +81,8 @@ def kept_and_matched(record: SceneRecord, prediction: ImagePrediction | None,
 
 
 def image_relation_counts(record: SceneRecord, prediction: ImagePrediction | None,
-                          score_threshold: float = 0.5) -> tuple[int, int, int]:
+                          score_threshold: float = RELATION_SCORE_THRESHOLD
+                          ) -> tuple[int, int, int]:
     """``(tp, fp, n_gt)`` of one image (module docstring)."""
     return _pair_counts(record, prediction, *kept_and_matched(record, prediction,
                                                               score_threshold))
@@ -104,7 +107,8 @@ def _pair_counts(record, prediction, keep, match) -> tuple[int, int, int]:
 
 
 def detection_outcome(record: SceneRecord, prediction: ImagePrediction | None,
-                      score_threshold: float = 0.5) -> tuple[np.ndarray, int]:
+                      score_threshold: float = RELATION_SCORE_THRESHOLD
+                      ) -> tuple[np.ndarray, int]:
     """Why an image can fail Image Acc. before any relation is looked at: the GT objects no
     kept detection matched ((M,) int64 indices) and the number of kept detections that matched
     no GT (a wrong class, a poor box, or a duplicate)."""
@@ -119,7 +123,7 @@ def _outcome(record, match) -> tuple[np.ndarray, int]:
 
 def relation_metrics(records: Sequence[SceneRecord],
                      predictions: Mapping[str, ImagePrediction],
-                     score_threshold: float = 0.5) -> dict:
+                     score_threshold: float = RELATION_SCORE_THRESHOLD) -> dict:
     """Split-level relationship metrics.
 
     Returns ``obj_recall``, ``obj_precision``, ``image_acc`` (percent), ``image_acc_by_count``,

@@ -1,46 +1,13 @@
-"""Tables laid out like the paper's Tables I and II, atomic JSON writing, and scoring a file.
+"""Plain-text tables laid out like the paper's Tables I and II.
 
-``format_table_i`` / ``format_table_ii`` / ``format_per_class`` take the dict returned by
-``metrics.evaluate_predictions`` (percentages) and return plain-text tables.
-``evaluate_prediction_file`` is what ``evaluate.py`` runs: read a split, read and validate a
-prediction JSON (``predictions.py``), evaluate.
+``format_table_i`` / ``format_table_ii`` / ``format_per_class`` / ``format_report`` take the
+dict returned by ``metrics.evaluate_predictions`` (percentages; docs/metrics.md defines each
+metric) and return text. Nothing here computes a metric or reads a file.
 """
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 from collections.abc import Sequence
-
-from mtgrasp_jax.evaluation.metrics import evaluate_predictions
-from mtgrasp_jax.evaluation.predictions import ImagePrediction, load_predictions
-
-
-def write_json_atomic(path: str | os.PathLike, obj, indent: int = 2) -> None:
-    """Write ``obj`` as JSON to ``path``: a temp file in the same folder, fsync, ``os.replace``.
-
-    Readers never see a partial file; on failure the temp file is removed and ``path`` is left
-    as it was.
-    """
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp",
-                               dir=folder)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(obj, f, indent=indent, sort_keys=False, allow_nan=False)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
 
 
 def _table(header: Sequence[str], rows: Sequence[Sequence[str]], title: str) -> str:
@@ -99,11 +66,11 @@ def format_report(metrics: dict, setting: str = "this run", per_class: bool = Tr
     parts = [format_table_i(metrics, setting), format_table_ii(metrics, setting)]
     if per_class:
         parts.append(format_per_class(metrics))
-    s = metrics.get("settings", {})
+    s = metrics["settings"]
     counting = ("reference (only images with a detection of the class)"
-                if s.get("reference_gt_counting") else "all images")
+                if s["reference_gt_counting"] else "all images")
     parts.append(f"{metrics['num_images']} images; relations on detections with score > "
-                 f"{s.get('relation_score_threshold', 0.5)}; GT counted for mAP with grasp in: "
+                 f"{s['relation_score_threshold']}; GT counted for mAP with grasp in: "
                  f"{counting}")
     o = metrics.get("detection_outcomes")
     if o:
@@ -120,16 +87,3 @@ def format_report(metrics: dict, setting: str = "this run", per_class: bool = Tr
                      f"images right; direction of related pairs {g['on_top_acc']:.1f}%")
     return "\n\n".join(parts)
 
-
-def evaluate_prediction_file(predictions_path: str | os.PathLike, records,
-                             class_names: Sequence[str], relation_score_threshold: float = 0.5,
-                             reference_gt_counting: bool = False) -> dict:
-    """Load + validate a prediction JSON against the split's ``records`` and evaluate it.
-
-    Raises ``predictions.PredictionFormatError`` for malformed input (including an image id not
-    in the split).
-    """
-    preds: dict[str, ImagePrediction] = load_predictions(
-        predictions_path, class_names, image_ids=[r.image_id for r in records])
-    return evaluate_predictions(records, preds, class_names, relation_score_threshold,
-                                reference_gt_counting)

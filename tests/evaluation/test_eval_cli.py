@@ -1,4 +1,4 @@
-"""evaluate.py end to end on a tiny VMRD tree written here (SPEC section 2 layout)."""
+"""evaluate.py end to end on a tiny VMRD tree written here (docs/data.md layout)."""
 
 import json
 import os
@@ -156,10 +156,31 @@ def test_cli_synthetic_scenes_perfect_predictions(tmp_path, capsys):
                                             r.grasps[first], r.relations)
     path = tmp_path / "preds.json"
     save_predictions(path, preds, classes)
-    assert evaluate.main(["--predictions", str(path), "--data-root", str(root),
-                          "--classes", "synthetic"]) == 0
+    # no --classes: the built-in scenes (their manifest at the root) get the synthetic list
+    assert evaluate.main(["--predictions", str(path), "--data-root", str(root)]) == 0
     m = json.loads((tmp_path / "metrics.json").read_text())
     for key in ("det_map_voc07", "det_map_all_points", "map_with_grasp", "obj_recall",
                 "obj_precision", "image_acc"):
         assert m[key] == pytest.approx(100.0), key
     assert m["num_images"] == 4
+    assert m["classes"] == "synthetic"
+    assert set(m["per_class"]) == set(classes[1:])
+    # an explicit --classes wins: the VMRD list does not know the synthetic classes
+    capsys.readouterr()
+    assert evaluate.main(["--predictions", str(path), "--data-root", str(root),
+                          "--classes", "vmrd", "--out", str(tmp_path / "vmrd.json")]) == 2
+    assert "error:" in capsys.readouterr().err
+    assert not (tmp_path / "vmrd.json").exists()
+
+
+def test_class_list_for_root(tree, tmp_path):
+    from mtgrasp_jax.data.sources import class_list_by_name
+    from mtgrasp_jax.data.synthetic import MANIFEST
+    from mtgrasp_jax.evaluation.scoring import class_list_for_root
+
+    assert class_list_for_root(tree) == ("vmrd", class_list_by_name("vmrd"))
+    assert class_list_for_root(tree, "synthetic") == ("synthetic",
+                                                      class_list_by_name("synthetic"))
+    (tmp_path / MANIFEST).write_text('{"seed": 0}')
+    assert class_list_for_root(tmp_path)[0] == "synthetic"
+    assert class_list_for_root(tmp_path, "vmrd")[0] == "vmrd"

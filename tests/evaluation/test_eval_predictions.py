@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from mtgrasp_jax.atomic import write_json_atomic
 from mtgrasp_jax.evaluation.predictions import (
     ImagePrediction,
     PredictionFormatError,
@@ -13,7 +14,7 @@ from mtgrasp_jax.evaluation.predictions import (
     predictions_to_json,
     save_predictions,
 )
-from mtgrasp_jax.evaluation.report import format_report, write_json_atomic
+from mtgrasp_jax.evaluation.report import format_report
 from mtgrasp_jax.geometry.grasps import rect_to_corners
 from mtgrasp_jax.labels import CHILD, NONE, PARENT
 
@@ -120,10 +121,37 @@ def test_write_json_atomic_and_report(tmp_path):
                                       "5": [53, 70]},
                "num_images": 450, "per_class": {"box": {"num_gt": 3, "num_det": 4,
                                                         "ap_voc07": 50.0, "ap_all_points": 51.0,
-                                                        "ap_with_grasp": None}}}
+                                                        "ap_with_grasp": None}},
+               "settings": {"iou_threshold": 0.5, "relation_score_threshold": 0.7,
+                            "reference_gt_counting": True}}
     text = format_report(metrics)
-    for s in ("Table I", "68.0", "Table II", "85.7", "87.2", "66.4", "61/65", "53/70", "box"):
+    for s in ("Table I", "68.0", "Table II", "85.7", "87.2", "66.4", "61/65", "53/70", "box",
+              "score > 0.7", "reference (only images"):
         assert s in text
+
+
+def test_save_predictions_failure_keeps_old_file(tmp_path, monkeypatch):
+    """save_predictions goes through mtgrasp_jax.atomic: a write that fails before the rename
+    leaves the previous file whole and no temporary behind."""
+    import mtgrasp_jax.atomic
+
+    path = tmp_path / "p.json"
+    one = {"a": ImagePrediction.empty()}
+    save_predictions(path, one, CLASSES)
+    before = path.read_text()
+    two = {"a": ImagePrediction.from_pairs([[0, 0, 5, 5]], [1], [0.5], [[2, 2, 3, 1, 0]])}
+
+    def fail(fd):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(mtgrasp_jax.atomic.os, "fsync", fail)
+    with pytest.raises(OSError, match="disk full"):
+        save_predictions(path, two, CLASSES)
+    assert path.read_text() == before
+    assert [f.name for f in tmp_path.iterdir()] == ["p.json"]
+    monkeypatch.undo()
+    save_predictions(path, two, CLASSES)
+    assert load_predictions(path, CLASSES)["a"].num_detections == 1
 
 
 def test_grasp_corners_of_5tuple_are_vmrd_order():
