@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from ml_collections import ConfigDict
 
 from mtgrasp_jax import weights as W
 from mtgrasp_jax.model.resnet import ResNetC4, ResNetConv5Head, ResNetStage, Stem
@@ -253,7 +254,7 @@ def test_resnet101_mapping_only():
     np.testing.assert_array_equal(c5["frozen"]["layer4"]["block_2"]["bn3"]["var"],
                                   np.arange(2048, dtype=np.float32))  # fmt: skip
     # Every torch key except fc / num_batches_tracked became exactly one Flax leaf.
-    n_leaves = sum(len(W._flatten(conv[p])) for p in W.PARTS)
+    n_leaves = sum(len(W.flatten_tree(conv[p])) for p in W.PARTS)
     used = [k for k in shapes if not k.startswith("fc.") and not k.endswith("num_batches_tracked")]
     assert n_leaves == len(used)
     assert bb["params"]["layer1"]["block_0"]["downsample_conv"]["kernel"].shape == (1, 1, 64, 256)
@@ -340,7 +341,7 @@ def test_cli_npz_round_trip(tmp_path, sd18, capsys):
     assert meta == {"format": W.FORMAT, "arch": "resnet18", "style": "caffe", "source": "r18.npz"}
     ref = W.convert_state_dict(sd18, "resnet18", "caffe")
     for part in W.PARTS:
-        a, b = W._flatten(conv[part]), W._flatten(ref[part])
+        a, b = W.flatten_tree(conv[part]), W.flatten_tree(ref[part])
         assert a.keys() == b.keys()
         for k in a:
             np.testing.assert_array_equal(a[k], b[k])
@@ -355,6 +356,53 @@ def test_cli_npz_round_trip(tmp_path, sd18, capsys):
     assert W.main(["info", str(out)]) == 0
     assert "arch=resnet18" in capsys.readouterr().out
 
+
+
+def test_python_m_cli(tmp_path, sd18):
+    """``python -m mtgrasp_jax.weights convert`` / ``info`` run as a program (the package's
+    ``__main__``), exit 0 and write the converted file."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[2]
+    src = tmp_path / "r18.npz"
+    np.savez(src, **sd18)
+    out = tmp_path / "backbone.npz"
+    env = {**os.environ, "PYTHONPATH": str(repo), "JAX_PLATFORMS": "cpu"}
+    run = lambda *a: subprocess.run([sys.executable, "-m", "mtgrasp_jax.weights", *a], cwd=repo,
+                                    env=env, capture_output=True, text=True, timeout=300)
+    proc = run("convert", str(src), "--arch", "resnet18", "--style", "caffe", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith(f"wrote {out} (arch resnet18, style caffe; backbone/params: ")
+    assert W.load_backbone_weights(out)[1]["arch"] == "resnet18"
+    proc = run("info", str(out))
+    assert proc.returncode == 0 and "arch=resnet18" in proc.stdout, proc.stderr
+    proc = run("info", str(tmp_path / "none.npz"))
+    assert proc.returncode == 1 and "no such weights file" in proc.stderr
+
+
+def test_save_weights_is_atomic(tmp_path, sd18, monkeypatch):
+    """The file is written under exactly the name given; a write that fails leaves the old file
+    whole and no temporary behind."""
+    import mtgrasp_jax.atomic
+
+    conv = W.convert_state_dict(sd18, "resnet18", "caffe")
+    out = tmp_path / "weights.bin"  # no .npz suffix: none is appended
+    assert W.save_weights(conv, out, arch="resnet18", style="caffe") == str(out)
+    before = out.read_bytes()
+    assert [p.name for p in tmp_path.iterdir()] == ["weights.bin"]
+
+    def fail(fd):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(mtgrasp_jax.atomic.os, "fsync", fail)
+    with pytest.raises(OSError, match="disk full"):
+        W.save_weights(conv, out, arch="resnet18", style="torchvision")
+    assert out.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["weights.bin"]
+    monkeypatch.undo()
+    assert W.load_backbone_weights(out)[1]["style"] == "caffe"
 
 def test_cli_errors(tmp_path, sd18, capsys):
     sd = dict(sd18)
@@ -460,7 +508,7 @@ def test_apply_pretrained_to_network(tmp_path, sd18):
                             jnp.zeros((1, 7, 7, 256)))  # fmt: skip
     assert W.conv5_module_names(shapes["params"]) == ["head"]
     params, frozen = W.apply_pretrained_to_network(
-        shapes["params"], shapes["frozen"], p, {"depth": 18, "style": "caffe"}
+        shapes["params"], shapes["frozen"], p, ConfigDict({"depth": 18, "style": "caffe"})
     )
     np.testing.assert_array_equal(
         np.asarray(frozen["head"]["layer4"]["block_1"]["bn2"]["mean"]),
@@ -472,7 +520,7 @@ def test_apply_pretrained_to_network(tmp_path, sd18):
     )
     with pytest.raises(W.WeightsError, match="caffe-style"):
         W.apply_pretrained_to_network(
-            shapes["params"], shapes["frozen"], p, {"depth": 18, "style": "torchvision"}
+            shapes["params"], shapes["frozen"], p, ConfigDict({"depth": 18, "style": "torchvision"})
         )
 
 
@@ -491,7 +539,7 @@ def test_apply_pretrained_to_network_without_conv5_heads(tmp_path, sd18):
     shapes = jax.eval_shape(_BackboneOnly().init, jax.random.key(0), jnp.zeros((1, 32, 32, 3)))
     assert W.conv5_module_names(shapes["params"]) == []
     params, frozen = W.apply_pretrained_to_network(
-        shapes["params"], shapes["frozen"], p, {"depth": 18, "style": "caffe"}
+        shapes["params"], shapes["frozen"], p, ConfigDict({"depth": 18, "style": "caffe"})
     )
     np.testing.assert_array_equal(
         np.asarray(params["backbone"]["stem"]["conv1"]["kernel"]),

@@ -1,0 +1,66 @@
+"""``python -m mtgrasp_jax.weights``: convert a state dict to a backbone ``.npz``, or describe one.
+
+CLI::
+
+    python -m mtgrasp_jax.weights convert SRC --arch resnet101 --style caffe --out backbone.npz
+    python -m mtgrasp_jax.weights info backbone.npz
+
+Exit status 0, or 1 with every problem on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from mtgrasp_jax.weights.convert import convert_state_dict, read_state_dict
+from mtgrasp_jax.weights.layout import ARCHS, COLLECTIONS, PARTS, Tree, WeightsError, flatten_tree
+from mtgrasp_jax.weights.store import load_backbone_weights, save_weights
+
+DESCRIPTION = ("Convert ImageNet ResNet weights (torchvision key names) to the Flax backbone and "
+               "conv5 head.")
+
+
+def _count(converted: Mapping[str, Tree]) -> str:
+    parts = []
+    for part in PARTS:
+        for coll in COLLECTIONS:
+            n = sum(int(np.size(v)) for v in flatten_tree(converted[part][coll]).values())
+            parts.append(f"{part}/{coll}: {n:,}")
+    return ", ".join(parts)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m mtgrasp_jax.weights", description=DESCRIPTION)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("convert", help="torchvision-named ResNet state dict -> backbone .npz")
+    c.add_argument("src", help=".pth/.pt (needs torch) or .npz with torchvision key names")
+    c.add_argument("--arch", required=True, choices=sorted(ARCHS))
+    c.add_argument(
+        "--style",
+        required=True,
+        choices=["caffe", "torchvision"],
+        help="caffe: stride on the 1x1, BGR minus mean; torchvision: stride on the 3x3,"
+        " RGB/255 with ImageNet mean/std",
+    )
+    c.add_argument("--out", required=True, help="output .npz")
+    i = sub.add_parser("info", help="print the metadata and sizes of a converted file")
+    i.add_argument("path")
+    args = ap.parse_args(argv)
+    try:
+        if args.cmd == "convert":
+            sd = read_state_dict(args.src)
+            conv = convert_state_dict(sd, args.arch, args.style)
+            out = save_weights(conv, args.out, arch=args.arch, style=args.style, source=args.src)
+            print(f"wrote {out} (arch {args.arch}, style {args.style}; {_count(conv)})")
+        else:
+            conv, meta = load_backbone_weights(args.path)
+            print(", ".join(f"{k}={v}" for k, v in sorted(meta.items())))
+            print(_count(conv))
+    except WeightsError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    return 0
