@@ -8,11 +8,16 @@ import os
 import platform
 import resource
 import statistics
+import sys
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from mtgrasp_jax.atomic import write_text_atomic  # noqa: E402
 
 
 def load_config(name: str):
@@ -75,10 +80,8 @@ def merge_rows(name: str, rows: list[dict], key=("config", "overrides")) -> list
 
 
 def write_json(name: str, payload: dict) -> Path:
-    RESULTS.mkdir(parents=True, exist_ok=True)
+    """``payload`` with the machine's description, atomically to ``results/<name>.json``."""
     path = RESULTS / f"{name}.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps({"machine": machine(), **payload}, indent=2))
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps({"machine": machine(), **payload}, indent=2))
     print(f"wrote {path}")
     return path

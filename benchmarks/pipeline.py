@@ -29,6 +29,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from mtgrasp_jax.atomic import write_text_atomic  # noqa: E402
 from mtgrasp_jax.data import pipeline as P  # noqa: E402
 from mtgrasp_jax.data.synthetic import SYNTHETIC_CLASSES, ensure_dataset, read_manifest  # noqa: E402
 from mtgrasp_jax.data.vmrd import VMRDReader  # noqa: E402
@@ -121,10 +122,7 @@ def main(argv=None):
     for s, r in rows:
         print(f"| {s} | {r['batch_size']} | {r['num_workers']} | {r['batches_per_s']} | "
               f"{r['images_per_s']} |")
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp_out = a.out.with_suffix(".json.tmp")
-    tmp_out.write_text(json.dumps(results, indent=1) + "\n")
-    os.replace(tmp_out, a.out)
+    write_text_atomic(a.out, json.dumps(results, indent=1) + "\n")
     print(f"\nwrote {a.out}")
 
 

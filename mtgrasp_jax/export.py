@@ -2,7 +2,8 @@
 
     python -m mtgrasp_jax.export --ckpt DIR --out PATH
 
-writes the folder PATH with:
+writes the folder PATH (atomically: an existing PATH is replaced whole, and a failed export
+leaves it as it was) with:
 
 * ``predict.jaxexport``: the serialized ``jax.export.Exported`` of
   ``predict(weights, images, image_size)`` for the config's fixed canvas at batch 1 (StableHLO,
@@ -23,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -31,7 +31,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-FORMAT = "mtgrasp_jax.exported/1"
+from mtgrasp_jax.atomic import atomic_path
+from mtgrasp_jax.runtime.exported import FORMAT
 
 
 def export_workdir(workdir, out, step: int | None = None, platforms=None) -> dict:
@@ -77,17 +78,11 @@ def export_workdir(workdir, out, step: int | None = None, platforms=None) -> dic
         "platforms": list(exported.platforms),
         "checkpoint": str(Path(workdir).absolute()),
     }
-    out = Path(out)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.mkdir(parents=True, exist_ok=True)
-    (tmp / "predict.jaxexport").write_bytes(blob)
-    np.savez(tmp / "weights.npz", **{f"w{i:05d}": np.asarray(x) for i, x in enumerate(leaves)})
-    (tmp / "metadata.json").write_text(json.dumps(meta, indent=2))
-    if out.exists():
-        import shutil
-
-        shutil.rmtree(out)
-    os.replace(tmp, out)
+    with atomic_path(out, directory=True) as tmp:  # the folder is replaced whole, or not at all
+        (tmp / "predict.jaxexport").write_bytes(blob)
+        np.savez(tmp / "weights.npz",
+                 **{f"w{i:05d}": np.asarray(x) for i, x in enumerate(leaves)})
+        (tmp / "metadata.json").write_text(json.dumps(meta, indent=2))
     meta["export_seconds"] = time.perf_counter() - t0
     return meta
 

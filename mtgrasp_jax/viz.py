@@ -2,7 +2,7 @@
 
 All functions take and return ``uint8`` RGB images ``(H, W, 3)``; coordinates are pixels of the
 image given (x right, y down; boxes x1y1x2y2, grasps ``(cx, cy, w, h, theta)`` as in
-``geometry/``). NumPy + OpenCV only (no JAX).
+docs/conventions.md). NumPy + OpenCV only (no JAX).
 
 Drawing conventions:
 
@@ -19,11 +19,11 @@ Drawing conventions:
 from __future__ import annotations
 
 import os
-import tempfile
 
 import cv2
 import numpy as np
 
+from mtgrasp_jax.atomic import write_bytes_atomic
 from mtgrasp_jax.geometry.grasps import rect_to_corners
 from mtgrasp_jax.labels import CHILD, PARENT
 
@@ -193,19 +193,10 @@ def hstack(images, gap=4) -> np.ndarray:
 
 
 def save_image(path, image) -> None:
-    """Write a uint8 RGB image (PNG/JPEG by extension) atomically: temp file, then rename."""
-    path = os.fspath(path)
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    ext = os.path.splitext(path)[1] or ".png"
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=ext, dir=d)
-    os.close(fd)
-    try:
-        if not cv2.imwrite(tmp, np.ascontiguousarray(np.asarray(image)[:, :, ::-1])):
-            raise OSError(f"{path}: could not write image")
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    """Write a uint8 RGB image (PNG/JPEG by extension; PNG without one) atomically
+    (``mtgrasp_jax.atomic``: the old file or the whole new one, never a partial one)."""
+    ext = os.path.splitext(os.fspath(path))[1] or ".png"
+    ok, data = cv2.imencode(ext, np.ascontiguousarray(np.asarray(image)[:, :, ::-1]))
+    if not ok:
+        raise OSError(f"{path}: could not encode the image as {ext}")
+    write_bytes_atomic(path, data.tobytes())

@@ -6,11 +6,16 @@ import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
+import pytest
 
+from mtgrasp_jax.export import export_workdir
 from mtgrasp_jax.export import main as export_main
 from mtgrasp_jax.inference import Predictor
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def test_exported_artifact_matches_in_process_outputs(tiny, tiny_workdir, tmp_path):
@@ -38,8 +43,9 @@ def test_exported_artifact_matches_in_process_outputs(tiny, tiny_workdir, tmp_pa
         assert not bad, bad
         print("OK")
     """)
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))  # this checkout's package
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                          timeout=300, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+                          timeout=300, env=env)
     assert proc.returncode == 0 and "OK" in proc.stdout, proc.stderr[-3000:]
     got = np.load(tmp_path / "got.npz")
     assert got["boxes"].shape == want.boxes.shape
@@ -48,3 +54,26 @@ def test_exported_artifact_matches_in_process_outputs(tiny, tiny_workdir, tmp_pa
     np.testing.assert_allclose(got["scores"], want.scores, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(got["grasps"], want.grasps, rtol=1e-5, atol=1e-3)
     np.testing.assert_allclose(got["relation_probs"], want.relation_probs, atol=1e-6)
+
+
+def test_export_replaces_the_folder_whole(tiny_workdir, tmp_path, monkeypatch):
+    """A failed export leaves the existing folder as it was (and nothing else behind); a
+    successful one replaces it whole (a file of the old folder is gone)."""
+    out = tmp_path / "exported"
+    out.mkdir()
+    (out / "stale.txt").write_text("old")
+
+    def fail(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(np, "savez", fail)
+    with pytest.raises(OSError, match="disk full"):
+        export_workdir(tiny_workdir, out)
+    assert [p.name for p in out.iterdir()] == ["stale.txt"]
+    assert [p.name for p in tmp_path.iterdir()] == ["exported"]
+    monkeypatch.undo()
+    meta = export_workdir(tiny_workdir, out)
+    assert sorted(p.name for p in out.iterdir()) == ["metadata.json", "predict.jaxexport",
+                                                     "weights.npz"]
+    assert [p.name for p in tmp_path.iterdir()] == ["exported"]
+    assert json.loads((out / "metadata.json").read_text())["num_weights"] == meta["num_weights"]

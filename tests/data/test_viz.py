@@ -2,7 +2,9 @@
 
 import cv2
 import numpy as np
+import pytest
 
+import mtgrasp_jax.atomic
 from mtgrasp_jax import viz
 from mtgrasp_jax.data import vmrd
 from mtgrasp_jax.labels import CHILD, NONE, PARENT, VMRD_CLASSES
@@ -24,11 +26,30 @@ def test_draw_scene_and_graph():
     assert viz.hstack([out, g]).shape == (120, 100 + 4 + 160, 3)
 
 
-def test_save_image_is_atomic(tmp_path):
+def test_save_image_is_atomic(tmp_path, monkeypatch):
     p = tmp_path / "x.png"
-    viz.save_image(p, np.zeros((4, 5, 3), np.uint8))
+    image = np.zeros((4, 5, 3), np.uint8)
+    image[..., 0] = 200  # red in RGB: written as BGR, read back by OpenCV as BGR
+    viz.save_image(p, image)
     assert cv2.imread(str(p)).shape == (4, 5, 3)
+    assert cv2.imread(str(p))[0, 0].tolist() == [0, 0, 200]
     assert [q.name for q in tmp_path.iterdir()] == ["x.png"]
+    before = p.read_bytes()
+
+    def fail(fd):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(mtgrasp_jax.atomic.os, "fsync", fail)
+    with pytest.raises(OSError, match="disk full"):
+        viz.save_image(p, np.full((6, 7, 3), 255, np.uint8))
+    assert p.read_bytes() == before  # the old picture, whole
+    assert [q.name for q in tmp_path.iterdir()] == ["x.png"]
+    monkeypatch.undo()
+    q = tmp_path / "noext"  # no extension: PNG
+    viz.save_image(q, np.zeros((3, 2, 3), np.uint8))
+    assert q.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    viz.save_image(tmp_path / "y.jpg", np.zeros((8, 8, 3), np.uint8))
+    assert (tmp_path / "y.jpg").read_bytes()[:2] == b"\xff\xd8"
 
 
 def test_show_command(synthetic_root, tmp_path):
