@@ -74,7 +74,7 @@ def grasp_is_correct(pred, gts, jaccard_threshold=JACCARD_THRESHOLD,
     """True when ``pred`` (5,) matches at least one of ``gts`` (G, 5).
 
     A match: angle difference (mod 180) < ``angle_threshold`` degrees AND rotated Jaccard >
-    ``jaccard_threshold`` (SPEC section 4).
+    ``jaccard_threshold`` (the grasp rule of docs/metrics.md).
     """
     pred = np.asarray(pred, np.float64)
     gts = np.asarray(gts, np.float64).reshape(-1, 5)

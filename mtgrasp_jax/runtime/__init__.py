@@ -1,7 +1,7 @@
-"""The robot side (SPEC section 6), in NumPy only: no JAX, no Flax, no model code.
+"""The robot side, in NumPy only: no JAX, no Flax, no model code.
 
-A robot process imports this with an exported model and no JAX (DESIGN promise 3; a test checks
-the imports). Modules:
+A robot process imports this with an exported model and no JAX (a test checks the imports).
+Modules:
 
 * :mod:`.detections`: :class:`Detections`, the network's output for one image;
 * :mod:`.grasp_selection`: one grasp per object (top-N by score, closest to the box centre);

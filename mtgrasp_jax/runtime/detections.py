@@ -108,7 +108,7 @@ class Detections:
           grasp_scores (M, K), relation_probs (M, M, 3), grasp_valid (M, K) or None: padded
             arrays (any array type NumPy can convert, e.g. a jax.Array, without importing JAX).
           score_threshold: keep slots with ``valid & (score > score_threshold)``
-            (SPEC: relations are used for detections with score > 0.5).
+            (relations are used for detections with score > 0.5, docs/metrics.md).
           image_scale: the factor by which the network's input was scaled from the original image
             (network pixels = original pixels * image_scale); box and grasp coordinates and grasp
             sizes are divided by it (the resize is isotropic, so theta is unchanged).

@@ -1,6 +1,6 @@
 """What to grasp next, given the manipulation relationship tree and a target (paper "Grasping").
 
-Rules (SPEC section 6), with the deterministic choices this module makes:
+Rules (the paper's grasping procedure), with the deterministic choices this module makes:
 
 * Target given by class (a class id ``int`` or a class name ``str``): among the detections of
   that class, the highest-scoring one is the target (ties: lowest index). A detection index is

@@ -10,8 +10,9 @@ Roots are objects that lie on nothing (on the table).
 
 Building the tree (:func:`build_relation_tree`):
 
-1. Per unordered pair ``{i, j}`` (``combine="average"``, the default, as in the SPEC's relation
-   metric), the two directions are averaged into one distribution for ``(i, j)``:
+1. Per unordered pair ``{i, j}`` (``combine="average"``, the default, as for the evaluated
+   predictions: ``labels.combine_directions``), the two directions are averaged into one
+   distribution for ``(i, j)``:
    ``q[PARENT] = (p[i,j,PARENT] + p[j,i,CHILD]) / 2``, ``q[CHILD] = (p[i,j,CHILD] +
    p[j,i,PARENT]) / 2``, ``q[NONE] = (p[i,j,NONE] + p[j,i,NONE]) / 2``. The pair's class is the
    argmax of ``q`` (an exact tie goes to NONE, then PARENT): PARENT gives the edge "j on i",

@@ -1,6 +1,6 @@
 """From detections and a depth image to one robot grasp: the runtime's single entry point.
 
-:func:`plan_robot_grasp` chains the runtime's steps (SPEC section 6):
+:func:`plan_robot_grasp` chains the runtime's steps (the paper's grasping procedure):
 
 1. the manipulation relationship tree from the detections' relation probabilities
    (:mod:`~mtgrasp_jax.runtime.relation_tree`);

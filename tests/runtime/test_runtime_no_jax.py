@@ -1,4 +1,4 @@
-"""DESIGN promise 3: nothing under mtgrasp_jax.runtime imports JAX or Flax."""
+"""Nothing under mtgrasp_jax.runtime imports JAX or Flax (a robot process runs without them)."""
 
 import os
 import subprocess
