@@ -31,8 +31,9 @@ sys.path.insert(0, str(REPO))
 
 from mtgrasp_jax.atomic import write_text_atomic  # noqa: E402
 from mtgrasp_jax.data import pipeline as P  # noqa: E402
-from mtgrasp_jax.data.synthetic import SYNTHETIC_CLASSES, ensure_dataset, read_manifest  # noqa: E402
+from mtgrasp_jax.data.synthetic import ensure_dataset, read_manifest  # noqa: E402
 from mtgrasp_jax.data.vmrd import VMRDReader  # noqa: E402
+from mtgrasp_jax.labels import SYNTHETIC_CLASSES  # noqa: E402
 
 
 def generation(root: Path | None, tmp: Path):

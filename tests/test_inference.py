@@ -177,7 +177,7 @@ def test_refine_boxes_is_a_second_head_pass_with_averaged_probabilities(tiny_wor
     mean = 0.5 * (p1 + p2)
 
     def detections(m, rois, valid, logits, deltas, sizes):
-        return m._detections(rois, valid, logits, deltas, sizes, m.cfg.test.max_detections,
+        return m.detections(rois, valid, logits, deltas, sizes, m.cfg.test.max_detections,
                              m.cfg.test.score_threshold)
 
     want = jax.device_get(model.apply(v, boxes.astype(np.float32), valid,

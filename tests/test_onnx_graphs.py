@@ -274,16 +274,3 @@ def test_norm_parameters_reach_the_graph(variant):
     feeds = ox.random_feeds(model, "backbone_rpn", np.random.default_rng(3))
     fa, fb = a.run(["features"], feeds)[0], b.run(["features"], feeds)[0]
     assert ox.max_relative_difference(fb, fa) > 1e-3, tag
-
-
-def test_report_largest_differences():
-    """Runs last in this module: prints the largest relative difference seen (pytest -s)."""
-    if not MAX_SEEN:
-        pytest.skip("no comparisons ran in this worker")
-    worst = max(MAX_SEEN, key=MAX_SEEN.get)
-    print(f"\nONNX vs JAX: {len(MAX_SEEN)} outputs compared, largest relative difference "
-          f"{MAX_SEEN[worst]:.2e} ({worst})")
-    for group in sorted({k.split("/")[0] for k in MAX_SEEN}):
-        v = max(x for k, x in MAX_SEEN.items() if k.split("/")[0] == group)
-        print(f"  {group}: {v:.2e}")
-    assert MAX_SEEN[worst] < TOL

@@ -25,13 +25,11 @@ def class_list_for_root(data_root: str | os.PathLike,
     written by the synthetic generator (``data.synthetic.read_manifest`` finds its manifest)
     and 'vmrd' otherwise (docs/data.md).
     """
-    # The class lists are moving to mtgrasp_jax/labels.py (issue 29): follow a rename there.
-    from mtgrasp_jax.data.sources import class_list_by_name
+    from mtgrasp_jax.data.vmrd import default_class_list
+    from mtgrasp_jax.labels import class_list_by_name
 
     if name is None:
-        from mtgrasp_jax.data.synthetic import read_manifest
-
-        name = "synthetic" if read_manifest(data_root) is not None else "vmrd"
+        name = default_class_list(data_root)
     return name, tuple(class_list_by_name(name))
 
 

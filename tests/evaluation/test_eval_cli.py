@@ -6,14 +6,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
+
+from mtgrasp_jax.data import vmrd
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
-vmrd = pytest.importorskip("mtgrasp_jax.data.vmrd")
-cv2 = pytest.importorskip("cv2")
 
 import evaluate  # noqa: E402
 
@@ -142,12 +143,13 @@ def test_cli_bad_data_root(tmp_path, capsys):
 def test_cli_synthetic_scenes_perfect_predictions(tmp_path, capsys):
     """Perfect predictions built from the reader's own records, saved with save_predictions,
     scored through the CLI on the built-in synthetic scenes: every metric is 100."""
-    synthetic = pytest.importorskip("mtgrasp_jax.data.synthetic")
+    from mtgrasp_jax.data import synthetic
     from mtgrasp_jax.evaluation import ImagePrediction, save_predictions
+    from mtgrasp_jax.labels import SYNTHETIC_CLASSES
 
     root = synthetic.ensure_dataset(tmp_path / "syn", num_train=1, num_test=4,
                                     image_size=(160, 160), workers=1)
-    classes = synthetic.SYNTHETIC_CLASSES
+    classes = SYNTHETIC_CLASSES
     recs = vmrd.VMRDReader(root, classes=classes).read_split("test")
     preds = {}
     for r in recs:
@@ -174,9 +176,9 @@ def test_cli_synthetic_scenes_perfect_predictions(tmp_path, capsys):
 
 
 def test_class_list_for_root(tree, tmp_path):
-    from mtgrasp_jax.data.sources import class_list_by_name
     from mtgrasp_jax.data.synthetic import MANIFEST
     from mtgrasp_jax.evaluation.scoring import class_list_for_root
+    from mtgrasp_jax.labels import class_list_by_name
 
     assert class_list_for_root(tree) == ("vmrd", class_list_by_name("vmrd"))
     assert class_list_for_root(tree, "synthetic") == ("synthetic",
