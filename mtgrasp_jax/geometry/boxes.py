@@ -102,31 +102,11 @@ def clip_to_image(boxes, height, width, xp=np):
     return xp.stack([x1, y1, x2, y2], axis=-1)
 
 
-def flip_boxes(boxes, height, width, horizontal: bool, vertical: bool, xp=np):
-    """Boxes (..., 4) of an image flipped within its ``height`` x ``width`` (x -> width - x
-    horizontally, y -> height - y vertically; ``height``/``width`` broadcastable to
-    ``boxes[..., 0]``). A flip is its own inverse, so the same call maps them back."""
-    x1, y1, x2, y2 = (boxes[..., k] for k in range(4))
-    if horizontal:
-        x1, x2 = width - x2, width - x1
-    if vertical:
-        y1, y2 = height - y2, height - y1
-    return xp.stack([x1, y1, x2, y2], axis=-1)
-
-
 def union_box(boxes_a, boxes_b, xp=np):
     """Smallest box containing both: (..., 4), (..., 4) -> (..., 4)."""
     return xp.concatenate(
         [xp.minimum(boxes_a[..., :2], boxes_b[..., :2]),
          xp.maximum(boxes_a[..., 2:], boxes_b[..., 2:])], axis=-1)
-
-
-def scale_about_centre(boxes, scale: float, xp=np):
-    """x1y1x2y2 boxes (..., 4) with width and height times ``scale``, same centre (not
-    clipped). The object head's context RoIs (``roi.context_scale``)."""
-    c = 0.5 * (boxes[..., :2] + boxes[..., 2:])
-    half = 0.5 * scale * (boxes[..., 2:] - boxes[..., :2])
-    return xp.concatenate([c - half, c + half], axis=-1)
 
 
 def box_coverage_grid(boxes, frames, grid: int, xp=np):

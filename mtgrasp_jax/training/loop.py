@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -23,6 +22,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from mtgrasp_jax.atomic import write_text_atomic
 from mtgrasp_jax.training.budget import (
     apply_values,
     fit_num_steps,
@@ -282,9 +282,7 @@ class _BudgetFit:
         record = dict(values=values, nominal_num_steps=nominal, budget_s=budget_s,
                       elapsed_s=elapsed_s, recompile_s=recompile_s, fitted_at_step=step,
                       offline_step_s=offline_s, online_step_s=online_s, margin=self.margin)
-        tmp = self.workdir / (self.FILE + ".tmp")
-        tmp.write_text(json.dumps(record, indent=1) + "\n")
-        os.replace(tmp, self.workdir / self.FILE)
+        write_text_atomic(self.workdir / self.FILE, json.dumps(record, indent=1) + "\n")
         online_txt = (f", online from step {values['model.relation.online_after_steps']} at "
                       f"{online_s:.3f} s/step" if frac < 1.0 else "")
         _log(f"fit_to_budget: {n} steps (nominal {nominal}) fit {budget_s / 60:.1f} min: "

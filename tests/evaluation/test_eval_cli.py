@@ -176,13 +176,15 @@ def test_cli_synthetic_scenes_perfect_predictions(tmp_path, capsys):
 
 
 def test_class_list_for_root(tree, tmp_path):
-    from mtgrasp_jax.data.synthetic import MANIFEST
+    from mtgrasp_jax.data.synthetic import GENERATOR, MANIFEST
     from mtgrasp_jax.evaluation.scoring import class_list_for_root
     from mtgrasp_jax.labels import class_list_by_name
 
     assert class_list_for_root(tree) == ("vmrd", class_list_by_name("vmrd"))
     assert class_list_for_root(tree, "synthetic") == ("synthetic",
                                                       class_list_by_name("synthetic"))
-    (tmp_path / MANIFEST).write_text('{"seed": 0}')
+    (tmp_path / MANIFEST).write_text('{"seed": 0}')   # not this generator's manifest
+    assert class_list_for_root(tmp_path)[0] == "vmrd"
+    (tmp_path / MANIFEST).write_text(json.dumps({"generator": GENERATOR, "seed": 0}))
     assert class_list_for_root(tmp_path)[0] == "synthetic"
     assert class_list_for_root(tmp_path, "vmrd")[0] == "vmrd"

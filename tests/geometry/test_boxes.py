@@ -78,17 +78,3 @@ def test_clip_to_image_per_batch_size():
     b = np.array([[[-5.0, -3.0, 50.0, 70.0]], [[10.0, 20.0, 500.0, 600.0]]])
     out = boxes.clip_to_image(b, np.array([[40.0], [300.0]]), np.array([[45.0], [400.0]]))
     np.testing.assert_array_equal(out, [[[0, 0, 45, 40]], [[10, 20, 400, 300]]])
-
-
-def test_scale_about_centre_hand_worked_and_random():
-    got = boxes.scale_about_centre(np.array([10.0, 20.0, 30.0, 60.0]), 2.0)
-    np.testing.assert_allclose(got, [0.0, 0.0, 40.0, 80.0])
-    rng = np.random.default_rng(5)
-    b = np.sort(rng.uniform(0, 200, (3, 7, 2, 2)), axis=2).reshape(3, 7, 4)  # x1<=x2, y1<=y2
-    k = float(rng.uniform(0.5, 3.0))
-    for xp, arr in ((np, b), (jnp, jnp.asarray(b))):
-        s = np.asarray(boxes.scale_about_centre(arr, k, xp=xp))
-        np.testing.assert_allclose(s[..., 2] - s[..., 0], k * (b[..., 2] - b[..., 0]), rtol=1e-5)
-        np.testing.assert_allclose(s[..., 3] - s[..., 1], k * (b[..., 3] - b[..., 1]), rtol=1e-5)
-        np.testing.assert_allclose(s[..., :2] + s[..., 2:], b[..., :2] + b[..., 2:], rtol=1e-5,
-                                   atol=1e-4)
