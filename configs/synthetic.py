@@ -29,6 +29,7 @@ def get_config():
     b.frozen_stages = ()
     b.norm = "group"          # trained from scratch: an identity FrozenBN would not normalise
     b.conv5_blocks = 1
+    b.stem_pool = "pytorch"
     m.rpn.hidden = 128
     # Half-octave anchors (45-181 px) and the boxes' aspect ratios: the objects' boxes are
     # 52-132 px (sqrt of the area, 1st-99th percentile), h/w 0.35-3.1. With octave scales
@@ -45,10 +46,12 @@ def get_config():
     # nearly all trained background anchors), took 116 of the 256 training proposals per image
     # and 23 of the 100 at test (docs/experiments.md).
     m.rpn.allowed_border = -1.0
+    m.rpn.min_size = 1.0
     m.rpn.pre_nms_train = 2000
     m.rpn.post_nms_train = 256
     m.rpn.pre_nms_test = 1000
     m.rpn.post_nms_test = 100
+    m.roi.pool_mode = "align"        # torchvision RoIAlign, sampling ratio 2
     m.roi.batch_per_image = 32
     m.roi.fg_fraction = 0.5
     m.roi.bg_iou_lo = 0.1      # negatives overlap an object (part boxes: "bar" on an L's arm)
@@ -70,6 +73,7 @@ def get_config():
     # extra detections that the top-k positives bring are what it removes (docs/experiments.md).
     m.dedup.enabled = True
     m.test.max_detections = 20
+    m.test.score_threshold = 0.01
     m.test.refine_boxes = True       # a second object-head pass on its own boxes
 
     t = c.train

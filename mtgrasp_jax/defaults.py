@@ -27,7 +27,7 @@ def paper_config() -> ml_collections.ConfigDict:
     d.test_split = "test"
     d.short_side = 600
     d.max_size = 1000
-    d.canvas = (608, 800)           # fixed (H, W), a multiple of 16; images always fit into it
+    d.canvas = (600, 800)           # fixed (H, W): VMRD's 4:3 images fill it at short side 600
     d.max_objects = 20
     d.max_grasps = 100
     d.augment_flip = True
@@ -54,6 +54,10 @@ def paper_config() -> ml_collections.ConfigDict:
     b.stage_sizes = ()              # only for custom small backbones
     b.base_width = 64
     b.conv5_blocks = 3
+    b.stem_pool = "caffe"           # the stem's 3x3/2 max pool: "caffe" (pad 0, ceil; the
+                                    # authors') or "pytorch" (pad 1, floor; torchvision)
+    b.conv5_stride = 2              # layer4's stride in every conv5 RoI head (the authors': the
+                                    # 7x7 RoI -> 4x4 before the mean)
     m.rpn = r = ml_collections.ConfigDict()
     r.base_size = 16
     r.scales = (8, 16, 32)
@@ -73,9 +77,11 @@ def paper_config() -> ml_collections.ConfigDict:
     r.pre_nms_test = 6000
     r.post_nms_test = 300
     r.nms_iou = 0.7
-    r.min_size = 1.0
+    r.min_size = 0.0                # proposals narrower than this are dropped (the authors: none)
     m.roi = o = ml_collections.ConfigDict()
     o.pool_size = 7
+    o.pool_mode = "align_avg"       # "align_avg": the authors' RoIAlignAvg (ops/roi_align_avg.py);
+                                    # "align": torchvision RoIAlign with the next two
     o.sampling_ratio = 2
     o.aligned = False
     o.batch_per_image = 256
@@ -119,7 +125,7 @@ def paper_config() -> ml_collections.ConfigDict:
     dd.label_iou = 0.3              # j's best GT (any class) must reach this to be i's duplicate
     m.test = t = ml_collections.ConfigDict()
     t.nms_iou = 0.3
-    t.score_threshold = 0.01
+    t.score_threshold = 0.05        # the authors' test_net.py
     t.max_detections = 100
     t.refine_boxes = False          # a second object-head pass on its own boxes (not in paper)
 
@@ -177,6 +183,15 @@ REMOVED_OPTIONS: dict[str, object] = {
 }
 # (None: any value; the key only mattered with another removed option on.)
 
+# Fields added after workdirs were first saved, with the value that the code behaved as before
+# they existed (a saved config lacking one was trained that way); every other missing field
+# takes today's default.
+ADDED_FIELDS: dict[str, object] = {
+    "model.backbone.stem_pool": "pytorch",
+    "model.backbone.conv5_stride": 1,
+    "model.roi.pool_mode": "align",
+}
+
 
 def _flatten(tree: dict, prefix: str = "") -> dict[str, object]:
     out = {}
@@ -199,14 +214,18 @@ def _tuples(x):
 def config_from_saved(saved: dict, source: str = "config.json") -> ml_collections.ConfigDict:
     """A saved config (the JSON of a training workdir, as a dict) read onto today's defaults.
 
-    Every saved field replaces the default (lists become tuples, as in the configs); fields
-    saved before they existed keep their defaults. A removed option (``REMOVED_OPTIONS``) saved
+    Every saved field replaces the default (lists become tuples, as in the configs); a field
+    the saved config lacks keeps its default, or, for ``ADDED_FIELDS``, the value the code had
+    before the field existed. A removed option (``REMOVED_OPTIONS``) saved
     at its "off" value is dropped; at any other value, or a field that today's code does not
     know, ``ValueError`` names ``source``, the field and the value.
     """
     c = paper_config()
     known = _flatten(c.to_dict())
-    for key, value in _flatten(_tuples(saved)).items():
+    flat = _flatten(_tuples(saved))
+    for key, value in ADDED_FIELDS.items():
+        flat.setdefault(key, value)
+    for key, value in flat.items():
         parent = key.rsplit(".", 1)[0]
         if key in known:
             node = c

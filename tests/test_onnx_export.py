@@ -35,8 +35,9 @@ def test_cli_exports_a_trained_workdir(tiny_workdir, tiny_root, tmp_path, capsys
         "R", 7 * 7 * 4, 5]
     assert meta["step"] == "latest" and meta["checkpoint"] == str(tiny_workdir.absolute())
     # the sections hold what docs/onnx.md's recipe reads, no more
-    assert set(meta["roi"]) == {"pool_size", "spatial_scale", "sampling_ratio", "aligned",
-                                "box_stds", "head"}
+    assert set(meta["roi"]) == {"pool_size", "spatial_scale", "pool_mode", "sampling_ratio",
+                                "aligned", "box_stds", "head"}
+    assert meta["roi"]["pool_mode"] == "align"
     assert set(meta["test"]) == {"nms_iou", "score_threshold", "max_detections",
                                  "refine_boxes"}
     assert set(meta["relation"]) == {"max_objects", "score_threshold", "head", "box_masks",

@@ -46,21 +46,31 @@ from mtgrasp_jax.model.resnet import (
 from mtgrasp_jax.model.roi_mlp import RoIMLP
 from mtgrasp_jax.ops.anchors import rpn_anchors
 from mtgrasp_jax.ops.roi_align import roi_align_per_image
+from mtgrasp_jax.ops.roi_align_avg import roi_align_avg_per_image
 from mtgrasp_jax.perception import dedup, detection, grasp, rpn
 from mtgrasp_jax.reasoning import pair_cues, relation
 from mtgrasp_jax.reasoning.relation import ordered_pairs, pairs_to_matrix
 
 ROI_HEADS = ("conv5", "mlp")
+POOL_MODES = ("align", "align_avg")   # torchvision RoIAlign; the authors' RoIAlignAvg
+STEM_POOLS = ("pytorch", "caffe")     # model/resnet.max_pool_3x3_s2
 
 
 def check_model_config(model_cfg) -> None:
     """ValueError for a ``model`` config section the network cannot build: an unknown
-    ``roi.head`` / ``relation.head``, or ``relation.box_masks`` without the "mlp" relation
-    head (the masks join the union branch as two extra channels of its flattened input)."""
+    ``roi.head`` / ``relation.head`` / ``roi.pool_mode`` / ``backbone.stem_pool``, or
+    ``relation.box_masks`` without the "mlp" relation head (the masks join the union branch as
+    two extra channels of its flattened input)."""
     for section in ("roi", "relation"):
         kind = model_cfg[section].head
         if kind not in ROI_HEADS:
             raise ValueError(f"model.{section}.head must be one of {ROI_HEADS}, got {kind!r}")
+    if model_cfg.roi.pool_mode not in POOL_MODES:
+        raise ValueError(f"model.roi.pool_mode must be one of {POOL_MODES}, got "
+                         f"{model_cfg.roi.pool_mode!r}")
+    if model_cfg.backbone.stem_pool not in STEM_POOLS:
+        raise ValueError(f"model.backbone.stem_pool must be one of {STEM_POOLS}, got "
+                         f"{model_cfg.backbone.stem_pool!r}")
     if model_cfg.relation.box_masks and model_cfg.relation.head != "mlp":
         raise ValueError("model.relation.box_masks needs model.relation.head = 'mlp' (the masks "
                          "are two extra input channels of the union branch's MLP), got "
@@ -100,8 +110,9 @@ class MultiTaskNet(nn.Module):
         kw = dict(depth=bb.depth, style=bb.style, dtype=dtype, norm=bb.norm)
         if bb.stage_sizes:
             kw.update(stage_sizes=tuple(bb.stage_sizes), base_width=bb.base_width)
-        self.backbone = ResNetC4(frozen_stages=tuple(bb.frozen_stages), **kw)
-        head_kw = dict(kw)
+        self.backbone = ResNetC4(frozen_stages=tuple(bb.frozen_stages), stem_pool=bb.stem_pool,
+                                 **kw)
+        head_kw = dict(kw, stride=bb.conv5_stride)
         head_kw.pop("stage_sizes", None)
         if bb.stage_sizes:
             head_kw["num_blocks"] = bb.conv5_blocks
@@ -139,7 +150,7 @@ class MultiTaskNet(nn.Module):
     # ------------------------------------------------------------------ shared pieces
     def anchors(self) -> np.ndarray:
         """(h*w*A, 4) RPN anchors of the canvas (a NumPy constant)."""
-        h, w = (feature_size(n) for n in self.canvas)
+        h, w = (feature_size(n, self.cfg.backbone.stem_pool) for n in self.canvas)
         r = self.cfg.rpn
         return rpn_anchors(h, w, stride=FEATURE_STRIDE, base_size=r.base_size,
                            scales=tuple(r.scales), ratios=tuple(r.ratios))
@@ -150,13 +161,19 @@ class MultiTaskNet(nn.Module):
         return self.backbone(x.astype(jnp.dtype(self.cfg.dtype)))
 
     def pool(self, features, boxes):
-        """RoIAlign ``boxes`` (B, N, 4) canvas pixels from features (B, h, w, C) ->
-        (B * N, g, g, C), image-major."""
+        """Pool ``boxes`` (B, N, 4) canvas pixels from features (B, h, w, C) -> (B * N, g, g, C),
+        image-major: torchvision's RoIAlign (``roi.pool_mode = "align"``, with
+        ``roi.sampling_ratio`` and ``roi.aligned``) or the authors' RoIAlignAvg ("align_avg",
+        ``ops/roi_align_avg.py``)."""
         b, n = boxes.shape[:2]
         r = self.cfg.roi
-        pooled = roi_align_per_image(features, boxes, output_size=r.pool_size,
-                                     spatial_scale=1.0 / FEATURE_STRIDE,
-                                     sampling_ratio=r.sampling_ratio, aligned=r.aligned)
+        if r.pool_mode == "align_avg":
+            pooled = roi_align_avg_per_image(features, boxes, output_size=r.pool_size,
+                                             spatial_scale=1.0 / FEATURE_STRIDE)
+        else:
+            pooled = roi_align_per_image(features, boxes, output_size=r.pool_size,
+                                         spatial_scale=1.0 / FEATURE_STRIDE,
+                                         sampling_ratio=r.sampling_ratio, aligned=r.aligned)
         return pooled.reshape((b * n,) + pooled.shape[2:])
 
     def propose(self, rpn_logits, rpn_deltas, image_size, pre_nms, post_nms):

@@ -25,7 +25,7 @@ Styles:
 
 * ``'torchvision'``: stride of a bottleneck on its 3x3 conv; input RGB/255, ImageNet mean/std.
 * ``'caffe'``: stride on the first 1x1 conv (MSRA / Faster R-CNN caffe weights); input BGR
-  minus (102.98, 115.95, 122.77), no scaling.
+  minus (102.9801, 115.9465, 122.7717), no scaling.
 
 Blocks are unrolled Python loops (``nn.scan`` over conv blocks is 5-18x slower on XLA:CPU when
 differentiated).
@@ -122,7 +122,7 @@ class PixelNormalisation(NamedTuple):
 def pixel_normalisation(style: str) -> PixelNormalisation:
     """The input normalisation the weights of ``style`` were trained with."""
     if _check_style(style) == "caffe":
-        return PixelNormalisation("BGR", 1.0, (102.98, 115.95, 122.77), (1.0, 1.0, 1.0))
+        return PixelNormalisation("BGR", 1.0, (102.9801, 115.9465, 122.7717), (1.0, 1.0, 1.0))
     return PixelNormalisation("RGB", 1.0 / 255.0, (0.485, 0.456, 0.406), (0.229, 0.224, 0.225))
 
 

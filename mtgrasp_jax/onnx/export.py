@@ -57,6 +57,7 @@ def metadata(config, model, protos: dict, class_names) -> dict:
                 "pre_nms": c.rpn.pre_nms_test, "post_nms": c.rpn.post_nms_test,
                 "nms_iou": c.rpn.nms_iou, "min_size": c.rpn.min_size},
         "roi": {"pool_size": c.roi.pool_size, "spatial_scale": 1.0 / FEATURE_STRIDE,
+                "pool_mode": c.roi.pool_mode,
                 "sampling_ratio": c.roi.sampling_ratio, "aligned": bool(c.roi.aligned),
                 "box_stds": list(c.roi.box_stds), "head": c.roi.head},
         "test": {"nms_iou": c.test.nms_iou, "score_threshold": c.test.score_threshold,

@@ -155,7 +155,7 @@ def _contract_per_image(features, wy, wx, batch_idx):
     return total
 
 
-def _contract_grouped(features, wy, wx):
+def contract_grouped(features, wy, wx):
     # wy (B, N, out, H), wx (B, N, out, W): RoIs already grouped per image, so the first
     # contraction is a matmul batched over images, (N*out, W) @ (W, H*C) each: half the work of
     # the one-hot form for B = 2 and no masking.
@@ -230,7 +230,7 @@ def roi_align_per_image(features, boxes, output_size=7, spatial_scale=1.0 / 16, 
     n = boxes.shape[1]
     wy, wx = roi_align_weights(boxes.reshape(b * n, 4), h, w, output_size, spatial_scale,
                                sampling_ratio, aligned)
-    out = _contract_grouped(features, wy.reshape(b, n, output_size, h),
+    out = contract_grouped(features, wy.reshape(b, n, output_size, h),
                             wx.reshape(b, n, output_size, w))
     return out.reshape(b, n, output_size, output_size, c)
 

@@ -12,7 +12,8 @@ of absolute values (a tolerance check on another kind of CPU, where XLA's code m
 last bit differently); everything else is stored whole.
 
 Capture (only when a change of the numbers is intended, and say so in the commit):
-``python tests/golden/golden.py`` writes both files (and the platform they were made on).
+``python tests/golden/golden.py [NAME ...]`` writes the files (default: both) and the platform
+they were made on.
 """
 
 from __future__ import annotations
@@ -171,7 +172,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "tiny"
         dataset_root(tiny_config(root))
-        for name in GOLDEN_CONFIGS:
+        for name in sys.argv[1:] or GOLDEN_CONFIGS:
             out = compute(name, root)
             out["platform"] = np.array(platform_fingerprint())
             tmp_file = golden_path(name).with_suffix(".tmp.npz")

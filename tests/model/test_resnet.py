@@ -182,7 +182,9 @@ def test_max_pool_semantics(h, w):
 def test_normalise_image():
     img = np.array([[[[10.0, 20.0, 30.0]]]], np.float32)  # one RGB pixel
     c = np.asarray(normalise_image(img, "caffe"))
-    np.testing.assert_allclose(c[0, 0, 0], [30 - 102.98, 20 - 115.95, 10 - 122.77], rtol=1e-6)
+    # the authors' caffe means (B, G, R), to their four decimals
+    np.testing.assert_allclose(c[0, 0, 0], [30 - 102.9801, 20 - 115.9465, 10 - 122.7717],
+                               rtol=1e-6)
     t = normalise_image(img, "torchvision", xp=np)
     assert isinstance(t, np.ndarray) and t.dtype == np.float32
     want = (np.array([10, 20, 30]) / 255 - np.array([0.485, 0.456, 0.406])) / np.array(

@@ -34,6 +34,7 @@ def test_a_config_saved_before_the_redesign_reads_as_todays(tmp_path):
     assert saved["model"]["mask"]["enabled"] is False and saved["model"]["test"]["tta_views"] == 1
     c = load_saved_config(BEFORE)
     want = tiny_config(c.data.root).to_dict()
+    want["model"]["backbone"]["conv5_stride"] = 1   # no conv5 head in this network: unused
     for section in ("backbone", "rpn", "roi", "grasp"):   # as the tiny config made them
         assert c.model[section].to_dict() == want["model"][section], section
     assert c.model.dedup.enabled and c.model.relation.box_masks
@@ -44,6 +45,10 @@ def test_a_config_saved_before_the_redesign_reads_as_todays(tmp_path):
 
 def test_missing_fields_keep_their_defaults():
     c = config_from_saved({"train": {"lr": 0.5}, "model": {"rpn": {"hidden": 7}}})
+    # fields added later read as the code was before them: the saved run was trained that way
+    assert c.model.backbone.stem_pool == "pytorch" and c.model.roi.pool_mode == "align"
+    assert c.model.backbone.conv5_stride == 1
+    assert paper_config().model.backbone.stem_pool == "caffe"
     assert c.train.lr == 0.5 and c.model.rpn.hidden == 7
     assert c.train.momentum == paper_config().train.momentum
     assert c.model.rpn.scales == (8, 16, 32)   # lists read as tuples
