@@ -215,20 +215,25 @@ class MultiTaskNet(nn.Module):
         (read only by the pixel branch) -> logits (B, D(D-1), 3) on ``ordered_pairs(D)``,
         pair_valid (B, D(D-1)).
         """
-        d = boxes.shape[1]
-        pi, pj = ordered_pairs(d)
+        pi, pj = ordered_pairs(boxes.shape[1])
+        return self.pair_logits(features, boxes, pi, pj, images), valid[:, pi] & valid[:, pj]
+
+    def pair_logits(self, features, boxes, first, second, images):
+        """OP2L on the given ordered pairs (first[p], second[p]) of the D boxes (B, D, 4):
+        pools the boxes and the pairs' union boxes and runs :meth:`relation_logits`
+        -> (B, P, 3). first / second: static (P,) int arrays."""
         rel = self.cfg.relation
         pooled = self.pool(features, boxes)
-        union = box_ops.union_box(boxes[:, pi], boxes[:, pj], xp=jnp)
+        union = box_ops.union_box(boxes[:, first], boxes[:, second], xp=jnp)
         pooled_u = self.pool(features, union)
         masks = pixels = None
         if rel.region_stats or rel.box_masks:
-            masks = pair_cues.union_masks(boxes[:, pi], boxes[:, pj], union, pooled_u.shape[1])
+            masks = pair_cues.union_masks(boxes[:, first], boxes[:, second], union,
+                                          pooled_u.shape[1])
         if rel.pixel_size:
-            pixels = pair_cues.union_pixels(images, boxes[:, pi], boxes[:, pj], union,
+            pixels = pair_cues.union_pixels(images, boxes[:, first], boxes[:, second], union,
                                             int(rel.pixel_size), self.cfg.backbone.style)
-        logits = self.relation_logits(pooled, pooled_u, pi, pj, masks, pixels)
-        return logits, valid[:, pi] & valid[:, pj]
+        return self.relation_logits(pooled, pooled_u, first, second, masks, pixels)
 
     def relation_logits(self, pooled_objects, pooled_unions, first, second, union_masks=None,
                         pair_pixels=None):
