@@ -101,12 +101,17 @@ def encode(grasps, anchors, k, std=0.4, xp=np):
     return d / xp.asarray(std, dtype=d.dtype)
 
 
-def decode(deltas, anchors, k, std=0.4, clip=None, xp=np):
+def decode(deltas, anchors, k, std=0.4, clip=None, xp=np, mean=None, normalise=True):
     """Inverse of :func:`encode` (paper Eq. 1); theta is normalised into (-90, 90].
 
     ``x = dx wa + xa``, ``y = dy ha + ya``, ``w = exp(dw) wa``, ``h = exp(dh) ha``,
     ``theta = dtheta (90 / k) + theta_a``, after multiplying the deltas by ``std``.
-    ``clip`` optionally bounds dw, dh before exp (default: ``boxes.BBOX_XFORM_CLIP``).
+    ``clip`` optionally bounds dw, dh before exp (default: ``boxes.BBOX_XFORM_CLIP``; ``inf``:
+    no bound).
+
+    ``mean`` (5,) and ``normalise = False`` reproduce the authors' test-time decoding for
+    scoring their checkpoints as they did (``configs/vmrd_authors.py``): ``deltas * std +
+    mean`` and theta left unwrapped.
 
     Args: deltas, anchors: (..., 5) broadcastable. Returns (..., 5) grasps.
     """
@@ -114,12 +119,15 @@ def decode(deltas, anchors, k, std=0.4, clip=None, xp=np):
 
     clip = BBOX_XFORM_CLIP if clip is None else clip
     d = deltas * xp.asarray(std, dtype=deltas.dtype)
+    if mean is not None:
+        d = d + xp.asarray(mean, dtype=deltas.dtype)
+    theta = d[..., 4] * (90.0 / k) + anchors[..., 4]
     return xp.stack([
         d[..., 0] * anchors[..., 2] + anchors[..., 0],
         d[..., 1] * anchors[..., 3] + anchors[..., 1],
         xp.exp(xp.minimum(d[..., 2], clip)) * anchors[..., 2],
         xp.exp(xp.minimum(d[..., 3], clip)) * anchors[..., 3],
-        normalize_angle(d[..., 4] * (90.0 / k) + anchors[..., 4], xp),
+        normalize_angle(theta, xp) if normalise else theta,
     ], axis=-1)
 
 

@@ -230,15 +230,30 @@ def grasp_loss(cls_logits, deltas, positive, target_deltas, roi_valid_fg, neg_ra
 # decoding
 
 
+# The authors' test-time decoding (test_net.py; docs/architecture.md): ``deltas * std + std``
+# (the std added where the mean 0 belongs), no dw / dh bound, theta not wrapped. In the project's
+# angle sign (clockwise on screen; an imported checkpoint's dtheta is negated) the theta channel's
+# offset is -std.
+AUTHORS_DECODE_MEAN_SIGN = (1.0, 1.0, 1.0, 1.0, -1.0)
+DECODES = ("trained", "authors")
+
+
 def top_grasps(deltas, logits, rois, grid: int, k: int, anchor_size: float, std: float,
-               top_n: int):
+               top_n: int, decode: str = "trained"):
     """Each RoI's ``top_n`` grasps by graspable probability.
 
     deltas (B, N, K, 5), logits (B, N, K, 2) of :class:`GraspHead` on rois (B, N, 4) (K = grid *
     grid * k anchors) -> grasps (B, N, top_n, 5) canvas pixels, scores (B, N, top_n).
+    ``decode``: "trained" (the inverse of the training targets) or "authors" (their test-time
+    decoding, ``AUTHORS_DECODE_MEAN_SIGN``; for scoring their checkpoints as they did).
     """
     anchors = anchor_ops.grasp_anchors(rois, grid=grid, k=k, size=anchor_size, xp=jnp)
-    boxes = grasp_ops.decode(deltas, anchors, k, std, xp=jnp)
+    if decode == "authors":
+        boxes = grasp_ops.decode(deltas, anchors, k, std, clip=float("inf"), xp=jnp,
+                                 mean=tuple(std * s for s in AUTHORS_DECODE_MEAN_SIGN),
+                                 normalise=False)
+    else:
+        boxes = grasp_ops.decode(deltas, anchors, k, std, xp=jnp)
     scores = jax.nn.softmax(logits, axis=-1)[..., 1]
     top_s, top_i = jax.lax.top_k(scores, top_n)
     return jnp.take_along_axis(boxes, top_i[..., None], axis=2), top_s
