@@ -3,8 +3,9 @@
 Two modes:
 
     python evaluate.py --ckpt DIR [--split test] [--data-root PATH] [--out FILE]
+        [--protocol ours|authors]
     python evaluate.py --predictions preds.json --data-root PATH [--split test]
-        [--classes vmrd|synthetic] [--relation-score-threshold 0.5] [--reference-gt-counting]
+        [--classes vmrd|synthetic] [--relation-score-threshold 0.5] [--protocol ours|authors]
         [--out metrics.json]
 
 ``--ckpt`` runs the trained model of a training workdir over the split (its own data unless
@@ -16,28 +17,61 @@ on the split of ``--data-root`` (layout in docs/data.md). The class list is ``--
 default the synthetic one for the built-in synthetic scenes (the generator's manifest is at
 their root) and VMRD's otherwise. Prints Tables I and II and writes the metrics JSON (default:
 ``metrics.json`` beside the predictions).
-Exit status: 0 on success, 2 for bad arguments or malformed input (the message names the file,
-the image and the field).
+
+``--protocol authors`` scores with the rules of the authors' evaluation code instead of ours
+(docs/metrics.md#protocols); the metrics JSON records the protocol.
+
+Exit status: 0 on success, 2 for bad arguments or malformed input: one line on stderr naming
+the argument, or the file, the image and the field, and no traceback. The arguments, the output
+paths and the split are checked before the slow work (reading the predictions, running the
+model) starts.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 
 
+def finite_float(text: str) -> float:
+    """argparse type: a finite float ('nan' and 'inf' are refused)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def non_negative_int(text: str) -> int:
+    """argparse type: an integer >= 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from mtgrasp_jax.evaluation.protocol import OURS, PROTOCOLS
     from mtgrasp_jax.evaluation.relations import RELATION_SCORE_THRESHOLD
 
     p = argparse.ArgumentParser(
+        prog="evaluate.py",
         description="Score saved predictions (JSON) on a VMRD-layout split: detection mAP, "
                     "mAP with grasp, relationship metrics (docs/metrics.md).")
     mode = p.add_mutually_exclusive_group(required=True)
     mode.add_argument("--ckpt", help="training workdir: evaluate its latest checkpoint")
     mode.add_argument("--predictions", help="prediction JSON to score")
-    p.add_argument("--step", type=int, default=None, help="--ckpt: checkpoint step (latest)")
-    p.add_argument("--pictures", type=int, default=6, help="--ckpt: images to draw (6)")
+    p.add_argument("--step", type=non_negative_int, default=None,
+                   help="--ckpt: checkpoint step (latest)")
+    p.add_argument("--pictures", type=non_negative_int, default=6,
+                   help="--ckpt: images to draw (6)")
     p.add_argument("--data-root", default=None,
                    help="VMRD-layout dataset root, docs/data.md (required with --predictions; "
                         "with --ckpt it replaces the data of the training config)")
@@ -45,12 +79,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--classes", choices=("vmrd", "synthetic"), default=None,
                    help="--predictions: class list (default: synthetic for the built-in "
                         "synthetic scenes, else vmrd)")
-    p.add_argument("--relation-score-threshold", type=float, default=RELATION_SCORE_THRESHOLD,
+    p.add_argument("--relation-score-threshold", type=finite_float,
+                   default=RELATION_SCORE_THRESHOLD,
                    help="relationship metrics use detections with score > this (default "
                         f"{RELATION_SCORE_THRESHOLD})")
-    p.add_argument("--reference-gt-counting", action="store_true",
-                   help="mAP with grasp: count a class's GT only in images with a detection of "
-                        "that class (the authors' code)")
+    p.add_argument("--protocol", choices=PROTOCOLS, default=OURS,
+                   help="the rules the metrics follow: ours (default, docs/metrics.md) or the "
+                        "authors' evaluation code, for comparing with the paper's tables "
+                        "(docs/metrics.md#protocols)")
     p.add_argument("--gt-box-relations", action="store_true",
                    help="--ckpt: also run the relation head on the ground-truth boxes "
                         "(a diagnostic of the relation head alone; metrics key gt_box_relations)")
@@ -59,64 +95,97 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def read_records(data_root: str, split: str, classes):
-    from mtgrasp_jax.data.vmrd import VMRDReader
+def error(message: str) -> int:
+    """Print ``message`` as the one error line and return the exit status 2."""
+    print(f"error: {message}", file=sys.stderr)
+    return 2
 
-    return VMRDReader(data_root, classes=classes).read_split(split)
+
+def output_path_problem(path: str, what: str) -> str | None:
+    """Why ``path`` cannot be written as a file (a directory, or under a file), or None."""
+    if path.endswith(("/", os.sep)) or os.path.isdir(path):
+        return f"{what} {path}: is a directory (name a file to write)"
+    parent = os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(parent):  # the nearest folder above that exists
+        if os.path.dirname(parent) == parent:
+            return None
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        return f"{what} {path}: {parent} is a file, so nothing can be written under it"
+    return None
+
+
+def write_metrics(out: str, metrics: dict) -> str | None:
+    """Write the metrics JSON; the error line on failure, else None."""
+    from mtgrasp_jax.atomic import write_json_atomic
+
+    try:
+        write_json_atomic(out, metrics)
+    except (OSError, ValueError) as e:
+        return f"cannot write {out}: {getattr(e, 'strerror', None) or e}"
+    return None
 
 
 def score_predictions(args) -> int:
-    from mtgrasp_jax.atomic import write_json_atomic
+    from mtgrasp_jax.evaluation.annotated_relations import AnnotationMismatch
     from mtgrasp_jax.evaluation.predictions import PredictionFormatError
     from mtgrasp_jax.evaluation.report import format_report
     from mtgrasp_jax.evaluation.scoring import class_list_for_root, evaluate_prediction_file
+    from mtgrasp_jax.evaluation.split import read_split_records
 
+    if not os.path.isfile(args.predictions):
+        kind = "is a directory" if os.path.isdir(args.predictions) else "no such file"
+        return error(f"--predictions {args.predictions}: {kind}")
+    out = args.out or os.path.join(os.path.dirname(os.path.abspath(args.predictions)),
+                                   "metrics.json")
+    problem = output_path_problem(out, "--out" if args.out else "metrics file")
+    if problem:
+        return error(problem)
     classes_name, classes = class_list_for_root(args.data_root, args.classes)
     try:
-        records = read_records(args.data_root, args.split, classes)
+        records = read_split_records(args.data_root, args.split, classes)
     except (OSError, ValueError) as e:
-        print(f"error: {args.data_root} ({args.split}): {e}", file=sys.stderr)
-        return 2
+        return error(f"{args.data_root} ({args.split}): {e}")
     try:
         metrics = evaluate_prediction_file(
-            args.predictions, records, classes, args.relation_score_threshold,
-            args.reference_gt_counting)
-    except PredictionFormatError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+            args.predictions, records, classes, args.relation_score_threshold, args.protocol)
+    except (PredictionFormatError, AnnotationMismatch) as e:
+        return error(str(e))
     metrics["predictions"] = os.path.abspath(args.predictions)
     metrics["data_root"] = os.path.abspath(args.data_root)
     metrics["split"] = args.split
     metrics["classes"] = classes_name
-    out = args.out or os.path.join(os.path.dirname(os.path.abspath(args.predictions)),
-                                   "metrics.json")
     print(format_report(metrics, setting=os.path.basename(args.predictions)))
-    write_json_atomic(out, metrics)
+    problem = write_metrics(out, metrics)
+    if problem:
+        return error(problem)
     print(f"\nwrote {out}")
     return 0
 
 
 def evaluate_model(args) -> int:
-    from mtgrasp_jax.atomic import write_json_atomic
     from mtgrasp_jax.data.sources import DataRootError
     from mtgrasp_jax.evaluation.model_eval import evaluate_checkpoint
     from mtgrasp_jax.evaluation.report import format_report
 
     if not os.path.isdir(args.ckpt):
-        print(f"error: --ckpt {args.ckpt}: no such directory", file=sys.stderr)
-        return 2
+        return error(f"--ckpt {args.ckpt}: no such directory")
+    eval_dir = os.path.join(args.ckpt, "eval")
+    if os.path.exists(eval_dir) and not os.path.isdir(eval_dir):
+        return error(f"--ckpt {args.ckpt}: {eval_dir} is a file, but the predictions and "
+                     "pictures are written into a folder of that name")
+    if args.out and (problem := output_path_problem(args.out, "--out")):
+        return error(problem)
     try:
         metrics = evaluate_checkpoint(
             args.ckpt, split=args.split, data_root=args.data_root,
-            relation_score_threshold=args.relation_score_threshold,
-            reference_gt_counting=args.reference_gt_counting, num_pictures=args.pictures,
-            step=args.step, gt_box_relations=args.gt_box_relations)
+            relation_score_threshold=args.relation_score_threshold, protocol=args.protocol,
+            num_pictures=args.pictures, step=args.step, gt_box_relations=args.gt_box_relations)
     except (DataRootError, FileNotFoundError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return error(str(e))
     out = args.out or os.path.join(args.ckpt, "eval", "metrics.json")
-    if args.out:
-        write_json_atomic(out, metrics)
+    if args.out and (problem := write_metrics(out, metrics)):
+        return error(problem)
     print(format_report(metrics, setting=os.path.basename(os.path.normpath(args.ckpt))))
     print(f"\nwrote {out} (predictions and pictures in {os.path.join(args.ckpt, 'eval')})")
     return 0

@@ -1,6 +1,7 @@
 """Detection AP (PASCAL VOC), mAP with grasp (paper Table I) and the main entry point.
 
-Conventions (docs/metrics.md defines the metrics; boxes and grasps as in docs/conventions.md):
+Conventions of ``protocol="ours"`` (docs/metrics.md defines the metrics; boxes and grasps as in
+docs/conventions.md; ``protocol="authors"`` below):
 
 * Boxes are x1y1x2y2 0-based continuous pixels; IoU is ``geometry/boxes.pairwise_iou`` (no
   "+1" in widths, unlike the VOC devkit). A match needs IoU **strictly greater** than 0.5.
@@ -22,9 +23,22 @@ Conventions (docs/metrics.md defines the metrics; boxes and grasps as in docs/co
 * Per class: a class with GT but no (true) detections has AP 0. The mean is over the classes
   that have at least one GT object in the evaluated records; classes without GT get AP
   ``None`` and are left out of the mean.
-* ``reference_gt_counting=True`` (mAP with grasp only) reproduces the authors' code: a class's
-  GT objects are counted only in images holding at least one detection of that class; a class
-  that then has no counted GT (but GT somewhere) gets AP 0 and still enters the mean.
+
+``protocol="authors"`` (``protocol.py``; their ``evaluate_multigrasp_MRFPPI`` and
+``voc_eval``) differs in four rules here:
+
+* IoU with "+1" widths and heights (``protocol.box_iou``), in both mAPs;
+* VOC07 thresholds ``np.arange(0, 1.1, 0.1)`` without tolerance (``protocol.voc07_thresholds``);
+* mAP with grasp, matching: per image, the GT objects of the class in annotation order each
+  take the first detection, in score order, not yet assigned, with IoU > 0.5 and a correct
+  grasp (instead of each detection taking a GT);
+* mAP with grasp, counting: a class's GT objects count only in images holding at least one
+  detection of that class; a class whose counted GT is zero has recall 0 / 0 = NaN there, so
+  its AP with grasp is ``None`` here and it is left out of the mean (their code stops with an
+  error on a class without any detection; it is left out the same way).
+
+Ties in score keep the image order, then the detection order, in both protocols (their code
+leaves them to NumPy's unstable sort).
 
 All reported metrics are in percent.
 """
@@ -36,25 +50,28 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from mtgrasp_jax.data.record import SceneRecord
+from mtgrasp_jax.evaluation.annotated_relations import read_one_sided
 from mtgrasp_jax.evaluation.predictions import ImagePrediction
+from mtgrasp_jax.evaluation.protocol import AUTHORS, OURS, box_iou, check_protocol, voc07_thresholds
 from mtgrasp_jax.evaluation.relations import (
     IOU_THRESHOLD,
     RELATION_SCORE_THRESHOLD,
     relation_metrics,
 )
-from mtgrasp_jax.geometry.boxes import pairwise_iou
 from mtgrasp_jax.geometry.jaccard import grasp_is_correct
 
 
-def ap_voc07(recall: np.ndarray, precision: np.ndarray) -> float:
-    """VOC2007 11-point AP (fraction in [0, 1]) of a PR curve given per ranked detection."""
+def ap_voc07(recall: np.ndarray, precision: np.ndarray, protocol: str = OURS) -> float:
+    """VOC2007 11-point AP (fraction in [0, 1]) of a PR curve given per ranked detection.
+
+    The thresholds are ``protocol.voc07_thresholds(protocol)``: under ``"ours"`` a recall of
+    exactly 3/10 counts for t = 0.3; under ``"authors"`` it does not (float rounding).
+    """
     recall = np.asarray(recall, np.float64)
     precision = np.asarray(precision, np.float64)
     total = 0.0
-    for k in range(11):
-        # recall >= k / 10, with a tolerance so that e.g. 3/10 counts for t = 0.3 (the devkit's
-        # np.arange thresholds drop such points by float rounding)
-        sel = recall >= k / 10.0 - 1e-12
+    for t in voc07_thresholds(protocol):
+        sel = recall >= t
         total += float(precision[sel].max()) if np.any(sel) else 0.0
     return total / 11.0
 
@@ -91,10 +108,41 @@ def _class_detections(records, predictions, cls):
     return [items[k] for k in order]
 
 
-def _match_class(records, predictions, cls, with_grasp):
+def _grasp_flags_gt_order(records, predictions, dets, gt_idx):
+    """The authors' mAP-with-grasp matching (module docstring): TP flags in rank order."""
+    tp = np.zeros(len(dets), bool)
+    ranks_of_image: dict[int, list[int]] = {}
+    for k, (_, n, _) in enumerate(dets):  # rank order = score order within each image
+        ranks_of_image.setdefault(n, []).append(k)
+    for n, ranks in ranks_of_image.items():
+        g = gt_idx[n]
+        if len(g) == 0:
+            continue
+        rec = records[n]
+        p = predictions[rec.image_id]
+        dets_n = [dets[k][2] for k in ranks]
+        iou = box_iou(np.asarray(rec.boxes, np.float64)[g], p.boxes[dets_n], AUTHORS)
+        owner = np.asarray(rec.grasp_owner)
+        gt_grasps = np.asarray(rec.grasps, np.float64)
+        for i, obj in enumerate(g):  # annotation order
+            gts = gt_grasps[owner == obj]
+            for c, k in enumerate(ranks):
+                if tp[k] or not iou[i, c] > IOU_THRESHOLD:
+                    continue
+                grasp = p.grasps[dets_n[c]]
+                if np.all(np.isfinite(grasp)) and grasp_is_correct(grasp, gts):
+                    tp[k] = True
+                    break
+    return tp
+
+
+def _match_class(records, predictions, cls, with_grasp, protocol=OURS):
     """TP flags (rank order) for one class, and per image the number of its GT objects."""
     dets = _class_detections(records, predictions, cls)
     gt_idx = [np.nonzero(np.asarray(r.classes) == cls)[0] for r in records]
+    counts = np.array([len(g) for g in gt_idx], np.int64)
+    if with_grasp and protocol == AUTHORS:
+        return dets, _grasp_flags_gt_order(records, predictions, dets, gt_idx), counts
     ious = {}
     matched = [np.zeros(len(g), bool) for g in gt_idx]
     tp = np.zeros(len(dets), bool)
@@ -104,7 +152,7 @@ def _match_class(records, predictions, cls, with_grasp):
             continue
         if n not in ious:
             p = predictions[records[n].image_id]
-            ious[n] = pairwise_iou(p.boxes, np.asarray(records[n].boxes, np.float64)[g])
+            ious[n] = box_iou(p.boxes, np.asarray(records[n].boxes, np.float64)[g], protocol)
         iou = ious[n][d]
         if not with_grasp:
             j = int(np.argmax(iou))
@@ -123,49 +171,54 @@ def _match_class(records, predictions, cls, with_grasp):
             if grasp_is_correct(grasp, gts):
                 matched[n][j] = tp[k] = True
                 break
-    return dets, tp, np.array([len(g) for g in gt_idx], np.int64)
+    return dets, tp, counts
 
 
 def detection_metrics(records: Sequence[SceneRecord],
                       predictions: Mapping[str, ImagePrediction],
-                      class_names: Sequence[str],
-                      reference_gt_counting: bool = False) -> dict:
+                      class_names: Sequence[str], protocol: str = OURS) -> dict:
     """Detection mAP (VOC07 and all points) and mAP with grasp; see the module docstring.
 
-    Returns ``{"det_map_voc07", "det_map_all_points", "map_with_grasp"}`` (percent) and
-    ``"per_class"``: ``{name: {"num_gt", "num_det", "ap_voc07", "ap_all_points",
-    "ap_with_grasp"}}`` (percent, ``None`` for a class without GT), for classes 1..C.
+    Returns ``{"det_map_voc07", "det_map_all_points", "map_with_grasp"}`` (percent),
+    ``"num_classes_with_gt"``, ``"num_classes_map_with_grasp"`` (the classes in that mean) and
+    ``"per_class"``: ``{name: {"num_gt", "num_det", "num_gt_counted", "ap_voc07",
+    "ap_all_points", "ap_with_grasp"}}`` for classes 1..C (percent; ``None`` for a class left
+    out of the mean: without GT, or under ``"authors"`` without counted GT;
+    ``num_gt_counted`` is the denominator of the recall of mAP with grasp).
     """
+    authors = check_protocol(protocol) == AUTHORS
     per_class = {}
     sums = {"ap_voc07": [], "ap_all_points": [], "ap_with_grasp": []}
     for cls in range(1, len(class_names)):
-        dets, tp_det, gt_per_image = _match_class(records, predictions, cls, with_grasp=False)
-        _, tp_grasp, _ = _match_class(records, predictions, cls, with_grasp=True)
+        dets, tp_det, gt_per_image = _match_class(records, predictions, cls, False, protocol)
+        _, tp_grasp, _ = _match_class(records, predictions, cls, True, protocol)
         num_gt = int(gt_per_image.sum())
-        entry = {"num_gt": num_gt, "num_det": len(dets),
+        if authors:  # only the images holding a detection of the class
+            counted = int(gt_per_image[sorted({n for _, n, _ in dets})].sum()) if dets else 0
+        else:
+            counted = num_gt
+        entry = {"num_gt": num_gt, "num_det": len(dets), "num_gt_counted": counted,
                  "ap_voc07": None, "ap_all_points": None, "ap_with_grasp": None}
         if num_gt > 0:
             rec, prec = pr_curve(tp_det, num_gt)
-            entry["ap_voc07"] = 100.0 * ap_voc07(rec, prec) if len(dets) else 0.0
+            entry["ap_voc07"] = 100.0 * ap_voc07(rec, prec, protocol) if len(dets) else 0.0
             entry["ap_all_points"] = 100.0 * ap_all_points(rec, prec) if len(dets) else 0.0
-            if reference_gt_counting:
-                images = sorted({n for _, n, _ in dets})
-                counted = int(gt_per_image[images].sum()) if images else 0
-            else:
-                counted = num_gt
-            if counted > 0 and len(dets):
-                rec, prec = pr_curve(tp_grasp, counted)
-                entry["ap_with_grasp"] = 100.0 * ap_all_points(rec, prec)
-            else:
-                entry["ap_with_grasp"] = 0.0
-            for key in sums:
-                sums[key].append(entry[key])
+            sums["ap_voc07"].append(entry["ap_voc07"])
+            sums["ap_all_points"].append(entry["ap_all_points"])
+        if counted > 0 and len(dets):
+            rec, prec = pr_curve(tp_grasp, counted)
+            entry["ap_with_grasp"] = 100.0 * ap_all_points(rec, prec)
+        elif counted > 0:  # ours: GT but no detection
+            entry["ap_with_grasp"] = 0.0
+        if entry["ap_with_grasp"] is not None:
+            sums["ap_with_grasp"].append(entry["ap_with_grasp"])
         per_class[class_names[cls]] = entry
     mean = lambda v: float(np.mean(v)) if v else 0.0
     return {"det_map_voc07": mean(sums["ap_voc07"]),
             "det_map_all_points": mean(sums["ap_all_points"]),
             "map_with_grasp": mean(sums["ap_with_grasp"]),
             "num_classes_with_gt": len(sums["ap_voc07"]),
+            "num_classes_map_with_grasp": len(sums["ap_with_grasp"]),
             "per_class": per_class}
 
 
@@ -173,7 +226,8 @@ def evaluate_predictions(records: Sequence[SceneRecord],
                          predictions: Mapping[str, ImagePrediction],
                          class_names: Sequence[str],
                          relation_score_threshold: float = RELATION_SCORE_THRESHOLD,
-                         reference_gt_counting: bool = False) -> dict:
+                         protocol: str = OURS,
+                         one_sided: Mapping[str, np.ndarray] | None = None) -> dict:
     """Every metric of docs/metrics.md except speed, on ``records`` (one split).
 
     Args:
@@ -181,14 +235,17 @@ def evaluate_predictions(records: Sequence[SceneRecord],
         split without an entry has no detections; entries for other ids are an error
         (``ValueError``). class_names: index 0 background.
       relation_score_threshold: relationship metrics use detections with score strictly above.
-      reference_gt_counting: mAP with grasp counts GT as the authors' code (module docstring).
+      protocol: ``"ours"`` or ``"authors"`` (``protocol.py``; docs/metrics.md#protocols).
+      one_sided: under ``"authors"``, the one-sided GT relation matrices by image id
+        (``annotated_relations.read_one_sided``; read from the records' annotations if None).
     Returns:
-      A JSON-ready dict, percentages: ``det_map_voc07``, ``det_map_all_points``,
+      A JSON-ready dict: ``protocol``, and in percent ``det_map_voc07``, ``det_map_all_points``,
       ``map_with_grasp``, ``obj_recall``, ``obj_precision``, ``image_acc``,
       ``image_acc_by_count`` (``{"N": [correct, total]}``, see ``relations.py``), the pair
-      counts ``rel_tp``, ``rel_fp``, ``rel_num_gt_pairs``, ``num_images``, ``num_classes_with_gt``,
-      ``per_class``, ``settings`` and ``detection_outcomes`` (why images fail Image Acc.,
-      ``relations.relation_metrics``; ``missed_by_class`` keyed by class name).
+      counts ``rel_tp``, ``rel_fp``, ``rel_num_gt_pairs``, ``num_images``,
+      ``num_classes_with_gt``, ``num_classes_map_with_grasp``, ``per_class``, ``settings`` and
+      ``detection_outcomes`` (why images fail Image Acc., ``relations.relation_metrics``;
+      ``missed_by_class`` keyed by class name).
     """
     ids = [r.image_id for r in records]
     if len(set(ids)) != len(ids):
@@ -200,21 +257,24 @@ def evaluate_predictions(records: Sequence[SceneRecord],
     for image_id, p in predictions.items():
         if np.any((p.classes < 1) | (p.classes >= len(class_names))):
             raise ValueError(f"evaluate_predictions: image {image_id}: class id out of range")
-    det = detection_metrics(records, predictions, class_names, reference_gt_counting)
-    rel = relation_metrics(records, predictions, relation_score_threshold)
+    if check_protocol(protocol) == AUTHORS and one_sided is None:  # before the slow part
+        one_sided = read_one_sided(records)
+    det = detection_metrics(records, predictions, class_names, protocol)
+    rel = relation_metrics(records, predictions, relation_score_threshold, protocol, one_sided)
     outcomes = rel["detection_outcomes"]
     outcomes["missed_by_class"] = {class_names[int(c)]: v
                                    for c, v in outcomes["missed_by_class"].items()}
     out = {
+        "protocol": protocol,
         "det_map_voc07": det["det_map_voc07"],
         "det_map_all_points": det["det_map_all_points"],
         "map_with_grasp": det["map_with_grasp"],
         **rel,
         "num_images": len(records),
         "num_classes_with_gt": det["num_classes_with_gt"],
+        "num_classes_map_with_grasp": det["num_classes_map_with_grasp"],
         "per_class": det["per_class"],
         "settings": {"iou_threshold": IOU_THRESHOLD,
-                     "relation_score_threshold": float(relation_score_threshold),
-                     "reference_gt_counting": bool(reference_gt_counting)},
+                     "relation_score_threshold": float(relation_score_threshold)},
     }
     return out

@@ -11,6 +11,10 @@ The top-1 grasp of a detection (for mAP with grasp) is its highest-scoring candi
 pictures show the robot's choice (``runtime.grasp_selection``: of the top 3, the one closest to
 the box centre). The relation of a pair is the argmax of the two directions' averaged
 probabilities (``labels.combine_directions``).
+
+The split is read and checked (``split.read_split_records``; under ``protocol="authors"`` the
+one-sided relations of its annotations too, ``annotated_relations.read_one_sided``) before the
+first image is predicted, so bad data stops the run at once.
 """
 
 from __future__ import annotations
@@ -22,9 +26,12 @@ from pathlib import Path
 import numpy as np
 
 from mtgrasp_jax.atomic import write_json_atomic
+from mtgrasp_jax.evaluation.annotated_relations import read_one_sided
 from mtgrasp_jax.evaluation.metrics import evaluate_predictions
 from mtgrasp_jax.evaluation.predictions import ImagePrediction, save_predictions
+from mtgrasp_jax.evaluation.protocol import AUTHORS, OURS, check_protocol
 from mtgrasp_jax.evaluation.relations import RELATION_SCORE_THRESHOLD, gt_box_relation_scores
+from mtgrasp_jax.evaluation.split import read_split_records
 from mtgrasp_jax.runtime.prediction import relation_matrix
 
 
@@ -77,22 +84,24 @@ def relations_on_gt_boxes(predictor, records, log=None) -> dict:
 def evaluate_checkpoint(workdir, split: str | None = None, data_root: str | None = None,
                         out_dir=None,
                         relation_score_threshold: float = RELATION_SCORE_THRESHOLD,
-                        reference_gt_counting: bool = False, num_pictures: int = 6,
+                        protocol: str = OURS, num_pictures: int = 6,
                         step: int | None = None, gt_box_relations: bool = False,
                         log=None) -> dict:
-    from mtgrasp_jax.data.sources import load_records
-    from mtgrasp_jax.data.vmrd import VMRDReader
+    from mtgrasp_jax.data.sources import class_list, dataset_root
     from mtgrasp_jax.inference import Predictor
     from mtgrasp_jax.viz import save_image
 
+    check_protocol(protocol)
     log = log or sys.stderr
     predictor = Predictor.from_workdir(workdir, step=step)
     config = predictor.config
     split = split or config.data.test_split
     if data_root:
-        records = VMRDReader(data_root, classes=predictor.class_names).read_split(split)
+        records = read_split_records(data_root, split, predictor.class_names)
     else:
-        records = load_records(config, split)
+        records = read_split_records(dataset_root(config), split, class_list(config),
+                                     strict=config.data.strict)
+    one_sided = read_one_sided(records) if protocol == AUTHORS else None
     out_dir = Path(out_dir) if out_dir else Path(workdir) / "eval"
     out_dir.mkdir(parents=True, exist_ok=True)
 
@@ -118,7 +127,7 @@ def evaluate_checkpoint(workdir, split: str | None = None, data_root: str | None
                   flush=True)
     print(file=log)
     metrics = evaluate_predictions(records, preds, predictor.class_names,
-                                   relation_score_threshold, reference_gt_counting)
+                                   relation_score_threshold, protocol, one_sided)
     metrics["fps"] = len(records) / max(seconds, 1e-9)
     if gt_box_relations:
         metrics["gt_box_relations"] = relations_on_gt_boxes(predictor, records, log)

@@ -8,11 +8,13 @@
 * ``scores``: (D,) float64;
 * ``grasps``: (D, 5) float64, the top-1 grasp of each detection as ``(cx, cy, w, h, theta)``
   (``geometry/grasps.py``); a row of NaN means "no grasp" and is never a correct grasp;
-* ``relations``: (D, D) int64 over the detections in ``labels`` ids: ``relations[i, j]`` is the
-  label of the ordered pair (detection i, detection j), PARENT = i is the parent of j (j lies
-  on i, j must be removed first), CHILD, NONE. Mirrored (``relations[j, i]`` is the mirror of
-  ``relations[i, j]``), diagonal NONE, NONE wherever nothing was predicted. Build it from a list
-  of ``(i, j, rel)`` with :meth:`ImagePrediction.from_pairs`.
+* ``relations``: a ``pair_labels.PairLabels`` over the detections, in ``labels`` ids:
+  ``relations[i, j]`` is the label of the ordered pair (detection i, detection j), PARENT = i is
+  the parent of j (j lies on i, j must be removed first), CHILD, NONE. Mirrored
+  (``relations[j, i]`` is the mirror of ``relations[i, j]``), diagonal NONE, NONE wherever
+  nothing was predicted; stored per labelled pair, so its memory does not grow as D^2
+  (``np.asarray`` gives the dense (D, D) matrix). Pass a dense mirrored matrix or a
+  ``PairLabels``; build it from a list of ``(i, j, rel)`` with :meth:`ImagePrediction.from_pairs`.
 
 The evaluation takes the one label per unordered pair as given; how the network's two
 directions are combined into it is the inference code's decision.
@@ -31,8 +33,13 @@ JSON file (``load_predictions`` / ``predictions_to_json``)::
 * an image-level object may hold only the keys ``detections`` and ``relations`` (both optional,
   default empty) so that a misspelt key cannot silently drop every relation; extra keys inside a
   detection (e.g. a grasp score) are ignored;
+* at most ``MAX_DETECTIONS_PER_IMAGE`` (1000) detections per image are read: a file with more
+  is an error (keep each image's highest-scoring detections), so that neither memory nor the
+  per-pair work of the relationship metrics can grow without bound;
 * every problem raises ``PredictionFormatError`` naming the file, the image and the field, e.g.
-  ``predictions.json: image 000123, detections[2].grasp: expected 8 numbers, got 6``.
+  ``predictions.json: image 000123, detections[2].grasp: expected 8 numbers, got 6``; so do a
+  file that is not JSON, an integer too long for Python to read (over 4300 digits), nesting
+  too deep for the JSON reader, and a number too large for a float.
 """
 
 from __future__ import annotations
@@ -41,13 +48,17 @@ import dataclasses
 import json
 import math
 import os
+import sys
 from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 
 from mtgrasp_jax.atomic import write_json_atomic
+from mtgrasp_jax.evaluation.pair_labels import PairLabels
 from mtgrasp_jax.geometry.grasps import corners_to_rect, rect_to_corners
-from mtgrasp_jax.labels import BACKGROUND, CHILD, NONE, PARENT, RELATION_NAMES, mirror_relation
+from mtgrasp_jax.labels import BACKGROUND, RELATION_NAMES
+
+MAX_DETECTIONS_PER_IMAGE = 1000  # what the JSON reader accepts per image (module docstring)
 
 
 class PredictionFormatError(ValueError):
@@ -62,7 +73,7 @@ class ImagePrediction:
     classes: np.ndarray
     scores: np.ndarray
     grasps: np.ndarray
-    relations: np.ndarray
+    relations: PairLabels  # a dense mirrored (D, D) matrix is accepted and converted
 
     def __post_init__(self):
         boxes = np.asarray(self.boxes, np.float64).reshape(-1, 4)
@@ -70,21 +81,25 @@ class ImagePrediction:
         classes = np.asarray(self.classes, np.int64).reshape(-1)
         scores = np.asarray(self.scores, np.float64).reshape(-1)
         grasps = np.asarray(self.grasps, np.float64).reshape(-1, 5)
-        relations = np.asarray(self.relations, np.int64)
-        if relations.size == 0:
-            relations = relations.reshape(d, d)
         for name, arr in (("classes", classes), ("scores", scores), ("grasps", grasps)):
             if arr.shape[0] != d:
                 raise ValueError(f"ImagePrediction: {name} has {arr.shape[0]} rows, boxes {d}")
         if not (np.all(np.isfinite(boxes)) and np.all(np.isfinite(scores))):
             raise ValueError("ImagePrediction: boxes and scores must be finite")
-        if relations.shape != (d, d):
-            raise ValueError(f"ImagePrediction: relations shape {relations.shape}, want {(d, d)}")
-        if np.any((relations < 0) | (relations > 2)):
-            raise ValueError("ImagePrediction: relation ids must be PARENT, CHILD or NONE")
-        mirror = np.array([CHILD, PARENT, NONE])[relations.T] if d else relations.T
-        if not np.array_equal(relations, mirror) or np.any(np.diag(relations) != NONE):
-            raise ValueError("ImagePrediction: relations must be mirrored with a NONE diagonal")
+        relations = self.relations
+        if not isinstance(relations, PairLabels):
+            dense = np.asarray(relations, np.int64)
+            if dense.size == 0:
+                dense = dense.reshape(0, 0)
+            if dense.shape != (d, d):
+                raise ValueError(f"ImagePrediction: relations shape {dense.shape}, want {(d, d)}")
+            try:
+                relations = PairLabels.from_dense(dense)
+            except ValueError as e:
+                raise ValueError(f"ImagePrediction: {e}") from None
+        elif relations.num != d:
+            raise ValueError(f"ImagePrediction: relations of {relations.num} detections, "
+                             f"boxes {d}")
         object.__setattr__(self, "boxes", boxes)
         object.__setattr__(self, "classes", classes)
         object.__setattr__(self, "scores", scores)
@@ -109,32 +124,19 @@ class ImagePrediction:
         of range, ``i == j`` or two disagreeing labels for one unordered pair.
         """
         d = np.asarray(boxes).reshape(-1, 4).shape[0]
-        return cls(boxes, classes, scores, grasps, relation_matrix(d, pairs))
-
-
-def relation_matrix(num: int, pairs: Iterable[tuple[int, int, int]]) -> np.ndarray:
-    """(num, num) mirrored relation matrix from ``(i, j, rel)`` triples; see ``from_pairs``."""
-    rel = np.full((num, num), NONE, np.int64)
-    given = np.zeros((num, num), bool)
-    for k, (i, j, r) in enumerate(pairs):
-        i, j, r = int(i), int(j), int(r)
-        if not (0 <= i < num and 0 <= j < num):
-            raise ValueError(f"relations[{k}]: index out of range for {num} detections")
-        if i == j:
-            raise ValueError(f"relations[{k}]: a detection cannot be related to itself ({i})")
-        if r not in (PARENT, CHILD, NONE):
-            raise ValueError(f"relations[{k}]: unknown relation id {r}")
-        if given[i, j] and rel[i, j] != r:
-            raise ValueError(
-                f"relations[{k}]: ({i}, {j}) is {RELATION_NAMES[r]!r} here but "
-                f"{RELATION_NAMES[rel[i, j]]!r} elsewhere (the two directions must mirror)")
-        rel[i, j], rel[j, i] = r, mirror_relation(r)
-        given[i, j] = given[j, i] = True
-    return rel
+        return cls(boxes, classes, scores, grasps, PairLabels.from_triples(d, pairs))
 
 
 # ----------------------------------------------------------------------------------------------
 # JSON
+
+
+def _short(value) -> str:
+    """``repr`` of a JSON value for a message, at most about 40 characters."""
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) >= 10 ** 30:
+        return f"an integer of {len(str(abs(value)))} digits"
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 def _numbers(value, n: int, where: str) -> list[float]:
@@ -145,9 +147,14 @@ def _numbers(value, n: int, where: str) -> list[float]:
         raise PredictionFormatError(f"{where}: expected {n} numbers, got {len(value)}")
     out = []
     for k, v in enumerate(value):
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-            raise PredictionFormatError(f"{where}[{k}]: expected a finite number, got {v!r}")
-        out.append(float(v))
+        try:
+            f = float(v) if isinstance(v, int | float) and not isinstance(v, bool) else math.nan
+        except OverflowError:  # an int beyond the float range
+            f = math.nan
+        if not math.isfinite(f):
+            raise PredictionFormatError(f"{where}[{k}]: expected a finite number, got "
+                                        f"{_short(v)}")
+        out.append(f)
     return out
 
 
@@ -163,6 +170,10 @@ def _parse_image(entry, class_index: Mapping[str, int], where: str) -> ImagePred
     if not isinstance(dets, list):
         raise PredictionFormatError(f"{where}, detections: expected a list, got "
                                     f"{type(dets).__name__}")
+    if len(dets) > MAX_DETECTIONS_PER_IMAGE:
+        raise PredictionFormatError(
+            f"{where}, detections: {len(dets)} detections, more than the "
+            f"{MAX_DETECTIONS_PER_IMAGE} per image that are read (keep the highest-scoring ones)")
     boxes, classes, scores, grasps = [], [], [], []
     for k, det in enumerate(dets):
         w = f"{where}, detections[{k}]"
@@ -176,7 +187,7 @@ def _parse_image(entry, class_index: Mapping[str, int], where: str) -> ImagePred
             raise PredictionFormatError(f"{w}.box: x2 < x1 or y2 < y1 in {box}")
         name = det["class"]
         if not isinstance(name, str) or name.strip().lower() not in class_index:
-            raise PredictionFormatError(f"{w}.class: unknown class {name!r}")
+            raise PredictionFormatError(f"{w}.class: unknown class {_short(name)}")
         score = _numbers([det["score"]], 1, f"{w}.score")[0]
         grasp = det.get("grasp")
         if grasp is None:
@@ -201,12 +212,13 @@ def _parse_image(entry, class_index: Mapping[str, int], where: str) -> ImagePred
         for name, v in (("i", i), ("j", j)):
             if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v < len(dets):
                 raise PredictionFormatError(
-                    f"{w}: {name} = {v!r} is not a detection index (0..{len(dets) - 1})")
+                    f"{w}: {name} = {_short(v)} is not a detection index (0..{len(dets) - 1})")
         if not isinstance(r, str) or r.strip().lower() not in RELATION_NAMES:
-            raise PredictionFormatError(f"{w}: relation {r!r} is not one of {RELATION_NAMES}")
+            raise PredictionFormatError(f"{w}: relation {_short(r)} is not one of "
+                                        f"{RELATION_NAMES}")
         triples.append((i, j, RELATION_NAMES.index(r.strip().lower())))
     try:
-        relations = relation_matrix(len(dets), triples)
+        relations = PairLabels.from_triples(len(dets), triples)
     except ValueError as e:
         raise PredictionFormatError(f"{where}, {e}") from None
     return ImagePrediction(
@@ -254,6 +266,12 @@ def load_predictions(path: str | os.PathLike, class_names: Sequence[str],
         raise PredictionFormatError(f"{source}: cannot read: {e.strerror or e}") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise PredictionFormatError(f"{source}: not valid JSON: {e}") from None
+    except RecursionError:
+        raise PredictionFormatError(f"{source}: cannot be read: its JSON is nested too deeply "
+                                    "(arrays or objects inside one another)") from None
+    except ValueError:  # an integer literal beyond sys.get_int_max_str_digits() digits
+        raise PredictionFormatError(f"{source}: cannot be read: an integer in it has more than "
+                                    f"{sys.get_int_max_str_digits()} digits") from None
     return parse_predictions(obj, class_names, source, image_ids)
 
 
@@ -272,9 +290,9 @@ def predictions_to_json(predictions: Mapping[str, ImagePrediction],
             grasp = None if np.any(~np.isfinite(g)) else rect_to_corners(g).reshape(8).tolist()
             dets.append({"box": p.boxes[k].tolist(), "class": class_names[int(p.classes[k])],
                          "score": float(p.scores[k]), "grasp": grasp})
-        ii, jj = np.nonzero(np.triu(p.relations != NONE, 1))
-        rels = [[int(i), int(j), RELATION_NAMES[int(p.relations[i, j])]]
-                for i, j in zip(ii, jj, strict=True)]
+        ii, jj, lab = p.relations.pairs()
+        rels = [[int(i), int(j), RELATION_NAMES[int(r)]]
+                for i, j, r in zip(ii, jj, lab, strict=True)]
         out[str(image_id)] = {"detections": dets, "relations": rels}
     return out
 

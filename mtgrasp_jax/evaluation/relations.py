@@ -1,6 +1,6 @@
 """Relationship metrics (paper Table II): Obj. Rec., Obj. Prec., Image Acc.
 
-Per image (docs/metrics.md):
+Per image (docs/metrics.md), under ``protocol="ours"``:
 
 1. keep the detections with score strictly above ``score_threshold``;
 2. visit them by score, descending (stable: ties keep detection order); each takes the unmatched
@@ -22,6 +22,17 @@ accurate exactly when fewer than two detections are kept.
 ``image_acc_by_count``: ``{"N": [correct, total]}`` keyed by the exact number N of GT objects
 (a decimal string), for every N that occurs in the split, plus always "2", "3", "4" and "5" (the
 paper's columns, ``[0, 0]`` when absent); keys sorted numerically.
+
+``protocol="authors"`` (``protocol.py``; the authors' ``do_rel_single_image_eval``) changes
+three things: the kept detections are visited in the order their network emits them (class
+index ascending, then score descending; ties keep the detection order) for both the matching
+and the pairs; the matching's IoU adds 1 to widths and heights (``protocol.box_iou``); and the
+ground-truth label of a pair (a, b), a before b in that order, is read from matched(a)'s own
+father/children lists only (``annotated_relations.py``), so a relation annotated on one side
+reads as NONE when the object that does not list the other comes first. (The matching pairs
+same-class boxes only, so the class-first order gives each detection the GT that score order
+gives it; the matching differs only through the IoU, and through ties: of two free GTs at the
+same IoU, theirs takes the later one.)
 """
 
 from __future__ import annotations
@@ -31,8 +42,9 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from mtgrasp_jax.data.record import SceneRecord
+from mtgrasp_jax.evaluation.annotated_relations import read_one_sided
 from mtgrasp_jax.evaluation.predictions import ImagePrediction
-from mtgrasp_jax.geometry.boxes import pairwise_iou
+from mtgrasp_jax.evaluation.protocol import AUTHORS, OURS, box_iou, check_protocol
 from mtgrasp_jax.labels import NONE
 
 IOU_THRESHOLD = 0.5  # a detection matches a GT box of its class at IoU strictly above this
@@ -41,11 +53,13 @@ PAPER_COUNTS = (2, 3, 4, 5)
 
 
 def match_detections(pred_boxes, pred_classes, gt_boxes, gt_classes,
-                     iou_threshold: float = IOU_THRESHOLD) -> np.ndarray:
+                     iou_threshold: float = IOU_THRESHOLD, protocol: str = OURS) -> np.ndarray:
     """Greedy one-to-one matching in the given detection order.
 
-    Each detection in turn takes the not-yet-matched GT of its class with the highest IoU,
-    when that IoU is > ``iou_threshold``. Returns (D,) int64: the GT index, or -1.
+    Each detection in turn takes the not-yet-matched GT of its class with the highest IoU
+    (``protocol.box_iou`` of ``protocol``), when that IoU is > ``iou_threshold``; of GTs with
+    equal IoU the first takes it under ``"ours"``, the last under ``"authors"`` (their reversed
+    ascending sort). Returns (D,) int64: the GT index, or -1.
     """
     pred_boxes = np.asarray(pred_boxes, np.float64).reshape(-1, 4)
     gt_boxes = np.asarray(gt_boxes, np.float64).reshape(-1, 4)
@@ -54,12 +68,13 @@ def match_detections(pred_boxes, pred_classes, gt_boxes, gt_classes,
     out = np.full(len(pred_boxes), -1, np.int64)
     if len(pred_boxes) == 0 or len(gt_boxes) == 0:
         return out
-    iou = pairwise_iou(pred_boxes, gt_boxes)
+    iou = box_iou(pred_boxes, gt_boxes, protocol)
     iou = np.where(pred_classes[:, None] == gt_classes[None, :], iou, -1.0)
+    last_of_ties = check_protocol(protocol) == AUTHORS
     taken = np.zeros(len(gt_boxes), bool)
     for d in range(len(pred_boxes)):
         row = np.where(taken, -1.0, iou[d])
-        j = int(np.argmax(row))
+        j = len(row) - 1 - int(np.argmax(row[::-1])) if last_of_ties else int(np.argmax(row))
         if row[j] > iou_threshold:
             out[d] = j
             taken[j] = True
@@ -67,52 +82,71 @@ def match_detections(pred_boxes, pred_classes, gt_boxes, gt_classes,
 
 
 def kept_and_matched(record: SceneRecord, prediction: ImagePrediction | None,
-                     score_threshold: float = RELATION_SCORE_THRESHOLD
+                     score_threshold: float = RELATION_SCORE_THRESHOLD, protocol: str = OURS
                      ) -> tuple[np.ndarray, np.ndarray]:
     """Steps 1-2 of the module docstring: the kept detections (indices into the prediction,
-    by score) and the GT index each matched (-1: none), both (K,) int64."""
+    by score; by class, then score, under ``"authors"``) and the GT index each matched (-1:
+    none), both (K,) int64."""
     if prediction is None or prediction.num_detections == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     keep = np.nonzero(prediction.scores > score_threshold)[0]
-    keep = keep[np.argsort(-prediction.scores[keep], kind="stable")]
+    if check_protocol(protocol) == AUTHORS:
+        keep = keep[np.lexsort((-prediction.scores[keep], prediction.classes[keep]))]
+    else:
+        keep = keep[np.argsort(-prediction.scores[keep], kind="stable")]
     match = match_detections(prediction.boxes[keep], prediction.classes[keep],
-                             record.boxes, record.classes)
+                             record.boxes, record.classes, protocol=protocol)
     return keep.astype(np.int64), match
 
 
 def image_relation_counts(record: SceneRecord, prediction: ImagePrediction | None,
-                          score_threshold: float = RELATION_SCORE_THRESHOLD
-                          ) -> tuple[int, int, int]:
-    """``(tp, fp, n_gt)`` of one image (module docstring)."""
-    return _pair_counts(record, prediction, *kept_and_matched(record, prediction,
-                                                              score_threshold))
+                          score_threshold: float = RELATION_SCORE_THRESHOLD,
+                          protocol: str = OURS, gt_relations=None) -> tuple[int, int, int]:
+    """``(tp, fp, n_gt)`` of one image (module docstring).
+
+    ``gt_relations``: the (N, N) GT label matrix to read, by default ``record.relations``
+    under ``"ours"`` and :func:`annotated_relations.one_sided_relations` under ``"authors"``.
+    """
+    if gt_relations is None:
+        gt_relations = _gt_matrices([record], protocol, None)[record.image_id]
+    keep, match = kept_and_matched(record, prediction, score_threshold, protocol)
+    return _pair_counts(record, prediction, keep, match, gt_relations)
 
 
-def _pair_counts(record, prediction, keep, match) -> tuple[int, int, int]:
-    """``image_relation_counts`` from the output of ``kept_and_matched``."""
+def _gt_matrices(records, protocol, one_sided) -> dict:
+    """The GT label matrix each image's pairs are read from (module docstring)."""
+    if check_protocol(protocol) == OURS:
+        return {r.image_id: r.relations for r in records}
+    return dict(one_sided) if one_sided is not None else read_one_sided(records)
+
+
+def _pair_counts(record, prediction, keep, match, gt_rel) -> tuple[int, int, int]:
+    """``image_relation_counts`` from the output of ``kept_and_matched``: every pair (a, b) of
+    kept detections, a before b, read as ``gt_rel[match[a], match[b]]``."""
     n = record.num_objects
     n_gt = n * (n - 1) // 2
-    if len(keep) == 0:
+    if len(keep) < 2:
         return 0, 0, n_gt
-    gt_rel = np.asarray(record.relations)
-    tp = fp = 0
-    for a in range(len(keep)):
-        for b in range(a + 1, len(keep)):
-            ma, mb = match[a], match[b]
-            if ma >= 0 and mb >= 0 and prediction.relations[keep[a], keep[b]] == gt_rel[ma, mb]:
-                tp += 1
-            else:
-                fp += 1
-    return tp, fp, n_gt
+    gt_rel = np.asarray(gt_rel)
+    if gt_rel.shape != (n, n):
+        raise ValueError(f"image {record.image_id}: GT relations of shape {gt_rel.shape} for "
+                         f"{n} objects")
+    a, b = np.triu_indices(len(keep), 1)
+    ma, mb = match[a], match[b]
+    both = (ma >= 0) & (mb >= 0)
+    right = both & (prediction.relations[keep[a], keep[b]]
+                    == gt_rel[np.maximum(ma, 0), np.maximum(mb, 0)])
+    tp = int(np.count_nonzero(right))
+    return tp, len(a) - tp, n_gt
 
 
 def detection_outcome(record: SceneRecord, prediction: ImagePrediction | None,
-                      score_threshold: float = RELATION_SCORE_THRESHOLD
+                      score_threshold: float = RELATION_SCORE_THRESHOLD, protocol: str = OURS
                       ) -> tuple[np.ndarray, int]:
     """Why an image can fail Image Acc. before any relation is looked at: the GT objects no
     kept detection matched ((M,) int64 indices) and the number of kept detections that matched
     no GT (a wrong class, a poor box, or a duplicate)."""
-    return _outcome(record, kept_and_matched(record, prediction, score_threshold)[1])
+    return _outcome(record, kept_and_matched(record, prediction, score_threshold, protocol)[1])
 
 
 def _outcome(record, match) -> tuple[np.ndarray, int]:
@@ -123,8 +157,12 @@ def _outcome(record, match) -> tuple[np.ndarray, int]:
 
 def relation_metrics(records: Sequence[SceneRecord],
                      predictions: Mapping[str, ImagePrediction],
-                     score_threshold: float = RELATION_SCORE_THRESHOLD) -> dict:
-    """Split-level relationship metrics.
+                     score_threshold: float = RELATION_SCORE_THRESHOLD, protocol: str = OURS,
+                     one_sided: Mapping[str, np.ndarray] | None = None) -> dict:
+    """Split-level relationship metrics under ``protocol`` (module docstring).
+
+    ``one_sided``: under ``"authors"``, ``{image_id: (N, N) one-sided GT matrix}``
+    (``annotated_relations.read_one_sided``, which is called when it is None).
 
     Returns ``obj_recall``, ``obj_precision``, ``image_acc`` (percent), ``image_acc_by_count``,
     the raw sums ``rel_tp``, ``rel_fp``, ``rel_num_gt_pairs``, ``num_accurate_images``, and
@@ -139,10 +177,11 @@ def relation_metrics(records: Sequence[SceneRecord],
     outcomes = dict(exact=0, exact_relations_right=0, missed_only=0, extra_only=0,
                     missed_and_extra=0)
     missed_by_class: dict[int, list[int]] = {}
+    gt_rel = _gt_matrices(records, protocol, one_sided)
     for rec in records:
         pred = predictions.get(rec.image_id)
-        keep, match = kept_and_matched(rec, pred, score_threshold)  # once per image
-        tp, fp, n_gt = _pair_counts(rec, pred, keep, match)
+        keep, match = kept_and_matched(rec, pred, score_threshold, protocol)  # once per image
+        tp, fp, n_gt = _pair_counts(rec, pred, keep, match, gt_rel[rec.image_id])
         ok = fp == 0 and tp == n_gt
         missed, extra = _outcome(rec, match)
         kind = ("exact" if not len(missed) and not extra else "missed_only" if not extra

@@ -67,11 +67,11 @@ def format_report(metrics: dict, setting: str = "this run", per_class: bool = Tr
     if per_class:
         parts.append(format_per_class(metrics))
     s = metrics["settings"]
-    counting = ("reference (only images with a detection of the class)"
-                if s["reference_gt_counting"] else "all images")
+    protocol = metrics.get("protocol", "ours")
+    rules = ("the authors' evaluation code" if protocol == "authors" else "docs/metrics.md")
     parts.append(f"{metrics['num_images']} images; relations on detections with score > "
-                 f"{s['relation_score_threshold']}; GT counted for mAP with grasp in: "
-                 f"{counting}")
+                 f"{s['relation_score_threshold']}; protocol: {protocol} ({rules}, "
+                 "docs/metrics.md#protocols)")
     o = metrics.get("detection_outcomes")
     if o:
         missed = ", ".join(f"{name} {m}/{t}" for name, (m, t) in o["missed_by_class"].items())

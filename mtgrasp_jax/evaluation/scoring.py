@@ -14,6 +14,7 @@ from collections.abc import Sequence
 
 from mtgrasp_jax.evaluation.metrics import evaluate_predictions
 from mtgrasp_jax.evaluation.predictions import ImagePrediction, load_predictions
+from mtgrasp_jax.evaluation.protocol import OURS
 from mtgrasp_jax.evaluation.relations import RELATION_SCORE_THRESHOLD
 
 
@@ -36,13 +37,14 @@ def class_list_for_root(data_root: str | os.PathLike,
 def evaluate_prediction_file(predictions_path: str | os.PathLike, records,
                              class_names: Sequence[str],
                              relation_score_threshold: float = RELATION_SCORE_THRESHOLD,
-                             reference_gt_counting: bool = False) -> dict:
+                             protocol: str = OURS) -> dict:
     """Load + validate a prediction JSON against the split's ``records`` and evaluate it.
 
-    Raises ``predictions.PredictionFormatError`` for malformed input (including an image id not
-    in the split).
+    ``protocol``: ``"ours"`` or ``"authors"`` (``protocol.py``). Raises
+    ``predictions.PredictionFormatError`` for malformed input (including an image id not in the
+    split).
     """
     preds: dict[str, ImagePrediction] = load_predictions(
         predictions_path, class_names, image_ids=[r.image_id for r in records])
     return evaluate_predictions(records, preds, class_names, relation_score_threshold,
-                                reference_gt_counting)
+                                protocol)

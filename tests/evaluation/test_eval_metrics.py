@@ -170,27 +170,6 @@ def test_classes_without_detections_and_without_gt():
     assert m["map_with_grasp"] == pytest.approx(50.0)
 
 
-def test_reference_gt_counting():
-    # Image 0: class a GT, detected with a correct grasp. Image 1: class a GT, no detection.
-    # Default: 2 GT, 1 TP -> rec .5 prec 1 -> AP 50. Reference: image 1 has no class-a
-    # detection, so only 1 GT is counted -> AP 100.  Image 2: class b GT, a class-b detection
-    # elsewhere in image 3 (no b GT there): default b -> 1 GT, 1 FP -> 0; reference -> 0 GT
-    # counted -> AP 0 (still in the mean).
-    box = [0, 0, 50, 50]
-    recs = [record("0", [box], [1]), record("1", [box], [1]), record("2", [box], [2]),
-            record("3", [], [])]
-    p = {"0": pred([box], [1], [0.9]), "3": pred([box], [2], [0.7])}
-    m = evaluate_predictions(recs, p, CLASSES)
-    assert m["per_class"]["a"]["ap_with_grasp"] == pytest.approx(50.0)
-    assert m["map_with_grasp"] == pytest.approx(25.0)
-    r = evaluate_predictions(recs, p, CLASSES, reference_gt_counting=True)
-    assert r["per_class"]["a"]["ap_with_grasp"] == pytest.approx(100.0)
-    assert r["per_class"]["b"]["ap_with_grasp"] == 0.0
-    assert r["map_with_grasp"] == pytest.approx(50.0)
-    # detection mAP is unaffected by the flag
-    assert r["det_map_voc07"] == m["det_map_voc07"]
-
-
 def test_pooling_over_images_sorted_by_score():
     # class a: image 0 has GT A0, image 1 has GT A1.
     # dets: (0.9, img 1, hit), (0.8, img 0, miss), (0.7, img 0, hit)

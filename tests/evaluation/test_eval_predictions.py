@@ -122,12 +122,14 @@ def test_write_json_atomic_and_report(tmp_path):
                "num_images": 450, "per_class": {"box": {"num_gt": 3, "num_det": 4,
                                                         "ap_voc07": 50.0, "ap_all_points": 51.0,
                                                         "ap_with_grasp": None}},
-               "settings": {"iou_threshold": 0.5, "relation_score_threshold": 0.7,
-                            "reference_gt_counting": True}}
+               "protocol": "authors",
+               "settings": {"iou_threshold": 0.5, "relation_score_threshold": 0.7}}
     text = format_report(metrics)
     for s in ("Table I", "68.0", "Table II", "85.7", "87.2", "66.4", "61/65", "53/70", "box",
-              "score > 0.7", "reference (only images"):
+              "score > 0.7", "protocol: authors (the authors' evaluation code"):
         assert s in text
+    metrics["protocol"] = "ours"
+    assert "protocol: ours (docs/metrics.md" in format_report(metrics)
 
 
 def test_save_predictions_failure_keeps_old_file(tmp_path, monkeypatch):
