@@ -99,6 +99,7 @@ def paper_config() -> ml_collections.ConfigDict:
     g.neg_ratio = 3
     g.head_width = 256
     g.top_n = 3
+    g.decode = "trained"            # "authors": their test-time decoding (configs/vmrd_authors.py)
     m.relation = rel = ml_collections.ConfigDict()
     rel.max_objects = 10            # relation slots (pairs: D(D-1)); VMRD has <= 5 objects
     rel.hidden = (2048, 2048)
@@ -128,6 +129,8 @@ def paper_config() -> ml_collections.ConfigDict:
     t.score_threshold = 0.05        # the authors' test_net.py
     t.max_detections = 100
     t.refine_boxes = False          # a second object-head pass on its own boxes (not in paper)
+    t.relation_directions = "averaged"  # a pair's two directions averaged; "class_major": the
+                                    # authors' (configs/vmrd_authors.py; model/network.py)
 
     c.loss = lo = ml_collections.ConfigDict()
     lo.grasp_weight = 1.0           # lambda

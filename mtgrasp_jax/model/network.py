@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mtgrasp_jax.geometry import boxes as box_ops
-from mtgrasp_jax.labels import class_list_by_name, combine_directions
+from mtgrasp_jax.labels import MIRROR_INDEX, class_list_by_name, combine_directions
 from mtgrasp_jax.model.resnet import (
     FEATURE_STRIDE,
     ResNetC4,
@@ -54,6 +54,10 @@ from mtgrasp_jax.reasoning.relation import ordered_pairs, pairs_to_matrix
 ROI_HEADS = ("conv5", "mlp")
 POOL_MODES = ("align", "align_avg")   # torchvision RoIAlign; the authors' RoIAlignAvg
 STEM_POOLS = ("pytorch", "caffe")     # model/resnet.max_pool_3x3_s2
+# How predict reads a pair's two directions: "averaged" (each pair with the mirror of its
+# reverse, labels.combine_directions) or "class_major" (the authors' test code: only the
+# direction (i, j) with i first in class-major order, class index then score).
+RELATION_DIRECTIONS = ("averaged", "class_major")
 
 
 def check_model_config(model_cfg) -> None:
@@ -68,6 +72,12 @@ def check_model_config(model_cfg) -> None:
     if model_cfg.roi.pool_mode not in POOL_MODES:
         raise ValueError(f"model.roi.pool_mode must be one of {POOL_MODES}, got "
                          f"{model_cfg.roi.pool_mode!r}")
+    if model_cfg.test.relation_directions not in RELATION_DIRECTIONS:
+        raise ValueError(f"model.test.relation_directions must be one of {RELATION_DIRECTIONS}, "
+                         f"got {model_cfg.test.relation_directions!r}")
+    if model_cfg.grasp.decode not in grasp.DECODES:
+        raise ValueError(f"model.grasp.decode must be one of {grasp.DECODES}, got "
+                         f"{model_cfg.grasp.decode!r}")
     if model_cfg.backbone.stem_pool not in STEM_POOLS:
         raise ValueError(f"model.backbone.stem_pool must be one of {STEM_POOLS}, got "
                          f"{model_cfg.backbone.stem_pool!r}")
@@ -92,6 +102,20 @@ def build_model(config) -> MultiTaskNet:
     return MultiTaskNet(cfg=ml_collections.FrozenConfigDict(config.model),
                         num_classes=len(class_list_by_name(config.data.classes)),
                         canvas=tuple(config.data.canvas))
+
+
+def class_major_directions(probs, classes, scores):
+    """The authors' reading of a pair: probs (B, D, D, 3) of every ordered pair (i, j) ->
+    (B, D, D, 3) where the pair keeps only the direction (i, j) with i first in class-major
+    order (class index ascending, then score descending, then slot), and (j, i) is its mirror
+    (PARENT <-> CHILD). classes, scores (B, D)."""
+    ci, cj = classes[:, :, None], classes[:, None, :]
+    si, sj = scores[:, :, None], scores[:, None, :]
+    d = classes.shape[1]
+    slot = jnp.arange(d)
+    first = (ci < cj) | ((ci == cj) & ((si > sj) | ((si == sj) & (slot[:, None] < slot[None]))))
+    mirrored = jnp.swapaxes(probs, 1, 2)[..., list(MIRROR_INDEX)]
+    return jnp.where(first[..., None], probs, mirrored)
 
 
 class MultiTaskNet(nn.Module):
@@ -361,11 +385,17 @@ class MultiTaskNet(nn.Module):
         g_deltas, g_logits = self.grasp_outputs(pooled[bi, idx])
         grasps, grasp_scores = grasp.top_grasps(
             g_deltas, g_logits, props[bi, idx], grid=c.roi.pool_size, k=c.grasp.k,
-            anchor_size=c.grasp.anchor_size, std=c.grasp.std, top_n=c.grasp.top_n)
+            anchor_size=c.grasp.anchor_size, std=c.grasp.std, top_n=c.grasp.top_n,
+            decode=c.grasp.decode)
 
         d = c.relation.max_objects
         rel_valid_obj = valid[:, :d] & (scores[:, :d] > c.relation.score_threshold)
-        probs, pair_valid = self._relation_probs(feats, images, boxes[:, :d], rel_valid_obj)
+        if c.test.relation_directions == "class_major":
+            logits, pair_valid = self.relation_outputs(feats, boxes[:, :d], rel_valid_obj, images)
+            probs = class_major_directions(
+                pairs_to_matrix(jax.nn.softmax(logits, -1), d), classes[:, :d], scores[:, :d])
+        else:
+            probs, pair_valid = self._relation_probs(feats, images, boxes[:, :d], rel_valid_obj)
         return dict(boxes=boxes, classes=classes, scores=scores, valid=valid,
                     grasps=grasps, grasp_scores=grasp_scores, relations=probs,
                     relation_valid=pairs_to_matrix(pair_valid, d, fill=False))
