@@ -151,6 +151,33 @@ def test_rpn_candidates_hand_made():
     np.testing.assert_array_equal(c["matched_gt"][0, [0, 1, 5, 7]], [0, 0, 1, 1])
 
 
+def test_rpn_candidates_at_exactly_the_thresholds():
+    """IoU exactly positive_iou makes a positive even when the anchor is not a GT's best;
+    exactly negative_iou is not a negative (``>= positive_iou``, ``< negative_iou``). Against
+    GT [10, 10, 50, 50] (area 1600): [10, 10, 38, 50] has IoU 1120 / 1600 = 0.7 and
+    [10, 10, 22, 50] has 480 / 1600 = 0.3 (float32 division gives float32(0.7), float32(0.3)),
+    beside the GT's best anchor at IoU 1."""
+    anchors = np.array([
+        [10, 10, 50, 50],   # 0: IoU 1, the GT's best -> positive
+        [10, 10, 38, 50],   # 1: IoU exactly 0.7, not the best -> positive
+        [10, 10, 22, 50],   # 2: IoU exactly 0.3 -> neither positive nor negative
+        [10, 10, 21, 50],   # 3: IoU 0.275 -> negative
+        [10, 10, 37, 50],   # 4: IoU 0.675 -> neither
+    ], np.float32)
+    gt = np.array([[[10, 10, 50, 50]]], np.float32)
+    valid = np.array([[True]])
+    size = np.array([[100, 100]], np.int32)
+    c = jax.tree.map(np.asarray, _jit(rpn.rpn_label_candidates)(anchors, gt, valid, size))
+    assert c["max_iou"][0, 1] == np.float32(0.7) and c["max_iou"][0, 2] == np.float32(0.3)
+    np.testing.assert_array_equal(np.flatnonzero(c["positive"][0]), [0, 1])
+    np.testing.assert_array_equal(np.flatnonzero(c["negative"][0]), [3])
+    # the same anchors at thresholds just past them flip to the other side
+    c = jax.tree.map(np.asarray, _jit(rpn.rpn_label_candidates, positive_iou=0.7001,
+                                      negative_iou=0.3001)(anchors, gt, valid, size))
+    np.testing.assert_array_equal(np.flatnonzero(c["positive"][0]), [0])
+    np.testing.assert_array_equal(np.flatnonzero(c["negative"][0]), [2, 3])
+
+
 def test_rpn_candidates_allowed_border_hand_made():
     """allowed_border 1 lets anchor 3 (1 px over the left edge, IoU 0.76) in; a negative
     border labels every anchor, so GT2 gets its only anchor (8) as a positive, and on the

@@ -100,8 +100,11 @@ def fit_affine(src_points, dst_points, rtol: float = 1e-6) -> AffineTransform:
     Returns: :class:`AffineTransform` with the fit's RMS and max residual.
     Raises: ValueError for n < 4, mismatched shapes, non-finite values, or degenerate points.
     """
-    src = np.asarray(src_points, dtype=np.float64)
-    dst = np.asarray(dst_points, dtype=np.float64)
+    try:
+        src = np.asarray(src_points, dtype=np.float64)
+        dst = np.asarray(dst_points, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError("the points must be arrays of numbers") from None
     if src.ndim != 2 or src.shape[1] not in (2, 3):
         raise ValueError(f"src_points must be (n, 2) or (n, 3), got {src.shape}")
     if dst.ndim != 2 or dst.shape[1] not in (2, 3):
@@ -141,12 +144,24 @@ def fit_camera_to_robot(image_points, depths, intrinsics, robot_points,
       robot_points: (n, 3) the same points in the robot frame.
     Returns: a 3D -> 3D :class:`AffineTransform` (camera frame -> robot frame). The reference
       points must not be coplanar in 3D (e.g. not all on the table).
+    Raises: ValueError for non-numeric or mismatched arrays, non-finite pixels, depths that are
+      not positive and finite, and everything :func:`fit_affine` refuses.
     """
-    from mtgrasp_jax.runtime.depth import backproject
+    from mtgrasp_jax.runtime.depth import CameraIntrinsics, backproject
 
-    uv = np.asarray(image_points, dtype=np.float64)
-    z = np.asarray(depths, dtype=np.float64)
+    if not isinstance(intrinsics, CameraIntrinsics):
+        raise TypeError(f"intrinsics must be a CameraIntrinsics, got {type(intrinsics).__name__}")
+    try:
+        uv = np.asarray(image_points, dtype=np.float64)
+        z = np.asarray(depths, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError("image_points and depths must be arrays of numbers") from None
     if uv.ndim != 2 or uv.shape[1] != 2 or z.shape != (uv.shape[0],):
         raise ValueError(f"image_points must be (n, 2) and depths (n,), got {uv.shape}, {z.shape}")
+    if not np.all(np.isfinite(uv)):
+        raise ValueError("image_points must be finite")
+    if not np.all(np.isfinite(z) & (z > 0)):
+        raise ValueError(f"depths must be positive and finite (camera z), got "
+                         f"{np.array2string(z, precision=4)}")
     cam = backproject(uv[:, 0], uv[:, 1], z, intrinsics)
     return fit_affine(cam, robot_points, rtol=rtol)

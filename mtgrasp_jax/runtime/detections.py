@@ -37,6 +37,8 @@ class Detections:
       relation_probs: (N, N, 3) float relation probabilities of ordered pairs (module docstring).
       class_names: the class list that ``classes`` indexes (default: VMRD's).
       grasp_valid: (N, K) bool, False for padding candidates (default: all True).
+      image_size: ``(H, W)`` of the original image the pixels refer to, when known (None:
+        unknown); ``plan_robot_grasp`` checks the depth image against it.
     """
 
     boxes: np.ndarray
@@ -47,8 +49,15 @@ class Detections:
     relation_probs: np.ndarray
     class_names: tuple[str, ...] = VMRD_CLASSES
     grasp_valid: np.ndarray | None = field(default=None)
+    image_size: tuple[int, int] | None = None
 
     def __post_init__(self):
+        if self.image_size is not None:
+            size = tuple(np.asarray(self.image_size).reshape(-1).tolist())
+            if len(size) != 2 or not all(float(v).is_integer() and v > 0 for v in size):
+                raise ValueError(f"image_size must be (H, W), two positive integers, "
+                                 f"got {self.image_size!r}")
+            self.image_size = (int(size[0]), int(size[1]))
         self.boxes = np.asarray(self.boxes, dtype=np.float64).reshape(-1, 4)
         n = self.boxes.shape[0]
         self.classes = np.asarray(self.classes, dtype=np.int64).reshape(n)
@@ -95,12 +104,13 @@ class Detections:
             boxes=self.boxes[idx], classes=self.classes[idx], scores=self.scores[idx],
             grasps=self.grasps[idx], grasp_scores=self.grasp_scores[idx],
             relation_probs=self.relation_probs[np.ix_(idx, idx)],
-            class_names=self.class_names, grasp_valid=self.grasp_valid[idx])
+            class_names=self.class_names, grasp_valid=self.grasp_valid[idx],
+            image_size=self.image_size)
 
     @classmethod
     def from_padded(cls, boxes, classes, scores, valid, grasps, grasp_scores, relation_probs,
                     class_names=VMRD_CLASSES, grasp_valid=None, score_threshold=0.0,
-                    image_scale=1.0) -> Detections:
+                    image_scale=1.0, image_size=None) -> Detections:
         """Build from fixed-shape (padded) network outputs of one image.
 
         Args:
@@ -112,6 +122,7 @@ class Detections:
           image_scale: the factor by which the network's input was scaled from the original image
             (network pixels = original pixels * image_scale); box and grasp coordinates and grasp
             sizes are divided by it (the resize is isotropic, so theta is unchanged).
+          image_size: ``(H, W)`` of the original image, when known.
         """
         scores = np.asarray(scores, dtype=np.float64)
         idx = np.flatnonzero(np.asarray(valid, dtype=bool) & (scores > score_threshold))
@@ -124,4 +135,5 @@ class Detections:
             grasp_scores=np.asarray(grasp_scores)[idx],
             relation_probs=np.asarray(relation_probs)[np.ix_(idx, idx)],
             class_names=class_names,
-            grasp_valid=None if grasp_valid is None else np.asarray(grasp_valid)[idx])
+            grasp_valid=None if grasp_valid is None else np.asarray(grasp_valid)[idx],
+            image_size=image_size)

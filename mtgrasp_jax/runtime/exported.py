@@ -63,4 +63,5 @@ class ExportedModel:
 
     def __call__(self, image: np.ndarray) -> Detections:
         canvas, size, scale = self.prepare(image)
-        return unpad(self.raw(canvas, size), 0, scale, self.class_names)
+        return unpad(self.raw(canvas, size), 0, scale, self.class_names,
+                     image_size=image.shape[:2])

@@ -12,13 +12,14 @@ from mtgrasp_jax.labels import NONE, NUM_RELATIONS, mirror_relation
 from mtgrasp_jax.runtime.detections import Detections
 
 
-def unpad(out: dict, index: int, scale: float, class_names) -> Detections:
+def unpad(out: dict, index: int, scale: float, class_names, image_size=None) -> Detections:
     """The ``index``-th image of a padded ``predict`` output, back in original pixels.
 
     ``out``: the dict of ``MultiTaskNet.predict`` (canvas pixels; relations (B, D, D, 3) for the
     first D detection slots, ``relation_valid`` marking the pairs the network scored).
     Pairs that were not scored (beyond the D slots, below the relation score threshold) get
     certain NONE, so the returned ``relation_probs`` is (N, N, 3) over all detections.
+    ``image_size``: the original image's ``(H, W)``, kept in the detections when given.
     """
     m = out["valid"].shape[1]
     d = out["relations"].shape[1]
@@ -31,7 +32,7 @@ def unpad(out: dict, index: int, scale: float, class_names) -> Detections:
     return Detections.from_padded(
         out["boxes"][index], out["classes"][index], out["scores"][index], out["valid"][index],
         out["grasps"][index], out["grasp_scores"][index], probs, class_names=class_names,
-        score_threshold=-np.inf, image_scale=scale)
+        score_threshold=-np.inf, image_scale=scale, image_size=image_size)
 
 
 def relation_labels(probs: np.ndarray) -> np.ndarray:

@@ -14,7 +14,10 @@
 
 The RGB image is not needed once the detections exist: the caller runs the network (or an
 exported model) in front. The depth image must be registered to the image the detections'
-pixels refer to (same size, same pixels).
+pixels refer to (same size, same pixels): its size is checked against the image's
+(``image_size=``, or ``Detections.image_size``), and a depth of another size is refused unless
+``depth_intrinsics=`` gives the depth image's own intrinsics (same viewpoint, e.g. the registered
+depth at another resolution), in which case the code maps between the two.
 
 NumPy only.
 """
@@ -26,7 +29,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from mtgrasp_jax.runtime.calibration import AffineTransform
-from mtgrasp_jax.runtime.depth import CameraIntrinsics, backproject, grasp_point, mean_normal
+from mtgrasp_jax.runtime.depth import (
+    CameraIntrinsics,
+    backproject,
+    check_depth,
+    depth_pixels_in_image,
+    grasp_point,
+    mean_normal,
+    valid_depth,
+)
 from mtgrasp_jax.runtime.detections import Detections
 from mtgrasp_jax.runtime.grasp_selection import select_grasps
 from mtgrasp_jax.runtime.planning import next_object, resolve_target
@@ -55,8 +66,10 @@ class RobotGrasp:
       reason: why this object, in words (from :func:`~mtgrasp_jax.runtime.planning.next_object`).
       grasp: (5,) the chosen image grasp rectangle ``(cx, cy, w, h, theta_deg)``, pixels.
       grasp_index: its index among the object's candidates.
-      pixel: (2,) ``(u, v)`` of the grasp point; depth: its depth (camera z).
+      pixel: (2,) ``(u, v)`` of the grasp point in the depth image; depth: its depth (camera z).
       camera_position: (3,) the grasp point in the camera frame.
+      depth_fallback: True when no valid depth lay inside the rectangle and the nearest valid
+        pixel was used instead (``on_missing_depth="nearest"``).
     """
 
     position: np.ndarray
@@ -76,6 +89,7 @@ class RobotGrasp:
     pixel: np.ndarray
     depth: float
     camera_position: np.ndarray
+    depth_fallback: bool = False
 
     def __str__(self) -> str:
         f = lambda a: np.array2string(np.asarray(a), precision=3, suppress_small=True)
@@ -104,18 +118,32 @@ def _ray_plane(u, v, intrinsics: CameraIntrinsics, point, normal) -> np.ndarray 
     return ray * s if s > 0 else None
 
 
+def _check_principal_point(name: str, k: CameraIntrinsics | None, size, what: str) -> None:
+    """ValueError when the principal point of ``k`` lies outside a (H, W) image (None: skip)."""
+    if k is None or size is None:
+        return
+    h, w = size
+    if not (k.cx <= w and k.cy <= h):
+        raise ValueError(
+            f"{name}: the principal point ({k.cx:g}, {k.cy:g}) lies outside the {w}x{h} {what}; "
+            "are they the intrinsics of another resolution?")
+
+
 def plan_robot_grasp(detections: Detections, depth, intrinsics: CameraIntrinsics,
                      transform: AffineTransform, target=None, top_n: int = 3, *,
                      target_index: int | None = None, normal_radius: int = 5,
                      max_depth_jump: float | None = None, depth_tolerance: float = 0.0,
                      on_missing_depth: str = "raise", tree: RelationTree | None = None,
-                     combine: str = "average") -> RobotGrasp:
+                     combine: str = "average", image_size=None,
+                     depth_intrinsics: CameraIntrinsics | None = None) -> RobotGrasp:
     """Plan the next robot grasp on the way to ``target``.
 
     Args:
       detections: the network's detections of the image (original-image pixels).
-      depth: (H, W) depth image registered to that image (camera z; zeros/NaN missing).
-      intrinsics: the camera's pinhole intrinsics (pixels).
+      depth: (H, W) float depth image registered to that image (camera z; zeros/NaN missing;
+        :func:`~mtgrasp_jax.runtime.depth.check_depth` for what is refused).
+      intrinsics: the pinhole intrinsics (pixels) of the image the detections refer to (and of
+        the depth image, registered to it).
       transform: camera frame -> robot frame, 3D -> 3D (from
         :func:`~mtgrasp_jax.runtime.calibration.fit_camera_to_robot`).
       target: class id (int) or class name (str) of the target; None = clear the scene (the
@@ -129,15 +157,48 @@ def plan_robot_grasp(detections: Detections, depth, intrinsics: CameraIntrinsics
       on_missing_depth: ``"raise"`` or ``"nearest"`` (see
         :func:`~mtgrasp_jax.runtime.depth.grasp_point`).
       tree: a precomputed relationship tree of ``detections`` (else built with ``combine``).
+      image_size: ``(H, W)`` of the image the detections refer to (default:
+        ``detections.image_size``); without ``depth_intrinsics`` the depth must have this size,
+        and it must be known.
+      depth_intrinsics: the depth image's own intrinsics, for a depth seen from the image's
+        viewpoint but not registered pixel for pixel to it (another resolution): the grasp
+        rectangle is then found through :func:`~mtgrasp_jax.runtime.depth.depth_pixels_in_image`
+        and the grasp point back-projected with these; any depth size is accepted.
     Returns: :class:`RobotGrasp`.
     Raises: ValueError when there is no object, the chosen object has no valid grasp candidate,
-      the depth is missing around the grasp, or the transform is not 3D -> 3D.
+      the depth is missing around the grasp or refused (a bool or integer array, not (H, W), no
+      valid pixel, another size than the image), the image size is unknown, a principal point
+      lies outside its image (intrinsics of another resolution?), or the transform is not
+      3D -> 3D.
 
     Width: the rectangle's width end points ``c +- (w/2) u`` (u = (cos theta, sin theta)) are
     back-projected onto the surface plane through the grasp point (the estimated normal), and,
     fronto-parallel, at the grasp point's depth; both pairs are mapped to the robot frame and the
     larger distance is the width (so the opening is never below w at the grasp depth).
     """
+    for name, k in (("intrinsics", intrinsics), ("depth_intrinsics", depth_intrinsics)):
+        if k is not None and not isinstance(k, CameraIntrinsics):
+            raise TypeError(f"{name} must be a CameraIntrinsics, got {type(k).__name__}")
+    if not isinstance(transform, AffineTransform):
+        raise TypeError(f"transform must be an AffineTransform, got {type(transform).__name__}")
+    size = detections.image_size if image_size is None else image_size
+    if size is not None:
+        size = np.asarray(size).reshape(-1)
+        if size.shape != (2,) or not np.all(size > 0):
+            raise ValueError(f"image_size must be (H, W), got {image_size!r}")
+        size = (int(size[0]), int(size[1]))
+    if depth_intrinsics is None:
+        if size is None:
+            raise ValueError(
+                "the size of the image the detections refer to is unknown: pass image_size=(H, W) "
+                "so that the depth image can be checked against it")
+        d = check_depth(depth, size)
+    else:
+        d = check_depth(depth)
+    _check_principal_point("intrinsics", intrinsics, size, "image")
+    _check_principal_point("depth_intrinsics", depth_intrinsics, d.shape, "depth image")
+    if not valid_depth(d).any():
+        raise ValueError("the depth image has no valid pixel (all zero, negative or NaN)")
     if transform.in_dim != 3 or transform.out_dim != 3:
         raise ValueError(
             f"transform must map the 3D camera frame to the 3D robot frame, got "
@@ -157,10 +218,12 @@ def plan_robot_grasp(detections: Detections, depth, intrinsics: CameraIntrinsics
         raise ValueError(f"object {detections.label(i)} has no valid grasp candidate")
     g = chosen[0]
 
-    gp = grasp_point(depth, g, tolerance=depth_tolerance, on_missing=on_missing_depth)
-    p_cam = backproject(gp.u, gp.v, gp.depth, intrinsics)
-    n_cam = mean_normal(depth, intrinsics, gp.u, gp.v, radius=normal_radius,
-                        max_depth_jump=max_depth_jump)
+    kd = intrinsics if depth_intrinsics is None else depth_intrinsics
+    coords = None if depth_intrinsics is None else depth_pixels_in_image(d.shape, kd, intrinsics)
+    gp = grasp_point(d, g, tolerance=depth_tolerance, on_missing=on_missing_depth,
+                     image_coords=coords)
+    p_cam = backproject(gp.u, gp.v, gp.depth, kd)
+    n_cam = mean_normal(d, kd, gp.u, gp.v, radius=normal_radius, max_depth_jump=max_depth_jump)
 
     th = np.radians(g[4])
     du = 0.5 * g[2] * np.array([np.cos(th), np.sin(th)])
@@ -192,4 +255,4 @@ def plan_robot_grasp(detections: Detections, depth, intrinsics: CameraIntrinsics
         class_name=detections.class_names[cid], score=float(detections.scores[i]),
         is_target=(t_idx is not None and i == t_idx), target_index=t_idx, reason=step.reason,
         grasp=g.copy(), grasp_index=int(gidx[0]), pixel=np.array([gp.u, gp.v]),
-        depth=gp.depth, camera_position=p_cam)
+        depth=gp.depth, camera_position=p_cam, depth_fallback=gp.fallback)

@@ -183,3 +183,30 @@ def test_nms_compiles_once_for_same_shapes():
         jax.block_until_ready(jitted(b, s, v))
     assert len(traces) == 1
     assert jitted._cache_size() == 1
+
+
+def test_iou_exactly_at_the_threshold_is_not_suppressed():
+    """Suppression needs IoU > threshold (torchvision's rule): [0,0,10,10] and [0,0,10,20] have
+    IoU exactly 0.5 (100 / 200, exact in float32), so at 0.5 both are kept, by both methods, and
+    just below 0.5 the lower-scored one goes."""
+    boxes = np.array([[0, 0, 10, 10], [0, 0, 10, 20]], np.float32)
+    valid = np.ones(2, bool)
+    for scores, order in (([0.9, 0.8], [0, 1]), ([0.8, 0.9], [1, 0])):
+        scores = np.asarray(scores, np.float32)
+        for method in METHODS:
+            idx, ok = _nms_jit(jnp.asarray(boxes), jnp.asarray(scores), 0.5, 4,
+                               jnp.asarray(valid), method=method)
+            np.testing.assert_array_equal(np.asarray(ok), [1, 1, 0, 0], err_msg=method)
+            np.testing.assert_array_equal(np.asarray(idx)[:2], order, err_msg=method)
+            idx, ok = _nms_jit(jnp.asarray(boxes), jnp.asarray(scores), 0.49, 4,
+                               jnp.asarray(valid), method=method)
+            np.testing.assert_array_equal(np.asarray(ok), [1, 0, 0, 0], err_msg=method)
+            assert int(idx[0]) == order[0]
+        # class-wise NMS follows the same rule within a class
+        cw_boxes = np.repeat(boxes[:, None], 2, 1)          # (2 rows, 2 classes: bg + 1)
+        cw_scores = np.stack([np.zeros(2, np.float32), scores], 1)
+        for method in METHODS:
+            idx, cls, _, ok = _cw_jit(jnp.asarray(cw_boxes), jnp.asarray(cw_scores), 0.5, 4,
+                                      0.05, method=method)
+            np.testing.assert_array_equal(np.asarray(ok), [1, 1, 0, 0], err_msg=method)
+            np.testing.assert_array_equal(np.asarray(idx)[:2], order, err_msg=method)

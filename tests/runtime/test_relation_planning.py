@@ -187,3 +187,29 @@ def test_empty_and_errors():
         next_object(t, "box", target_index=0)
     with pytest.raises(ValueError, match="out of range"):
         next_object(t, target_index=5)
+
+
+def test_equal_scores_and_no_scores_break_ties_by_lowest_index():
+    """The documented "ties: lowest index" rule, for every choice planning makes; without
+    scores (zeros) the whole order comes from it."""
+    # no relations, no scores: clearing the table goes 0, 1, 2, 3
+    t = build_relation_tree(probs(4, {}), None, np.arange(1, 5), NAMES)
+    assert next_object(t).index == 0
+    assert grasp_order(t) == [0, 1, 2, 3]
+    # 1 on 0 and 3 on 2, equal scores: the free objects are 1 and 3 -> 1; then 0 is free -> 0
+    for scores in (None, [0.7] * 4):
+        t = build_relation_tree(probs(4, {(1, 0): None, (3, 2): None}), scores,
+                                np.arange(1, 5), NAMES)
+        assert grasp_order(t) == [1, 0, 3, 2]
+    # walking up from a covered target: 1 and 2 both lie on 0 with equal scores -> 1
+    t = build_relation_tree(probs(3, {(1, 0): None, (2, 0): None}), [0.5, 0.8, 0.8],
+                            np.arange(1, 4), NAMES)
+    assert next_object(t, target_index=0).index == 1
+    assert grasp_order(t, target_index=0) == [1, 2, 0]
+    # two detections of the target class with equal scores: the lower index is the target
+    t = build_relation_tree(probs(3, {(0, 2): None}), [0.6, 0.9, 0.6], [3, 1, 3], NAMES)
+    assert resolve_target(t, "cup") == 0
+    assert next_object(t, "cup").index == 0 and "free" in next_object(t, "cup").reason
+    # a missing target: the best free object among equals is the lowest index
+    t = build_relation_tree(probs(3, {(0, 1): None}), [0.5, 0.5, 0.5], [1, 2, 3], NAMES)
+    assert next_object(t, "apple").index == 0

@@ -45,7 +45,8 @@ def scene():
     rel[0, 1] = 0.05
     rel[0, 1, CHILD] = 0.9
     det = Detections(boxes=boxes, classes=[1, 2, 3], scores=[0.95, 0.9, 0.8], grasps=grasps,
-                     grasp_scores=gscores, relation_probs=rel, class_names=NAMES)
+                     grasp_scores=gscores, relation_probs=rel, class_names=NAMES,
+                     image_size=(H, W))
     return det, depth
 
 
