@@ -98,7 +98,7 @@ class Predictor:
     def __call__(self, image: np.ndarray) -> Detections:
         canvas, size, scale = self.prepare(image)
         out = jax.device_get(self.predict_fn(self.variables, canvas[None], size[None]))
-        return unpad(out, 0, scale, self.class_names)
+        return unpad(out, 0, scale, self.class_names, image_size=image.shape[:2])
 
 
 def make_relation_fn(model: MultiTaskNet):
