@@ -39,7 +39,9 @@ def test_cli_exports_a_trained_workdir(tiny_workdir, tiny_root, tmp_path, capsys
                                 "aligned", "box_stds", "head"}
     assert meta["roi"]["pool_mode"] == "align"
     assert set(meta["test"]) == {"nms_iou", "score_threshold", "max_detections",
-                                 "refine_boxes"}
+                                 "refine_boxes", "relation_directions"}
+    assert meta["test"]["relation_directions"] == "averaged"
+    assert meta["grasp"]["decode"] == "trained"
     assert set(meta["relation"]) == {"max_objects", "score_threshold", "head", "box_masks",
                                      "region_stats", "pixel_size", "pixel_widths",
                                      "pixel_embed", "pixel_dims", "pixel_roi_align"}
