@@ -70,7 +70,7 @@ def init_state(config, model=None, key=None) -> tuple[TrainState, object]:
         if config.model.backbone.norm != "frozen_bn":
             raise ValueError("model.backbone_weights needs model.backbone.norm='frozen_bn' (the "
                              f"converted BatchNorm statistics), got {config.model.backbone.norm!r}")
-        from mtgrasp_jax.weights import apply_pretrained_to_network
+        from mtgrasp_jax.weights.apply import apply_pretrained_to_network
 
         params, frozen = apply_pretrained_to_network(params, frozen,
                                                      config.model.backbone_weights,

@@ -4,6 +4,7 @@ CLI::
 
     python -m mtgrasp_jax.weights convert SRC --arch resnet101 --style caffe --out backbone.npz
     python -m mtgrasp_jax.weights info backbone.npz
+    python -m mtgrasp_jax.weights import-authors CKPT.pth --out WORKDIR [--config FILE]
 
 Modules, one job each:
 
@@ -15,6 +16,10 @@ Modules, one job each:
   :func:`load_backbone_weights`, checked against the model's shapes);
 * :mod:`.apply`: :func:`check_compatible` (arch and style against the config),
   :func:`apply_pretrained`, :func:`apply_pretrained_to_network`;
+* :mod:`.authors`: the authors' all_in_one state dict (key map, BN folding, RPN and grasp
+  output rewrites) -> the variables of ``configs/vmrd.py``'s network, NumPy only;
+* :mod:`.authors_workdir`: ``import-authors``, that state dict -> a workdir (config.json and a
+  checkpoint at step 0) for ``evaluate.py --ckpt`` and ``demo.py``;
 * :mod:`.cli`: ``main`` of the command line.
 """
 
@@ -24,6 +29,12 @@ from mtgrasp_jax.weights.apply import (
     check_compatible,
     conv5_module_names,
 )
+from mtgrasp_jax.weights.authors import (
+    authors_rules,
+    convert_authors_state_dict,
+    expected_authors_keys,
+)
+from mtgrasp_jax.weights.authors_workdir import import_authors
 from mtgrasp_jax.weights.cli import main
 from mtgrasp_jax.weights.convert import convert_state_dict, expected_torch_keys, read_state_dict
 from mtgrasp_jax.weights.layout import (
@@ -41,8 +52,9 @@ from mtgrasp_jax.weights.store import FORMAT, META_PREFIX, load_backbone_weights
 
 __all__ = [
     "ARCHS", "COLLECTIONS", "FORMAT", "META_PREFIX", "PARTS", "WeightsError", "apply_pretrained",
-    "apply_pretrained_to_network", "arch_depth", "check_compatible", "conv5_module_names",
-    "convert_state_dict", "depth_arch", "expected_torch_keys", "flatten_tree",
+    "apply_pretrained_to_network", "arch_depth", "authors_rules", "check_compatible",
+    "conv5_module_names", "convert_authors_state_dict", "convert_state_dict", "depth_arch",
+    "expected_authors_keys", "expected_torch_keys", "flatten_tree", "import_authors",
     "load_backbone_weights", "main", "model_shapes", "read_state_dict", "save_weights",
     "unflatten_tree",
 ]

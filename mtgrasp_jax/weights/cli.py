@@ -1,11 +1,14 @@
-"""``python -m mtgrasp_jax.weights``: convert a state dict to a backbone ``.npz``, or describe one.
+"""``python -m mtgrasp_jax.weights``: convert a state dict to a backbone ``.npz``, describe one,
+or import the authors' all_in_one checkpoint as a workdir.
 
 CLI::
 
     python -m mtgrasp_jax.weights convert SRC --arch resnet101 --style caffe --out backbone.npz
     python -m mtgrasp_jax.weights info backbone.npz
+    python -m mtgrasp_jax.weights import-authors CKPT.pth --out WORKDIR [--config FILE] [--force]
 
-Exit status 0, or 1 with every problem on stderr.
+Exit status 0; ``convert`` / ``info``: 1 with every problem on stderr; ``import-authors``: 2
+with every problem on stderr (one message, no traceback).
 """
 
 from __future__ import annotations
@@ -49,7 +52,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     c.add_argument("--out", required=True, help="output .npz")
     i = sub.add_parser("info", help="print the metadata and sizes of a converted file")
     i.add_argument("path")
+    a = sub.add_parser(
+        "import-authors",
+        help="the authors' all_in_one checkpoint -> a workdir for evaluate.py / demo.py --ckpt",
+        description="Convert the authors' all_in_one checkpoint (ZhangHanbo/Visual-Manipulation-"
+        "Relationship-Network-Pytorch, model/AllinOne.py) into a workdir of the config's "
+        "network: config.json and a checkpoint at step 0.")
+    a.add_argument("src", help=".pth (needs torch; the keys under checkpoint['model']) or .npz "
+                   "with the same keys at the top level")
+    a.add_argument("--out", required=True, help="the workdir to write")
+    a.add_argument("--config", default=None,
+                   help="a config .py (get_config()) or a saved config.json (default: "
+                   "configs/vmrd.py's, defaults.paper_config())")
+    a.add_argument("--force", action="store_true", help="replace an existing --out")
     args = ap.parse_args(argv)
+    if args.cmd == "import-authors":
+        return _import_authors(args)
     try:
         if args.cmd == "convert":
             sd = read_state_dict(args.src)
@@ -63,4 +81,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     except WeightsError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
+    return 0
+
+
+def _import_authors(args) -> int:
+    from mtgrasp_jax.weights.authors_workdir import DEFAULT_CONFIG, import_authors, load_config_file
+
+    try:
+        config = load_config_file(args.config)
+        s = import_authors(args.src, args.out, config, config_name=args.config or DEFAULT_CONFIG,
+                           force=args.force)
+    except WeightsError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    for note in s["notes"]:
+        print(f"note: {note}", file=sys.stderr)
+    print(f"wrote {s['workdir']} ({s['config']}, {s['num_classes']} classes; {s['keys_read']} "
+          f"keys, {s['numbers']:,} numbers from {args.src}; step 0): evaluate.py --ckpt "
+          f"{s['workdir']}")
     return 0
