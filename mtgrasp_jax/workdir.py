@@ -21,7 +21,7 @@ def restore_workdir(workdir, step: int | None = None) -> tuple[object, MultiTask
     config = load_config(workdir)
     config.model.backbone_weights = ""
     model = build_model(config)
-    abstract = jax.eval_shape(lambda: init_state(config, model)[0])
+    abstract = jax.eval_shape(lambda: init_state(config, model, restoring=True)[0])
     ckpt = Checkpointer(workdir, keep=config.train.keep_checkpoints)
     try:
         state, _ = ckpt.restore(abstract, step)

@@ -48,9 +48,11 @@ def dummy_batch(config, batch_size: int | None = None) -> dict:
     )
 
 
-def init_state(config, model=None, key=None) -> tuple[TrainState, object]:
+def init_state(config, model=None, key=None, restoring: bool = False
+               ) -> tuple[TrainState, object]:
     """Initialise parameters (random; plus the backbone weights file if configured) and the
-    optimizer. Returns (state, optimizer)."""
+    optimizer. Returns (state, optimizer). ``restoring``: the state's structure for a checkpoint
+    that holds every weight (no warning about a missing backbone weights file)."""
     model = model or build_model(config)
     key = jax.random.PRNGKey(config.seed) if key is None else key
     k_init, k_fwd, k_state = jax.random.split(key, 3)
@@ -58,7 +60,8 @@ def init_state(config, model=None, key=None) -> tuple[TrainState, object]:
     init = jax.jit(functools.partial(model.init, method=MultiTaskNet.train_outputs))
     variables = _compile_once(init, k_init, batch, k_fwd)(k_init, batch, k_fwd)
     params, frozen = variables["params"], variables.get("frozen", {})
-    if not config.model.backbone_weights and config.model.backbone.norm == "frozen_bn":
+    if (not restoring and not config.model.backbone_weights
+            and config.model.backbone.norm == "frozen_bn"):
         import logging
 
         logging.getLogger(__name__).warning(

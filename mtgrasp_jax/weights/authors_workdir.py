@@ -113,7 +113,7 @@ def abstract_state(config, model):
     level = log.level
     log.setLevel(logging.ERROR)
     try:
-        return jax.eval_shape(lambda: init_state(config, model)[0])
+        return jax.eval_shape(lambda: init_state(config, model, restoring=True)[0])
     finally:
         log.setLevel(level)
 
