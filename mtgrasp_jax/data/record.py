@@ -64,15 +64,13 @@ class SceneRecord:
         return int(self.boxes.shape[0])
 
     def load_image(self) -> np.ndarray:
-        """(H, W, 3) uint8 RGB. Raises ``ValueError`` naming the file if it cannot be read."""
+        """(H, W, 3) uint8 RGB. Raises ``ValueError`` naming the file if it does not decode."""
         return read_rgb(self.image_path)
 
 
 def read_rgb(path) -> np.ndarray:
-    """(H, W, 3) uint8 RGB of an image file; ``ValueError`` naming the file if unreadable."""
-    import cv2
+    """(H, W, 3) uint8 RGB of an image file; ``ValueError`` naming the file if it does not
+    decode, a truncated JPEG included (``jpeg.decode_rgb``)."""
+    from mtgrasp_jax.data.jpeg import decode_rgb
 
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise ValueError(f"{path}: unreadable image")
-    return bgr[:, :, ::-1].copy()
+    return decode_rgb(path)

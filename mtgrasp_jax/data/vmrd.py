@@ -1,4 +1,4 @@
-"""The VMRD reader (docs/data.md) and its command line (``check``, ``show``).
+"""The VMRD reader (docs/data.md); its command line (``check``, ``show``) is ``vmrd_check.py``.
 
 Layout read::
 
@@ -19,51 +19,53 @@ Rules (docs/data.md; boxes and grasps: docs/conventions.md):
 * Grasp lines ``x1 y1 x2 y2 x3 y3 x4 y4 node_id [ignored tokens]`` (no -1 shift), converted
   with ``geometry.grasps.corners_to_rect``; the owner is the object with that node id.
   Blank lines are ignored.
-* The image size comes from the JPEG header (no decoding; OpenCV decodes as a fallback for
-  files whose header cannot be parsed). A file whose header is fine but whose body is corrupt
-  is only found when the image is loaded (``SceneRecord.load_image`` raises).
+* The image size comes from the JPEG header (``data/jpeg.py``; OpenCV decodes as a fallback
+  for files that are not JPEGs). Every JPEG's structure is walked to its end-of-image marker
+  (a truncated file is a problem) without decoding; ``decode_images=True`` (``vmrd check``) also
+  decodes each image completely and verifies it. ``SceneRecord.load_image`` raises for a file
+  that does not decode.
+* Split files: UTF-8, one id per line (its first token), blank lines ignored.
 
-Problems (each a ``VMRDFormatError``, a ``ValueError``, naming the file and, for grasps, the
-line): missing file, id listed in ImageSets without files, unreadable image, malformed XML or
-numbers, missing or duplicate ``<index>``, unknown class, zero-area box, image without objects,
-relation naming a missing node (or the object itself), contradicting relation sides, grasp line
-with too few tokens, grasp naming a missing node, degenerate (zero-size) grasp. With
-``strict=True`` the first problem raises; with ``strict=False`` an image with problems is
-skipped with one warning line (``logging``), its problems are appended to ``problems`` and
-``skipped`` is incremented.
+Problems (each a ``VMRDFormatError``, a ``ValueError``, naming the file and, for grasps and
+split files, the line): missing file, id listed in ImageSets without files, a split line that is
+not UTF-8, an id listed twice in a split, unreadable, truncated or corrupt image, an impossible
+image size (``jpeg.MAX_SIDE``), malformed XML or numbers, a number that does not fit the dtype it
+is stored in (float32 coordinates, int32 node ids), missing or duplicate ``<index>``, unknown
+class, zero-area box, image without objects, relation naming a missing node (or the object
+itself), contradicting relation sides, a cycle of "lies on" relations, grasp line with too few
+tokens, grasp naming a missing node, degenerate (zero-size) grasp. With ``strict=True`` the
+first problem raises; with ``strict=False`` an image (or a split line) with problems is skipped
+with one warning line (``logging``), its problems are appended to ``problems`` and ``skipped``
+is incremented (split lines are not images: they are not counted in ``skipped``).
+
+Relations listed by one object only (A lists B as father or child, B does not list A the other
+way) are not problems: the other side is derived; ``one_sided`` counts them per XML file.
 """
 
 from __future__ import annotations
 
-import argparse
 import logging
-import sys
 import xml.etree.ElementTree as ET
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
 
-from mtgrasp_jax.data.jpeg import image_size
+from mtgrasp_jax.data.jpeg import image_problem
 from mtgrasp_jax.data.record import SceneRecord
 from mtgrasp_jax.data.synthetic import is_synthetic_root
 from mtgrasp_jax.geometry.grasps import corners_to_rect
-from mtgrasp_jax.labels import (
-    CHILD,
-    CLASS_LIST_TITLES,
-    CLASS_LISTS,
-    NONE,
-    PARENT,
-    VMRD_CLASSES,
-    class_list_by_name,
-    mirror_relation,
-)
+from mtgrasp_jax.labels import CHILD, NONE, PARENT, VMRD_CLASSES, mirror_relation
 
 log = logging.getLogger(__name__)
 
 
 class VMRDFormatError(ValueError):
     """A problem in a VMRD-layout dataset; the message starts with ``file[:line]: ``."""
+
+
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+INT32_RANGE = (-2**31, 2**31 - 1)
 
 
 def _num(text, what, where, problems, cast=float):
@@ -75,14 +77,52 @@ def _num(text, what, where, problems, cast=float):
     if isinstance(v, float) and not np.isfinite(v):
         problems.append(f"{where}: non-finite number {text!r} for {what}")
         return None
+    if isinstance(v, float) and abs(v) > FLOAT32_MAX:
+        problems.append(f"{where}: {text.strip()!r} for {what} does not fit float32, the dtype "
+                        "coordinates are stored in")
+        return None
+    if isinstance(v, int) and not INT32_RANGE[0] <= v <= INT32_RANGE[1]:
+        problems.append(f"{where}: {text.strip()!r} for {what} does not fit int32, the dtype "
+                        "node ids are stored in")
+        return None
     return v
 
 
 def _int_token(tok):
+    try:
+        return int(tok)
+    except ValueError:
+        pass
     v = float(tok)
     if not np.isfinite(v) or v != int(v):
         raise ValueError(tok)
     return int(v)
+
+
+def _find_cycle(lies_on: np.ndarray) -> list[int] | None:
+    """One cycle ``[i, j, ..., i]`` of the directed graph ``lies_on`` ((n, n) bool, an edge
+    i -> j where object i lies on object j), or None."""
+    n = len(lies_on)
+    state = [0] * n     # 0 unvisited, 1 on the stack, 2 done
+    stack: list[int] = []
+
+    def visit(u):
+        state[u] = 1
+        stack.append(u)
+        for v in np.flatnonzero(lies_on[u]):
+            v = int(v)
+            if state[v] == 1:
+                return stack[stack.index(v):] + [v]
+            if state[v] == 0 and (cycle := visit(v)):
+                return cycle
+        stack.pop()
+        state[u] = 2
+        return None
+
+    for u in range(n):
+        if state[u] == 0 and (cycle := visit(u)):
+            return cycle
+    return None
 
 
 class VMRDReader:
@@ -94,31 +134,70 @@ class VMRDReader:
         ``labels.SYNTHETIC_CLASSES``).
       strict: raise ``VMRDFormatError`` at the first problem (True), or skip bad images and
         record their problems (False).
-      warn: with ``strict=False``, log one warning line per skipped image.
+      warn: with ``strict=False``, log one warning line per skipped image (or split line).
+      decode_images: decode every image completely and verify it (``jpeg.image_problem``);
+        slower. Without it each JPEG's structure is still walked to its end.
     Attributes:
       problems: list of str ``file[:line]: what`` (grows with every read).
       skipped: number of images skipped (strict=False only).
       names_seen: ``Counter`` of every ``<name>`` read (lower-cased, stripped), known or not.
+      one_sided: ``{xml path: number of object pairs whose relation only one side lists}``.
     """
 
-    def __init__(self, root, classes=VMRD_CLASSES, strict=True, warn=True):
+    def __init__(self, root, classes=VMRD_CLASSES, strict=True, warn=True, decode_images=False):
         self.root = Path(root)
         self.classes = tuple(classes)
         self.class_index = {c.lower().strip(): i for i, c in enumerate(self.classes) if i > 0}
         self.strict = strict
         self.warn = warn
+        self.decode_images = decode_images
         self.problems: list[str] = []
         self.skipped = 0
         self.names_seen: Counter[str] = Counter()
+        self.one_sided: dict[str, int] = {}
 
     # -- splits ---------------------------------------------------------------------------------
 
+    def split_path(self, split) -> Path:
+        return self.root / "ImageSets" / "Main" / f"{split}.txt"
+
     def split_ids(self, split) -> list[str]:
-        """The ids in ``ImageSets/Main/<split>.txt`` (blank lines ignored)."""
-        path = self.root / "ImageSets" / "Main" / f"{split}.txt"
+        """The ids in ``ImageSets/Main/<split>.txt``, in file order (blank lines ignored). A line
+        that is not UTF-8 and a repeated id are problems (not strict: the line is skipped)."""
+        path = self.split_path(split)
         if not path.is_file():
             raise VMRDFormatError(f"{path}: missing file (split {split!r})")
-        return [ln.split()[0] for ln in path.read_text().splitlines() if ln.strip()]
+        try:
+            data = path.read_bytes()
+        except OSError as e:
+            raise VMRDFormatError(f"{path}: unreadable ({e.strerror})") from None
+        data = data.removeprefix(b"\xef\xbb\xbf")      # a UTF-8 byte-order mark
+        ids: list[str] = []
+        first_line: dict[str, int] = {}
+        for ln, raw in enumerate(data.splitlines(), 1):
+            try:
+                toks = raw.decode("utf-8").split()
+            except UnicodeDecodeError as e:
+                self._split_problem(f"{path}:{ln}: not UTF-8 (byte 0x{raw[e.start]:02x} at "
+                                    f"column {e.start + 1})")
+                continue
+            if not toks:
+                continue
+            image_id = toks[0]
+            if image_id in first_line:
+                self._split_problem(f"{path}:{ln}: id {image_id!r} listed twice (first on line "
+                                    f"{first_line[image_id]})")
+                continue
+            first_line[image_id] = ln
+            ids.append(image_id)
+        return ids
+
+    def _split_problem(self, problem):
+        if self.strict:
+            raise VMRDFormatError(problem)
+        self.problems.append(problem)
+        if self.warn:
+            log.warning("skipping a split line: %s", problem)
 
     def splits(self) -> list[str]:
         """Names of the splits under ``ImageSets/Main`` (sorted)."""
@@ -164,19 +243,19 @@ class VMRDReader:
             problems.append(f"{p}: missing file")
         if missing:
             return None
-        hw = image_size(jpg_path)
-        if hw is None:
-            problems.append(f"{jpg_path}: unreadable image")
+        hw, image_bad = image_problem(jpg_path, decode=self.decode_images)
+        if image_bad is not None:
+            problems.append(image_bad)
         objects = self._parse_xml(xml_path, problems)
         if objects is None:
             return None
         n = len(objects)
-        node_ids = np.array([o["index"] for o in objects], np.int32)
-        node_to_obj = {int(v): i for i, v in enumerate(node_ids)}
+        node_to_obj = {o["index"]: i for i, o in enumerate(objects)}
         relations = self._relations(xml_path, objects, node_to_obj, problems)
         grasps, owner = self._parse_grasps(grasp_path, node_to_obj, problems)
         if problems or hw is None:
             return None
+        node_ids = np.array([o["index"] for o in objects], np.int32)  # each fits: _num
         return SceneRecord(
             image_id=image_id,
             image_path=str(jpg_path),
@@ -251,6 +330,7 @@ class VMRDReader:
 
     def _relations(self, path, objects, node_to_obj, problems):
         n = len(objects)
+        before = len(problems)
         given = np.full((n, n), NONE, np.int32)
         for i, o in enumerate(objects):
             for tag, label in (("children", PARENT), ("father", CHILD)):
@@ -281,6 +361,13 @@ class VMRDReader:
                         f"{objects[j]['index']} contradicts: node {objects[i]['index']} says "
                         f"{_REL[given[i, j]]}, node {objects[j]['index']} says "
                         f"{_REL[given[j, i]]}")
+        listed = given != NONE
+        self.one_sided[str(path)] = int(np.triu(listed != listed.T).sum())
+        if len(problems) == before and (cycle := _find_cycle(rel == CHILD)):
+            nodes = [objects[k]["index"] for k in cycle]
+            problems.append(f"{path}: relation cycle: node {nodes[0]} " + "".join(
+                f"lies on node {v}, which " for v in nodes[1:-1])
+                + f"lies on node {nodes[-1]} (a stack has no cycle)")
         return rel
 
     def _parse_grasps(self, path, node_to_obj, problems):
@@ -306,6 +393,10 @@ class VMRDReader:
             except ValueError:
                 problems.append(f"{where}: malformed number in grasp corners {toks[:8]}")
                 continue
+            if np.abs(c).max() > FLOAT32_MAX:
+                problems.append(f"{where}: grasp corner {toks[int(np.abs(c).argmax())]!r} does "
+                                "not fit float32, the dtype grasps are stored in")
+                continue
             try:
                 node = _int_token(toks[8])
             except ValueError:
@@ -316,6 +407,10 @@ class VMRDReader:
                 problems.append(f"{where}: grasp names missing node {node}")
                 continue
             rect = corners_to_rect(c)
+            if not np.all(np.abs(rect) <= FLOAT32_MAX):
+                problems.append(f"{where}: grasp rectangle {tuple(float(v) for v in rect[:4])} "
+                                "does not fit float32, the dtype grasps are stored in")
+                continue
             if rect[2] <= 1e-6 or rect[3] <= 1e-6:
                 problems.append(f"{where}: degenerate grasp rectangle (w={rect[2]:.3g}, "
                                 f"h={rect[3]:.3g})")
@@ -328,148 +423,15 @@ class VMRDReader:
 _REL = {PARENT: "parent", CHILD: "child", NONE: "none"}
 
 
-# ----------------------------------------------------------------------------------------------
-# Command line.
 
 
 def default_class_list(root) -> str:
-    """The class list to check ``root`` with: ``"synthetic"`` when it holds the built-in scenes
+    """The class list to read ``root`` with: ``"synthetic"`` when it holds the built-in scenes
     (their generator's manifest, ``synthetic.read_manifest``), else ``"vmrd"``."""
     return "synthetic" if is_synthetic_root(root) else "vmrd"
 
 
-def wrong_class_list(where, names, classes) -> str | None:
-    """One line when ``classes`` is the wrong list for ``where`` (a root, or an image): some of
-    the class ``names`` read there are not in ``classes`` and every one is in another of
-    ``labels.CLASS_LISTS``; else None."""
-    names = {n for n in names if n}
-    known = {c.lower().strip() for c in classes[1:]}
-    if not names or names <= known:
-        return None
-    for other in CLASS_LISTS:
-        other_known = {c.lower().strip() for c in class_list_by_name(other)[1:]}
-        if other_known != known and names <= other_known:
-            return (f"every class in {where} is a {CLASS_LIST_TITLES[other]} class: "
-                    f"use --classes {other}")
-    return None
+if __name__ == "__main__":   # python -m mtgrasp_jax.data.vmrd check|show: vmrd_check.py
+    import runpy
 
-
-def _hist(counter, keys=None):
-    keys = sorted(counter) if keys is None else keys
-    return ", ".join(f"{k}: {counter[k]}" for k in keys)
-
-
-def check(root, classes=VMRD_CLASSES, out=None) -> int:
-    """Print a summary of every split and every problem; returns the number of problems.
-
-    When ``classes`` is the wrong list for ``root`` (:func:`wrong_class_list`) the problems are
-    counted but not listed: one line says which list to use instead.
-    """
-    out = sys.stdout if out is None else out
-    reader = VMRDReader(root, classes=classes, strict=False, warn=False)
-    splits = reader.splits()
-    if not splits:
-        reader.problems.append(f"{Path(root) / 'ImageSets' / 'Main'}: missing split files")
-    per_obj, per_cls = Counter(), Counter()
-    for split in splits:
-        before = reader.skipped
-        try:
-            recs = reader.read_split(split)
-        except VMRDFormatError as e:
-            reader.problems.append(str(e))
-            continue
-        n_obj = sum(r.num_objects for r in recs)
-        n_g = sum(len(r.grasps) for r in recs)
-        n_rel = sum(int((r.relations == PARENT).sum()) for r in recs)
-        print(f"split {split}: {len(recs)} images ({reader.skipped - before} skipped), "
-              f"{n_obj} objects, {n_g} grasps, {n_rel} parent-child pairs", file=out)
-        for r in recs:
-            per_obj[r.num_objects] += 1
-            per_cls.update(int(c) for c in r.classes)
-    print(f"objects per image: {_hist(per_obj)}", file=out)
-    print("classes: " + ", ".join(f"{classes[c]}: {per_cls[c]}" for c in sorted(per_cls)),
-          file=out)
-    hint = wrong_class_list(root, reader.names_seen, classes)
-    if hint is not None:
-        print(f"problems: {len(reader.problems)} (not listed: the class list does not fit)",
-              file=out)
-        print(hint, file=out)
-        return len(reader.problems)
-    print(f"problems: {len(reader.problems)}", file=out)
-    for p in reader.problems:
-        print(p, file=out)
-    return len(reader.problems)
-
-
-def show(root, image_id, out_path, classes=VMRD_CLASSES, split=None, augment_seed=None):
-    """Draw one image's ground truth (``viz.draw_scene`` + the relationship tree) to a file."""
-    from mtgrasp_jax import viz
-
-    reader = VMRDReader(root, classes=classes, strict=True)
-    if split is not None and image_id not in reader.split_ids(split):
-        raise VMRDFormatError(f"{reader.root / 'ImageSets' / 'Main' / split}.txt: id "
-                              f"{image_id!r} not in split {split!r}")
-    try:
-        rec = reader.read_record(image_id)
-    except VMRDFormatError as e:
-        hint = wrong_class_list(f"image {image_id}", reader.names_seen, classes)
-        if hint is not None:
-            raise VMRDFormatError(f"{e}; {hint}") from None
-        raise
-    image, boxes, grasps = rec.load_image(), rec.boxes, rec.grasps
-    if augment_seed is not None:
-        from mtgrasp_jax.data.augment import random_augment
-
-        rng = np.random.default_rng(augment_seed)
-        image, boxes, grasps = random_augment(image, boxes, grasps, rng)
-    f = 320.0 / min(image.shape[:2])
-    if f > 1:  # small pictures are enlarged so that the labels stay readable
-        import cv2
-
-        image = cv2.resize(np.asarray(image, np.float32), None, fx=f, fy=f,
-                           interpolation=cv2.INTER_LINEAR)
-        boxes = boxes * f
-        grasps = grasps.copy()
-        grasps[:, :4] *= f
-    scene = viz.draw_scene(image, boxes, rec.classes, classes, grasps, rec.grasp_owner,
-                           rec.relations)
-    graph = viz.draw_relation_graph(rec.relations, rec.classes, classes,
-                                    size=(image.shape[0], max(240, image.shape[1] // 2)))
-    viz.save_image(out_path, viz.hstack([scene, graph]))
-
-
-CLASSES_HELP = ("the class list (labels.py): default synthetic where ROOT holds the built-in "
-                "synthetic scenes (their manifest.json), else vmrd")
-
-
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m mtgrasp_jax.data.vmrd", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = p.add_subparsers(dest="cmd", required=True)
-    pc = sub.add_parser("check", help="summarise a dataset and list its problems")
-    pc.add_argument("root")
-    pc.add_argument("--classes", choices=CLASS_LISTS, default=None, help=CLASSES_HELP)
-    ps = sub.add_parser("show", help="draw one image's ground truth")
-    ps.add_argument("root")
-    ps.add_argument("--id", required=True)
-    ps.add_argument("--split", default=None)
-    ps.add_argument("--augment", type=int, default=None, metavar="SEED",
-                    help="apply the random training augmentation with this seed")
-    ps.add_argument("--classes", choices=CLASS_LISTS, default=None, help=CLASSES_HELP)
-    ps.add_argument("--out", required=True)
-    a = p.parse_args(argv)
-    classes = class_list_by_name(a.classes or default_class_list(a.root))
-    if a.cmd == "check":
-        return 1 if check(a.root, classes) else 0
-    try:
-        show(a.root, a.id, a.out, classes, a.split, a.augment)
-    except VMRDFormatError as e:
-        print(e, file=sys.stderr)
-        return 1
-    print(a.out)
-    return 0
-
-
-if __name__ == "__main__":
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
-    sys.exit(main())
+    runpy.run_module("mtgrasp_jax.data.vmrd_check", run_name="__main__", alter_sys=True)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from mtgrasp_jax.data import synthetic as S
-from mtgrasp_jax.data import vmrd
+from mtgrasp_jax.data import vmrd, vmrd_check
 from mtgrasp_jax.data.synthetic_shapes import MIN_VISIBLE_FRACTION
 from mtgrasp_jax.geometry.grasps import rect_to_corners
 from mtgrasp_jax.labels import CHILD, NONE, PARENT, SYNTHETIC_CLASSES, VMRD_CLASSES
@@ -51,7 +51,7 @@ def test_reuse_regenerate_and_refuse(tmp_path):
 
 
 def test_check_passes_with_no_problems(synthetic_root, capsys):
-    assert vmrd.main(["check", str(synthetic_root), "--classes", "synthetic"]) == 0
+    assert vmrd_check.main(["check", str(synthetic_root), "--classes", "synthetic"]) == 0
     out = capsys.readouterr().out
     assert "split trainval: 12 images (0 skipped)" in out and "problems: 0" in out
 
@@ -59,7 +59,7 @@ def test_check_passes_with_no_problems(synthetic_root, capsys):
 def test_check_recognises_the_built_in_scenes_by_their_manifest(synthetic_root, capsys):
     assert S.is_synthetic_root(synthetic_root)
     assert vmrd.default_class_list(synthetic_root) == "synthetic"
-    assert vmrd.main(["check", str(synthetic_root)]) == 0
+    assert vmrd_check.main(["check", str(synthetic_root)]) == 0
     out = capsys.readouterr().out
     assert "split trainval: 12 images (0 skipped)" in out and "problems: 0" in out
     assert "unknown class" not in out
@@ -77,19 +77,19 @@ def test_check_with_the_vmrd_list_says_so_in_one_line(synthetic_root, tmp_path, 
     (copy / S.MANIFEST).unlink()
     assert not S.is_synthetic_root(copy) and vmrd.default_class_list(copy) == "vmrd"
     for root, argv in ((synthetic_root, ["--classes", "vmrd"]), (copy, [])):
-        assert vmrd.main(["check", str(root), *argv]) == 1
+        assert vmrd_check.main(["check", str(root), *argv]) == 1
         captured = capsys.readouterr()
         lines = captured.out.splitlines()
         assert lines[-1] == _hint(root, "synthetic-scenes", "synthetic")
         assert "split trainval: 0 images (12 skipped)" in captured.out
         assert "unknown class" not in captured.out + captured.err
-        assert len(lines) == 6, lines    # 2 splits, objects, classes, problems, the hint
+        assert len(lines) == 7, lines  # 2 splits, objects, classes, one-sided, problems, hint
         assert lines[-2].startswith("problems: ") and int(lines[-2].split()[1]) >= 16
 
 
 def test_show_with_the_wrong_list_names_the_right_one(synthetic_root, tmp_path, capsys):
     out = tmp_path / "x.png"
-    assert vmrd.main(["show", str(synthetic_root), "--id", "000001", "--classes", "vmrd",
+    assert vmrd_check.main(["show", str(synthetic_root), "--id", "000001", "--classes", "vmrd",
                       "--out", str(out)]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].endswith(_hint("image 000001", "synthetic-scenes",
@@ -98,14 +98,14 @@ def test_show_with_the_wrong_list_names_the_right_one(synthetic_root, tmp_path, 
 
 
 def test_wrong_class_list_only_when_every_name_is_in_the_other_list():
-    assert vmrd.wrong_class_list("R", {"disc", "bar"}, VMRD_CLASSES) == _hint(
+    assert vmrd_check.wrong_class_list("R", {"disc", "bar"}, VMRD_CLASSES) == _hint(
         "R", "synthetic-scenes", "synthetic")
-    assert vmrd.wrong_class_list("R", {"apple", "pen"}, SYNTHETIC_CLASSES) == _hint(
+    assert vmrd_check.wrong_class_list("R", {"apple", "pen"}, SYNTHETIC_CLASSES) == _hint(
         "R", "VMRD", "vmrd")
-    assert vmrd.wrong_class_list("R", {"disc", "bar"}, SYNTHETIC_CLASSES) is None  # right list
-    assert vmrd.wrong_class_list("R", {"disc", "giraffe"}, VMRD_CLASSES) is None   # mixed
-    assert vmrd.wrong_class_list("R", {"disc", "apple"}, VMRD_CLASSES) is None     # mixed
-    assert vmrd.wrong_class_list("R", set(), VMRD_CLASSES) is None
+    assert vmrd_check.wrong_class_list("R", {"disc", "bar"}, SYNTHETIC_CLASSES) is None  # right
+    assert vmrd_check.wrong_class_list("R", {"disc", "giraffe"}, VMRD_CLASSES) is None   # mixed
+    assert vmrd_check.wrong_class_list("R", {"disc", "apple"}, VMRD_CLASSES) is None     # mixed
+    assert vmrd_check.wrong_class_list("R", set(), VMRD_CLASSES) is None
 
 
 def test_masks_hold_each_object_full_mask_in_xml_order(synthetic_records):

@@ -6,7 +6,7 @@ import pytest
 
 import mtgrasp_jax.atomic
 from mtgrasp_jax import viz
-from mtgrasp_jax.data import vmrd
+from mtgrasp_jax.data import vmrd_check
 from mtgrasp_jax.labels import CHILD, NONE, PARENT, VMRD_CLASSES
 
 
@@ -54,11 +54,11 @@ def test_save_image_is_atomic(tmp_path, monkeypatch):
 
 def test_show_command(synthetic_root, tmp_path):
     out = tmp_path / "show.png"
-    assert vmrd.main(["show", str(synthetic_root), "--id", "000001", "--out", str(out)]) == 0
+    assert vmrd_check.main(["show", str(synthetic_root), "--id", "000001", "--out", str(out)]) == 0
     assert cv2.imread(str(out)) is not None
     out2 = tmp_path / "aug.png"
-    assert vmrd.main(["show", str(synthetic_root), "--id", "000001", "--split", "trainval",
+    assert vmrd_check.main(["show", str(synthetic_root), "--id", "000001", "--split", "trainval",
                       "--augment", "3", "--out", str(out2)]) == 0
     assert cv2.imread(str(out2)) is not None
-    assert vmrd.main(["show", str(synthetic_root), "--id", "000001", "--split", "test",
+    assert vmrd_check.main(["show", str(synthetic_root), "--id", "000001", "--split", "test",
                       "--out", str(tmp_path / "no.png")]) == 1

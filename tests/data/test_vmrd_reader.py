@@ -2,14 +2,15 @@
 
 import io
 import re
+import struct
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
-from mtgrasp_jax.data import vmrd
-from mtgrasp_jax.data.jpeg import jpeg_size
+from mtgrasp_jax.data import vmrd, vmrd_check
+from mtgrasp_jax.data.jpeg import jpeg_problem, jpeg_size
 from mtgrasp_jax.data.vmrd import VMRDFormatError, VMRDReader
 from mtgrasp_jax.labels import CHILD, NONE, PARENT
 
@@ -67,8 +68,9 @@ def write_image(path, h, w, value=128):
 
 def write_tree(root: Path, scenes=None, splits=None) -> Path:
     """Write a VMRD-layout tree. scenes: {id: (xml, grasps, (h, w))}."""
-    scenes = scenes or {"a": (XML_A, GRASPS_A, (150, 200)), "b": (XML_B, GRASPS_B, (60, 80))}
-    splits = splits or {"trainval": list(scenes), "test": ["b"]}
+    scenes = scenes or {"a": (XML_A, GRASPS_A, (150, 200)), "b": (XML_B, GRASPS_B, (60, 80)),
+                        "c": (XML_B, GRASPS_B, (60, 80))}
+    splits = splits or {"trainval": ["a", "b"], "test": ["c"]}
     for sub in ("Annotations", "JPEGImages", "Grasps", "ImageSets/Main"):
         (root / sub).mkdir(parents=True, exist_ok=True)
     for image_id, (xml, grasps, (h, w)) in scenes.items():
@@ -118,9 +120,29 @@ def test_reads_exact_arrays(vmrd_tree):
     assert a.grasp_owner.dtype == np.int32
     assert recs[1].num_objects == 1 and recs[1].classes[0] == 10  # pen
     assert reader.problems == [] and reader.skipped == 0
-    assert [r.image_id for r in reader.read_split("test")] == ["b"]
+    assert [r.image_id for r in reader.read_split("test")] == ["c"]
     img = a.load_image()
     assert img.shape == (150, 200, 3) and img.dtype == np.uint8
+
+
+def jpeg_bytes(h, w, flags=()):
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    ok, buf = cv2.imencode(".jpg", img, list(flags))
+    assert ok
+    return buf.tobytes()
+
+
+def with_sof_size(data, h, w):
+    """The JPEG ``data`` with its SOF header edited to claim h x w pixels."""
+    i = data.find(b"\xff\xc0")
+    return data[:i + 5] + struct.pack(">HH", h, w) + data[i + 9:]
+
+
+JPEG_A = jpeg_bytes(150, 200)
+SOS_A = JPEG_A.find(b"\xff\xda")
+# The 3-cycle: node 7 has child 3, node 3 has child 12, and now node 12 has child 7.
+XML_CYCLE = XML_A.replace("<children></children>", "<children><num>7</num></children>")
 
 
 def _mutate(root, image_id="a", xml=None, grasps=None, image_bytes=None, remove=None):
@@ -168,6 +190,26 @@ BAD_CASES = {
                             r"Annotations/a\.xml: relation of nodes 3 and 12 contradicts"),
     "duplicate_index": (dict(xml=XML_A.replace("<index>12</index>", "<index>7</index>")),
                         r"Annotations/a\.xml: object 2: duplicate node id 7"),
+    # issue 34: each of these once passed or raised a traceback
+    "node_id_beyond_int32": (dict(xml=XML_A.replace("<index>12</index>",
+                                                    "<index>2147483648</index>")),
+                             r"Annotations/a\.xml: object 2: '2147483648' for <index> does not "
+                             r"fit int32, the dtype node ids are stored in"),
+    "box_beyond_float32": (dict(xml=XML_A.replace("<xmax>51</xmax>", "<xmax>1e39</xmax>")),
+                           r"Annotations/a\.xml: object 0: '1e39' for <xmax> does not fit "
+                           r"float32"),
+    "grasp_beyond_float32": (dict(grasps=GRASPS_A.replace("10 20 30 20", "10 20 1e39 20")),
+                             r"Grasps/a\.txt:1: grasp corner '1e39' does not fit float32"),
+    "relation_cycle": (dict(xml=XML_CYCLE),
+                       r"Annotations/a\.xml: relation cycle: node 7 lies on node 12, which lies "
+                       r"on node 3, which lies on node 7 \(a stack has no cycle\)"),
+    "jpeg_truncated_after_header": (dict(image_bytes=JPEG_A[:SOS_A + 40]),
+                                    r"JPEGImages/a\.jpg: corrupt JPEG, truncated inside the "
+                                    r"image data"),
+    "jpeg_without_end": (dict(image_bytes=JPEG_A[:-2]), r"JPEGImages/a\.jpg: corrupt JPEG"),
+    "impossible_image_size": (dict(image_bytes=with_sof_size(JPEG_A, 9999, 9999)),
+                              r"JPEGImages/a\.jpg: impossible image size 9999 x 9999 \(height x "
+                              r"width\) in its header: more than 8192 pixels a side"),
 }
 
 
@@ -192,9 +234,9 @@ def test_bad_input_lenient_skips_and_check_reports(vmrd_tree, case, caplog):
     assert any(re.search(pattern, p) for p in reader.problems), reader.problems
     assert sum("skipping image a" in r.getMessage() for r in caplog.records) == 1
     out = io.StringIO()
-    assert vmrd.check(vmrd_tree, out=out) >= 1
+    assert vmrd_check.check(vmrd_tree, out=out) >= 1
     assert re.search(pattern, out.getvalue())
-    assert vmrd.main(["check", str(vmrd_tree)]) == 1
+    assert vmrd_check.main(["check", str(vmrd_tree)]) == 1
 
 
 def test_id_without_files(vmrd_tree):
@@ -213,7 +255,7 @@ def test_missing_split_file(vmrd_tree):
 
 def test_check_with_the_synthetic_list_names_the_vmrd_list(vmrd_tree, capsys, caplog):
     assert vmrd.default_class_list(vmrd_tree) == "vmrd"   # no synthetic manifest
-    assert vmrd.main(["check", str(vmrd_tree), "--classes", "synthetic"]) == 1
+    assert vmrd_check.main(["check", str(vmrd_tree), "--classes", "synthetic"]) == 1
     captured = capsys.readouterr()
     assert captured.out.splitlines()[-1] == (
         f"every class in {vmrd_tree} is a VMRD class: use --classes vmrd")
@@ -222,16 +264,17 @@ def test_check_with_the_synthetic_list_names_the_vmrd_list(vmrd_tree, capsys, ca
 
 
 def test_check_lists_unknown_classes_that_fit_no_list(vmrd_tree, capsys):
-    xml = vmrd_tree / "Annotations" / "b.xml"
-    xml.write_text(xml.read_text().replace("<name>pen</name>", "<name>giraffe</name>"))
-    assert vmrd.main(["check", str(vmrd_tree)]) == 1
+    for image_id in "bc":
+        xml = vmrd_tree / "Annotations" / f"{image_id}.xml"
+        xml.write_text(xml.read_text().replace("<name>pen</name>", "<name>giraffe</name>"))
+    assert vmrd_check.main(["check", str(vmrd_tree)]) == 1
     out = capsys.readouterr().out
-    assert "problems: 2\n" in out and out.count("unknown class 'giraffe'") == 2  # b: 2 splits
+    assert "problems: 2\n" in out and out.count("unknown class 'giraffe'") == 2  # b and c
     assert "--classes" not in out
 
 
 def test_check_clean_tree(vmrd_tree, capsys):
-    assert vmrd.main(["check", str(vmrd_tree)]) == 0
+    assert vmrd_check.main(["check", str(vmrd_tree)]) == 0
     out = capsys.readouterr().out
     assert "split trainval: 2 images (0 skipped), 4 objects, 4 grasps, 2 parent-child pairs" in out
     assert "split test: 1 images" in out
@@ -254,3 +297,91 @@ def test_jpeg_size_reads_header(tmp_path):
     p = tmp_path / "x.jpg"
     write_image(p, 37, 91)
     assert jpeg_size(p) == (37, 91)
+
+
+# -- issue 34: images, split files, one-sided relations ------------------------------------------
+
+
+def test_check_decodes_every_image(vmrd_tree, capsys):
+    # A header claiming more rows than the data holds: the structure is complete, so only a
+    # decode sees it (libjpeg paints grey rows and only prints a warning).
+    _mutate(vmrd_tree, image_bytes=with_sof_size(JPEG_A, 300, 400))
+    assert VMRDReader(vmrd_tree).read_record("a").height == 300    # loading does not decode
+    with pytest.raises(VMRDFormatError, match=r"JPEGImages/a\.jpg: corrupt JPEG, does not "
+                                              r"decode completely \(Corrupt JPEG data"):
+        VMRDReader(vmrd_tree, decode_images=True).read_record("a")
+    assert vmrd_check.main(["check", str(vmrd_tree)]) == 1
+    out = capsys.readouterr().out
+    assert "split trainval: 1 images (1 skipped)" in out
+    assert re.search(r"JPEGImages/a\.jpg: corrupt JPEG, does not decode completely", out)
+
+
+def test_load_image_raises_for_a_truncated_jpeg(vmrd_tree):
+    rec = VMRDReader(vmrd_tree).read_record("a")
+    (vmrd_tree / "JPEGImages" / "a.jpg").write_bytes(JPEG_A[:SOS_A + 40])
+    with pytest.raises(ValueError, match=r"JPEGImages/a\.jpg: unreadable image"):
+        rec.load_image()      # cv2.imread would give grey rows
+
+
+def test_jpeg_walk_accepts_every_layout_and_refuses_every_cut():
+    for data in (JPEG_A, jpeg_bytes(64, 48, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1]),
+                 jpeg_bytes(64, 48, [cv2.IMWRITE_JPEG_RST_INTERVAL, 1]),
+                 JPEG_A + b"trailing bytes after the end"):
+        assert jpeg_problem(data) is None
+    for cut in range(2, len(JPEG_A) - 1, 97):
+        assert jpeg_problem(JPEG_A[:cut]) is not None, cut
+
+
+def test_split_line_not_utf8(vmrd_tree, caplog):
+    (vmrd_tree / "ImageSets/Main/trainval.txt").write_bytes(b"a\n\xff\xfeb\nb\n")
+    pattern = r"ImageSets/Main/trainval\.txt:2: not UTF-8 \(byte 0xff at column 1\)"
+    with pytest.raises(VMRDFormatError, match=pattern):
+        VMRDReader(vmrd_tree).read_split("trainval")
+    reader = VMRDReader(vmrd_tree, strict=False)
+    assert [r.image_id for r in reader.read_split("trainval")] == ["a", "b"]   # the line skipped
+    assert len(reader.problems) == 1 and re.search(pattern, reader.problems[0])
+    assert sum("trainval.txt:2" in r.getMessage() for r in caplog.records) == 1
+    out = io.StringIO()
+    assert vmrd_check.check(vmrd_tree, out=out) == 1
+    assert re.search(pattern, out.getvalue())
+
+
+def test_split_lists_an_id_twice(vmrd_tree):
+    (vmrd_tree / "ImageSets/Main/trainval.txt").write_text("a\nb\n\na\n")
+    pattern = r"ImageSets/Main/trainval\.txt:4: id 'a' listed twice \(first on line 1\)"
+    with pytest.raises(VMRDFormatError, match=pattern):
+        VMRDReader(vmrd_tree).read_split("trainval")
+    reader = VMRDReader(vmrd_tree, strict=False, warn=False)
+    assert [r.image_id for r in reader.read_split("trainval")] == ["a", "b"]
+    out = io.StringIO()
+    assert vmrd_check.check(vmrd_tree, out=out) == 1
+    assert re.search(pattern, out.getvalue())
+
+
+def test_check_reports_ids_in_two_splits(vmrd_tree, capsys):
+    (vmrd_tree / "ImageSets/Main/test.txt").write_text("c\nb\na\n")
+    (vmrd_tree / "ImageSets/Main/train.txt").write_text("a\n")   # trainval = train + val: fine
+    assert vmrd_check.main(["check", str(vmrd_tree)]) == 1
+    out = capsys.readouterr().out
+    assert "problems: 2\n" in out
+    assert re.search(r"ImageSets/Main/train\.txt: 1 id also in split 'test': 'a'\n", out)
+    assert re.search(r"ImageSets/Main/trainval\.txt: 2 ids also in split 'test': 'a', 'b'\n",
+                     out)
+    assert "split test: 3 images (0 skipped)" in out
+
+
+def test_check_reports_one_sided_relations(vmrd_tree, capsys):
+    # a.xml: node 7 lists child 3, node 3 does not list its father (one pair); nodes 3 and 12
+    # list each other (both sides).
+    reader = VMRDReader(vmrd_tree)
+    reader.read_split("trainval")
+    assert {Path(f).name: n for f, n in reader.one_sided.items()} == {"a.xml": 1, "b.xml": 0}
+    assert vmrd_check.main(["check", str(vmrd_tree)]) == 0    # not a problem: derived
+    out = capsys.readouterr().out
+    assert ("one-sided relations: 1 pair in 1 file (listed by one of the two objects only; read "
+            "as listed by both)\n") in out
+    assert f"  {vmrd_tree / 'Annotations' / 'a.xml'}: 1\n" in out
+    xml = vmrd_tree / "Annotations" / "a.xml"
+    xml.write_text(XML_A.replace("<father/>", "<father><num>7</num></father>"))
+    assert vmrd_check.main(["check", str(vmrd_tree)]) == 0
+    assert "one-sided relations: 0 pairs in 0 files\n" in capsys.readouterr().out
