@@ -5,32 +5,206 @@
 
 Dotted overrides work on every config field (--config.train.lr=0.002). Rerunning on an
 existing workdir resumes from its latest checkpoint.
+
+Exit status: 0 when training ends; 2 for a bad argument or bad input (one line on stderr naming
+the file, the field or the flag), checked before the slow work where it can be; 3 when the loss
+becomes non-finite.
 """
 
+import difflib
+import importlib.machinery
+import importlib.util
+import os
 import sys
+import threading
+import traceback
+from pathlib import Path
 
 from absl import app, flags, logging
-from ml_collections import config_flags
+from ml_collections import ConfigDict, config_flags
 
-_CONFIG = config_flags.DEFINE_config_file("config", "configs/synthetic.py", "Experiment config.")
+DEFAULT_CONFIG = "configs/synthetic.py"
+_CONFIG = config_flags.DEFINE_config_file("config", DEFAULT_CONFIG, "Experiment config.")
 _WORKDIR = flags.DEFINE_string("workdir", "runs/synthetic", "Checkpoints, logs and config.")
+HELP_FLAGS = ("-h", "--help", "-?", "--helpshort", "--helpfull", "-helpfull", "-help")
+
+
+class UsageError(Exception):
+    """Bad arguments or input: the message is the one line train.py prints."""
+
+
+def _ignore(report) -> None:
+    pass
+
+
+def fail(message: str, status: int = 2):
+    """Print the one error line and exit; what third-party threads report while the process
+    ends (orbax's abandoned reads of a checkpoint that did not fit) is not printed after it."""
+    sys.unraisablehook = threading.excepthook = _ignore
+    print(f"error: {message}", file=sys.stderr, flush=True)
+    sys.exit(status)
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__
+
+
+def config_args(argv):
+    """(the --config value, the names of the --config.FIELD overrides) in ``argv``."""
+    spec, fields = DEFAULT_CONFIG, []
+    i = 1
+    while i < len(argv):
+        arg = argv[i]
+        if arg == "--":
+            break
+        name, eq, value = arg.lstrip("-").partition("=")
+        if arg.startswith("-") and name == "config":
+            if eq:
+                spec = value
+            elif i + 1 < len(argv):
+                spec, i = argv[i + 1], i + 1
+        elif arg.startswith("-") and name.startswith("config."):
+            fields.append(name)
+        i += 1
+    return spec, fields
+
+
+def load_config_file(spec: str) -> ConfigDict:
+    """``get_config()`` of the config file ``spec`` (``path[:argument]``, as config_flags reads
+    it); ``UsageError`` naming the file (and line) when it cannot."""
+    path, _, arg = spec.partition(":")
+    flag = f"--config={spec}"
+    if not path:
+        raise UsageError(f"{flag}: no config file given")
+    if not os.path.isfile(path):
+        where = "" if os.path.isabs(path) else f" (relative to {os.getcwd()})"
+        what = "is a folder, not a config file" if os.path.isdir(path) else "no such file"
+        raise UsageError(f"{flag}: {what}{where}")
+    try:
+        loader = importlib.machinery.SourceFileLoader("_train_config_check", path)
+        module = importlib.util.module_from_spec(importlib.util.spec_from_loader(loader.name,
+                                                                                 loader))
+        loader.exec_module(module)
+        if not callable(getattr(module, "get_config", None)):
+            raise UsageError(f"{path}: no get_config() function (a config file defines one)")
+        config = module.get_config(*([arg] if arg else []))
+    except UsageError:
+        raise
+    except SyntaxError as e:
+        raise UsageError(f"{e.filename}, line {e.lineno}: {e.msg} (the --config file)") from None
+    except Exception as e:  # the config file's own code failed: name its line
+        frames = [f for f in traceback.extract_tb(e.__traceback__)
+                  if os.path.abspath(f.filename) == os.path.abspath(path)]
+        where = f"{path}, line {frames[-1].lineno}" if frames else path
+        raise UsageError(f"{where}: {type(e).__name__}: {_first_line(e)} (the --config file)"
+                         ) from None
+    if not isinstance(config, ConfigDict):
+        raise UsageError(f"{path}: get_config() returned {type(config).__name__}, not an "
+                         "ml_collections.ConfigDict")
+    return config
+
+
+def field_problem(config: ConfigDict, name: str) -> str | None:
+    """Why the override ``--NAME`` (``config.a.b``) names no field of ``config``, or None."""
+    node, parts = config, name.split(".")[1:]
+    for k, part in enumerate(parts):
+        if "[" in part:          # an index into a sequence: config_flags checks it
+            return None
+        where = "config." + ".".join(parts[:k]) if k else "config"
+        if not isinstance(node, ConfigDict):
+            return f"--{name}: {where} is a {type(node).__name__}, not a group of fields"
+        if part not in node:
+            close = difflib.get_close_matches(part, [str(key) for key in node.keys()], n=1)
+            hint = f"; did you mean {where}.{close[0]}?" if close else ""
+            return f"--{name}: no such config field ({where} has no {part!r}{hint})"
+        node = node[part]
+    return None
+
+
+def parse_flags(argv):
+    """absl's flag parsing, with every problem turned into one line and exit status 2."""
+    help_asked = any(a in HELP_FLAGS for a in argv[1:])
+    try:
+        if not help_asked:
+            spec, fields = config_args(argv)
+            config = load_config_file(spec)
+            for name in fields:
+                if (problem := field_problem(config, name)) is not None:
+                    raise UsageError(problem)
+        try:
+            rest = flags.FLAGS(argv)
+        except SystemExit:
+            if help_asked:    # absl's help flags exit with status 1
+                sys.exit(0)
+            raise
+        except flags.Error as e:
+            raise UsageError(_first_line(e)) from None
+        except Exception as e:  # a flag value config_flags could not apply
+            raise UsageError(f"{type(e).__name__}: {_first_line(e)}") from None
+        if len(rest) > 1:
+            raise UsageError(f"unexpected argument {rest[1]!r} (train.py takes --config=FILE, "
+                             "--config.FIELD=VALUE and --workdir=DIR)")
+    except UsageError as e:
+        fail(str(e))
+    return rest
+
+
+def check_workdir(workdir: str) -> None:
+    """``UsageError`` when ``--workdir`` cannot be a training workdir, or holds a run whose
+    ``config.json`` today's code cannot read."""
+    from mtgrasp_jax.defaults import load_saved_config
+
+    flag = f"--workdir={workdir}"
+    if not workdir:
+        raise UsageError("--workdir is empty")
+    path = Path(workdir)
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"{flag}: is a file, not a folder")
+    for parent in path.absolute().parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise UsageError(f"{flag}: {parent} is a file, not a folder")
+            if not os.access(parent, os.W_OK | os.X_OK) and not path.exists():
+                raise UsageError(f"{flag}: cannot create it in {parent} (permission denied)")
+            break
+    if (path / "config.json").exists():
+        try:
+            load_saved_config(path)
+        except (OSError, ValueError) as e:
+            raise UsageError(f"{_first_line(e)} (the run in {flag}; use a new --workdir)"
+                             ) from None
 
 
 def main(argv):
-    del argv
+    del argv  # parse_flags refuses extra arguments
     logging.set_verbosity(logging.WARNING)  # orbax logs every checkpoint step at INFO
-    from mtgrasp_jax.data.sources import DataRootError
+    from mtgrasp_jax.data.sources import DataRootError, dataset_root
+    from mtgrasp_jax.data.vmrd import VMRDFormatError
+
+    config, workdir = _CONFIG.value, _WORKDIR.value
+    try:
+        check_workdir(workdir)
+        dataset_root(config)   # a VMRD root is checked; the synthetic scenes are made once
+    except (UsageError, DataRootError) as e:
+        fail(str(e))
+    except (OSError, ValueError) as e:
+        fail(f"config.data: {_first_line(e)}")
+
     from mtgrasp_jax.training.loop import NonFiniteLossError, train
 
     try:
-        train(_CONFIG.value, _WORKDIR.value)
+        train(config, workdir)
     except DataRootError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+        fail(str(e))
     except NonFiniteLossError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(3)
+        fail(str(e), status=3)
+    except VMRDFormatError as e:
+        fail(f"{e} (list every problem with `python -m mtgrasp_jax.data.vmrd check "
+             f"{config.data.root}`; --config.data.strict=False skips such images)")
+    except (OSError, ValueError) as e:
+        fail(_first_line(e))
 
 
 if __name__ == "__main__":
-    app.run(main)
+    app.run(main, flags_parser=parse_flags)

@@ -2,8 +2,6 @@
 export's command line and its public names, kept at this path; the code is the package
 ``mtgrasp_jax.onnx`` and the graphs and the steps between them are in ``docs/onnx.md``."""
 
-import sys
-
 from mtgrasp_jax.onnx import (
     FORMAT,
     IR_VERSION,
@@ -51,4 +49,6 @@ __all__ = [
 ]
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from mtgrasp_jax.export import exit_status
+
+    exit_status(main())

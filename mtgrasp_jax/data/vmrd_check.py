@@ -216,7 +216,8 @@ def main(argv=None) -> int:
     if a.cmd == "check":
         return 1 if check(a.root, classes) else 0
     try:
-        problem = picture_path_problem(a.out)
+        problem = (None if Path(a.root).is_dir() else f"{a.root}: no such dataset folder"
+                   ) or picture_path_problem(a.out)
         if problem is not None:
             raise ValueError(problem)
         show(a.root, a.id, a.out, classes, a.split, a.augment)

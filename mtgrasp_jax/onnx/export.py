@@ -6,6 +6,10 @@
 ``relation_head.onnx`` (and ``dedup_head.onnx`` with ``model.dedup``) into FOLDER, each file
 atomically, then ``metadata.json``: the graphs and the host-side steps between them are in
 ``docs/onnx.md``.
+
+Exit status 0, or 2 with one line on stderr for a bad argument (checked before the export
+starts: ``--ckpt`` must be a training workdir with a checkpoint, ``--step`` one of its steps,
+``--out`` a folder or a new path) or an unreadable workdir.
 """
 
 from __future__ import annotations
@@ -144,10 +148,16 @@ def main(argv=None) -> int:
                     help="also run onnxruntime against JAX on random inputs; the max relative "
                          "differences are printed and stored in metadata.json")
     a = ap.parse_args(argv)
-    try:
-        meta = export_workdir(a.ckpt, a.out, a.step, verify=a.verify)
-    except (FileNotFoundError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
+    from mtgrasp_jax.export import out_folder_problem, run_or_error_line, workdir_problem
+
+    problem = workdir_problem(a.ckpt, a.step) or out_folder_problem(a.out)
+    if problem is not None:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
+    meta, failure = run_or_error_line(
+        lambda: export_workdir(a.ckpt, a.out, a.step, verify=a.verify), a.ckpt)
+    if failure is not None:
+        print(f"error: {failure}", file=sys.stderr)
         return 2
     size = sum((Path(a.out) / f"{n}.onnx").stat().st_size for n in meta["models"]) / 2**20
     print(f"exported {a.ckpt} -> {a.out} ({size:.1f} MiB, {meta['export_seconds']:.1f}s, "

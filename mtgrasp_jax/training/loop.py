@@ -13,6 +13,7 @@ the step and the term; nothing is saved after it, so the last good checkpoint st
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import sys
@@ -124,16 +125,28 @@ def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
     except BaseException:
         ckpt.close()
         raise
-    save_config(config, workdir)
 
     model = build_model(config)
     t0 = _now()
     state, tx = init_state(config, model)
     it = make_train_iterator(config, records)
     if start is not None:
-        state, data_state = ckpt.restore(state)
+        failure, hook = None, sys.unraisablehook
+        try:
+            state, data_state = ckpt.restore(state)
+        except ValueError as e:
+            failure = _mismatch_message(ckpt.directory / str(start), workdir, config, e)
+            sys.unraisablehook = _ignore   # orbax's abandoned reads complain when collected
+        if failure is not None:
+            try:
+                ckpt.close()
+                gc.collect()
+            finally:
+                sys.unraisablehook = hook
+            raise ValueError(failure)
         it.set_state(data_state)
         _log(f"resumed from {ckpt.directory}/{start} (step {int(state.step)})")
+    save_config(config, workdir)   # after the restore: a refused resume keeps the run's own
     state = place_state(state, mesh)
     _log(f"model ready in {_now() - t0:.1f}s; "
          f"{sum(x.size for x in jax.tree_util.tree_leaves(state.params)) / 1e6:.2f}M params")
@@ -289,6 +302,36 @@ class _BudgetFit:
              f"{offline_s:.3f} s/step offline{online_txt}; {elapsed_s:.0f} s used, "
              f"{recompile_s:.0f} s of compiles to come")
         self.pending = False
+
+
+def _ignore(unraisable) -> None:
+    pass
+
+
+def _mismatch_message(path, workdir, config, error) -> str:
+    """One sentence for a checkpoint that does not fit ``config``'s network: the model fields
+    that differ from the workdir's ``config.json`` (when it reads), and orbax's first sentence."""
+    from mtgrasp_jax.training.checkpoint import load_config
+
+    def flat(tree, prefix="model."):
+        out = {}
+        for k, v in tree.items():
+            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {prefix + k: v})
+        return out
+
+    try:
+        saved = flat(load_config(workdir).model.to_dict())
+    except (OSError, ValueError):
+        saved = {}
+    given = flat(config.model.to_dict())
+    ignored = {"model.backbone_weights", "model.relation.online_after_steps"}  # not the network
+    diffs = [f"{k} is {saved[k]!r} there, {given[k]!r} here" for k in sorted(given)
+             if k in saved and saved[k] != given[k] and k not in ignored]
+    detail = "; ".join(diffs[:3]) + ("; ..." if len(diffs) > 3 else "") if diffs else (
+        str(error).split(". ")[0].strip())
+    return (f"{path}: the checkpoint does not fit this config's network ({detail}); resume it "
+            f"with the config it was trained with ({Path(workdir) / 'config.json'}) or use a "
+            "new --workdir")
 
 
 def _lr(config, step: int) -> float:

@@ -5,14 +5,19 @@ CLI::
     python -m mtgrasp_jax.weights convert SRC --arch resnet101 --style caffe --out backbone.npz
     python -m mtgrasp_jax.weights info backbone.npz
 
-Exit status 0, or 1 with every problem on stderr.
+Exit status 0, or 1 with every problem on stderr: a first line naming the file, then, for a
+state dict that does not fit the arch, the keys (2 for bad arguments, argparse's usage line).
+``--out`` is checked before the source is read.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import zipfile
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -33,6 +38,25 @@ def _count(converted: Mapping[str, Tree]) -> str:
     return ", ".join(parts)
 
 
+def out_file_problem(out) -> str | None:
+    """Why ``--out`` cannot take the converted ``.npz`` (one line), or None."""
+    p = Path(out)
+    if p.is_dir():
+        return f"--out {out}: is a folder, not a file"
+    for parent in p.absolute().parents:
+        if parent.exists():
+            if not parent.is_dir():
+                return f"--out {out}: {parent} is a file, not a folder"
+            break
+    return None
+
+
+def _read_error(path, e: Exception) -> str:
+    """One line for a file that numpy or torch could not read."""
+    text = (str(e).strip().splitlines() or [type(e).__name__])[0]
+    return text if os.fspath(path) in text else f"{path}: not a readable weights file ({text})"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m mtgrasp_jax.weights", description=DESCRIPTION)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -50,6 +74,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     i = sub.add_parser("info", help="print the metadata and sizes of a converted file")
     i.add_argument("path")
     args = ap.parse_args(argv)
+    src = args.src if args.cmd == "convert" else args.path
+    problem = f"{src}: is a folder, not a weights file" if Path(src).is_dir() else None
+    if problem is None and args.cmd == "convert":
+        problem = out_file_problem(args.out)
+    if problem is not None:
+        print(f"error: {problem}", file=sys.stderr)
+        return 1
     try:
         if args.cmd == "convert":
             sd = read_state_dict(args.src)
@@ -62,5 +93,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(_count(conv))
     except WeightsError as e:
         print(f"error: {e}", file=sys.stderr)
+        return 1
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as e:
+        print(f"error: {_read_error(src, e)}", file=sys.stderr)
         return 1
     return 0
