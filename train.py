@@ -189,7 +189,7 @@ def main(argv):
     except (UsageError, DataRootError) as e:
         fail(str(e))
     except (OSError, ValueError) as e:
-        fail(f"config.data: {_first_line(e)}")
+        fail(_first_line(e))
 
     from mtgrasp_jax.training.loop import NonFiniteLossError, train
 

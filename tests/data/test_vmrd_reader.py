@@ -385,3 +385,22 @@ def test_check_reports_one_sided_relations(vmrd_tree, capsys):
     xml.write_text(XML_A.replace("<father/>", "<father><num>7</num></father>"))
     assert vmrd_check.main(["check", str(vmrd_tree)]) == 0
     assert "one-sided relations: 0 pairs in 0 files\n" in capsys.readouterr().out
+
+
+def test_show_refuses_bad_arguments_in_one_line(vmrd_tree, tmp_path, capsys):
+    (tmp_path / "a_file").write_text("")
+    cases = [
+        ([str(tmp_path / "none"), "--id", "a", "--out", str(tmp_path / "x.png")],
+         f"error: {tmp_path / 'none'}: no such dataset folder"),
+        ([str(vmrd_tree), "--id", "a", "--out", str(tmp_path / "x.xyz")],
+         f"error: --out {tmp_path / 'x.xyz'}: no image format for '.xyz' (use .png or .jpg)"),
+        ([str(vmrd_tree), "--id", "a", "--out", str(tmp_path / "a_file" / "x.png")],
+         f"error: --out {tmp_path / 'a_file' / 'x.png'}: {tmp_path / 'a_file'} is not a folder"),
+        ([str(vmrd_tree), "--id", "zz", "--out", str(tmp_path / "x.png")],
+         f"error: {vmrd_tree / 'Annotations' / 'zz.xml'}: missing file"),
+    ]
+    for args, message in cases:
+        assert vmrd_check.main(["show", *args]) == 1
+        err = capsys.readouterr().err
+        assert err.startswith(message) and err.count("\n") == 1, err
+    assert not (tmp_path / "x.png").exists()
