@@ -175,8 +175,8 @@ def test_split_listing_an_id_twice(tmp_path, capsys):
     for mode in ("ours", "authors"):
         assert_rejected(capsys, tmp_path, ["--predictions", path, "--data-root", root,
                                            "--protocol", mode],
-                        f"{root / 'ImageSets' / 'Main' / 'test.txt'}: image 000001 is listed 2 "
-                        "times (lines 1, 3)")
+                        f"{root / 'ImageSets' / 'Main' / 'test.txt'}:3: id '000001' listed "
+                        "twice (first on line 1)")
 
 
 @pytest.mark.parametrize("text, message", [
