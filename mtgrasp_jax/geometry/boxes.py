@@ -129,3 +129,84 @@ def box_coverage_grid(boxes, frames, grid: int, xp=np):
     mx = axis(boxes[..., 0], boxes[..., 2], frames[..., 0], frames[..., 2])
     my = axis(boxes[..., 1], boxes[..., 3], frames[..., 1], frames[..., 3])
     return my[..., :, None] * mx[..., None, :]
+
+
+# --- py-faster-rcnn's inclusive "+1" arithmetic (the authors' network) -----------------------
+#
+# py-faster-rcnn (and the authors' code built on it) treats x1..x2 as inclusive pixel indices:
+# width ``x2 - x1 + 1``, clipping to the last pixel ``W - 1``. The functions below reproduce that
+# arithmetic, operation for operation, for a network that must compute exactly what theirs does;
+# the rest of the project keeps the continuous convention above.
+
+
+def area_plus_one(boxes, xp=np):
+    """boxes: (..., 4) -> (...,) ``(x2 - x1 + 1) * (y2 - y1 + 1)``, each side floored at 0."""
+    w = xp.maximum(boxes[..., 2] - boxes[..., 0] + 1.0, 0.0)
+    h = xp.maximum(boxes[..., 3] - boxes[..., 1] + 1.0, 0.0)
+    return w * h
+
+
+def pairwise_iou_plus_one(boxes_a, boxes_b, valid_a=None, valid_b=None, xp=np):
+    """IoU with "+1" sizes, as the authors' NMS kernel (``nms_cuda_kernel.cu`` devIoU).
+
+    ``inter = max(min(x2) - max(x1) + 1, 0) * max(min(y2) - max(y1) + 1, 0)``,
+    ``iou = inter / (area_a + area_b - inter)`` with :func:`area_plus_one` areas. For boxes with
+    ``x2 >= x1 - 1`` and ``y2 >= y1 - 1`` (all the kernel ever sees) this is devIoU exactly; the
+    kernel does not floor the areas at 0.
+
+    Args / returns as :func:`pairwise_iou`: (..., N, 4), (..., M, 4), optional valid masks
+    -> (..., N, M); 0 where the union is not positive and for pairs with an invalid box.
+    """
+    a = boxes_a[..., :, None, :]
+    b = boxes_b[..., None, :, :]
+    iw = xp.maximum(xp.minimum(a[..., 2], b[..., 2]) - xp.maximum(a[..., 0], b[..., 0]) + 1.0,
+                    0.0)
+    ih = xp.maximum(xp.minimum(a[..., 3], b[..., 3]) - xp.maximum(a[..., 1], b[..., 1]) + 1.0,
+                    0.0)
+    inter = iw * ih
+    union = (area_plus_one(boxes_a, xp)[..., :, None] + area_plus_one(boxes_b, xp)[..., None, :]
+             - inter)
+    iou = xp.where(union > 0, inter / xp.where(union > 0, union, 1.0), 0.0)
+    if valid_a is not None:
+        iou = xp.where(valid_a[..., :, None], iou, 0.0)
+    if valid_b is not None:
+        iou = xp.where(valid_b[..., None, :], iou, 0.0)
+    return iou
+
+
+def decode_plus_one(deltas, anchors, stds=(1.0, 1.0, 1.0, 1.0), xp=np):
+    """py-faster-rcnn's ``bbox_transform_inv`` (the authors' ``rpn/bbox_transform.py``).
+
+    ``d = deltas * stds``; ``w = x2 - x1 + 1``, ``cx = x1 + 0.5 w`` (likewise h, cy);
+    ``cx' = dx w + cx``, ``w' = exp(dw) w`` (no clamp on dw, dh); output
+    ``[cx' - 0.5 w', cy' - 0.5 h', cx' + 0.5 w', cy' + 0.5 h']``. So zero deltas map
+    ``[x1, y1, x2, y2]`` to ``[x1, y1, x2 + 1, y2 + 1]``. (The authors add BBOX_NORMALIZE_MEANS,
+    all 0, after the stds: omitted.)
+
+    Args: deltas: (..., 4) (dx, dy, dw, dh); anchors: (..., 4) x1y1x2y2 (broadcastable);
+    stds: 4 floats. Returns (..., 4) x1y1x2y2.
+    """
+    d = deltas * xp.asarray(stds, dtype=deltas.dtype)
+    wa = anchors[..., 2] - anchors[..., 0] + 1.0
+    ha = anchors[..., 3] - anchors[..., 1] + 1.0
+    xa = anchors[..., 0] + 0.5 * wa
+    ya = anchors[..., 1] + 0.5 * ha
+    x = d[..., 0] * wa + xa
+    y = d[..., 1] * ha + ya
+    w = xp.exp(d[..., 2]) * wa
+    h = xp.exp(d[..., 3]) * ha
+    return xp.stack([x - 0.5 * w, y - 0.5 * h, x + 0.5 * w, y + 0.5 * h], axis=-1)
+
+
+def clip_to_image_plus_one(boxes, height, width, xp=np):
+    """Clip x1y1x2y2 boxes (..., 4) to ``[0, width - 1] x [0, height - 1]`` (the authors'
+    ``clip_boxes``: each coordinate clamped to the last pixel index).
+
+    ``height``/``width``: scalars or arrays broadcastable to ``boxes[..., 0]`` (the valid image
+    size, as :func:`clip_to_image`).
+    """
+    x1 = xp.clip(boxes[..., 0], 0.0, width - 1.0)
+    y1 = xp.clip(boxes[..., 1], 0.0, height - 1.0)
+    x2 = xp.clip(boxes[..., 2], 0.0, width - 1.0)
+    y2 = xp.clip(boxes[..., 3], 0.0, height - 1.0)
+    return xp.stack([x1, y1, x2, y2], axis=-1)

@@ -14,6 +14,8 @@ not rounded: for ``ratio = h / w``,
 so ``w * h = (base_size * scale) ** 2`` for every ratio. With the defaults (stride = base_size =
 16) the centres differ from py-faster-rcnn's by 0.5 px and the sizes by its rounding only (at
 most about 6%, for ratio 0.5, whose rounded base anchor is 23 x 12 instead of 22.6 x 11.3).
+:func:`rpn_anchors_py_faster_rcnn` gives py-faster-rcnn's anchors themselves, in its inclusive
+"+1" convention (the authors' network).
 """
 
 from __future__ import annotations
@@ -51,6 +53,58 @@ def rpn_anchors(feat_h, feat_w, stride=16, base_size=16, scales=(8, 16, 32),
     cy = (np.arange(feat_h, dtype=np.float32) + 0.5) * stride
     cx = (np.arange(feat_w, dtype=np.float32) + 0.5) * stride
     shift = np.stack(np.broadcast_arrays(cx[None, :], cy[:, None], cx[None, :], cy[:, None]),
+                     axis=-1)  # (h, w, 4)
+    out = shift[:, :, None, :] + base[None, None, :, :]
+    return out.reshape(-1, 4).astype(np.float32)
+
+
+def base_anchors_py_faster_rcnn(base_size=16, scales=(8, 16, 32),
+                                ratios=(0.33, 0.5, 1, 2, 3)) -> np.ndarray:
+    """py-faster-rcnn's ``generate_anchors`` (the authors' ``rpn/generate_anchors.py``), exactly.
+
+    The reference window ``[0, 0, base_size - 1, base_size - 1]`` (width and height ``base_size``
+    with the inclusive "+1", centre ``c = (base_size - 1) / 2``, 7.5 for 16); per ratio r
+    (height / width): ``ws = round(sqrt(base_size^2 / r))``, ``hs = round(ws * r)`` (numpy's
+    round, half to even); per scale s: ``ws * s`` x ``hs * s``; the anchor of size w x h is
+    ``[c - (w - 1) / 2, c - (h - 1) / 2, c + (w - 1) / 2, c + (h - 1) / 2]``, computed in float64
+    as the original does, returned as float32 (all values are multiples of 0.5: exact).
+
+    Returns (A, 4) float32 x1y1x2y2 in py-faster-rcnn's inclusive convention (its "+1" width
+    ``x2 - x1 + 1`` is ``ws * s``), ordered ratio-major then scale,
+    ``a = ratio_index * len(scales) + scale_index``, as :func:`base_anchors`. With the defaults
+    the "+1" sizes are (w x h) 224x72, 448x144, 896x288 (r 0.33); 184x96, 368x192, 736x384 (0.5);
+    128x128, 256x256, 512x512 (1); 88x176, 176x352, 352x704 (2); 72x216, 144x432, 288x864 (3).
+    """
+    r = np.asarray(ratios, dtype=np.float64)
+    s = np.asarray(scales, dtype=np.float64)
+    w = h = float(base_size)
+    ctr = 0.5 * (w - 1.0)
+    ws = np.round(np.sqrt(w * h / r))                  # (R,)
+    hs = np.round(ws * r)
+    ws = (ws[:, None] * s[None, :]).reshape(-1)        # (R * S,), ratio-major
+    hs = (hs[:, None] * s[None, :]).reshape(-1)
+    out = np.stack([ctr - 0.5 * (ws - 1.0), ctr - 0.5 * (hs - 1.0),
+                    ctr + 0.5 * (ws - 1.0), ctr + 0.5 * (hs - 1.0)], axis=-1)
+    return out.astype(np.float32)
+
+
+def rpn_anchors_py_faster_rcnn(feat_h, feat_w, stride=16, base_size=16, scales=(8, 16, 32),
+                               ratios=(0.33, 0.5, 1, 2, 3)) -> np.ndarray:
+    """The authors' RPN anchors of a ``(feat_h, feat_w)`` feature map (py-faster-rcnn).
+
+    :func:`base_anchors_py_faster_rcnn` shifted by ``(stride * x, stride * y)`` for cell (y, x)
+    (the authors' ``proposal_layer.py``: ``base + shifts`` of ``meshgrid(arange(W), arange(H)) *
+    feat_stride``, base_size = feat_stride = 16): with the defaults the anchor of cell (y, x) has
+    corners ``16 x + 7.5 -+ (w - 1) / 2``, ``16 y + 7.5 -+ (h - 1) / 2``.
+
+    Returns (feat_h * feat_w * A, 4) float32 x1y1x2y2 in the inclusive "+1" convention (decode
+    them with ``geometry.boxes.decode_plus_one``), ordered (y, x, a) exactly as
+    :func:`rpn_anchors` (index ``(y * feat_w + x) * A + a``).
+    """
+    base = base_anchors_py_faster_rcnn(base_size, scales, ratios).astype(np.float64)
+    sy = np.arange(feat_h, dtype=np.float64) * stride
+    sx = np.arange(feat_w, dtype=np.float64) * stride
+    shift = np.stack(np.broadcast_arrays(sx[None, :], sy[:, None], sx[None, :], sy[:, None]),
                      axis=-1)  # (h, w, 4)
     out = shift[:, :, None, :] + base[None, None, :, :]
     return out.reshape(-1, 4).astype(np.float32)

@@ -18,6 +18,11 @@ Two implementations (see ``benchmarks/ops.py`` for the timings that chose the de
 ``"greedy"`` is the default everywhere: on the shared 2-core CPU it took 7-13 ms for 6000 -> 300
 (``"matrix"``: 55-130 ms), 0.2-0.3 ms for 300 -> 100 (``"matrix"``: 0.4 ms) and 5-13 ms for
 class-wise 300 RoIs x 32 classes -> 100 (``"matrix"``: 170-350 ms on its 9300 x 9300 matrix).
+
+``plus_one=True`` (both methods, :func:`nms` and :func:`class_wise_nms`) measures IoU with
+py-faster-rcnn's inclusive "+1" sizes instead (``geometry.boxes.pairwise_iou_plus_one``, the
+authors' CUDA NMS kernel's devIoU), with the same ``> iou_threshold`` rule; the default is the
+"no +1" IoU above.
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from mtgrasp_jax.geometry.boxes import pairwise_iou
+from mtgrasp_jax.geometry.boxes import pairwise_iou, pairwise_iou_plus_one
 
 
 def _top_candidates(scores, valid, k):
@@ -36,12 +41,17 @@ def _top_candidates(scores, valid, k):
     return order, valid[order]
 
 
-def _greedy_sorted(boxes, active, iou_threshold, max_output, groups=None):
+def _iou_fn(plus_one: bool):
+    return pairwise_iou_plus_one if plus_one else pairwise_iou
+
+
+def _greedy_sorted(boxes, active, iou_threshold, max_output, groups=None, plus_one=False):
     """Greedy NMS on boxes already sorted by descending score.
 
     Args:
       boxes: (K, 4) x1y1x2y2, best first. active: (K,) bool, candidates still eligible.
       groups: optional (K,) int; boxes only suppress boxes of the same group (class-wise NMS).
+      plus_one: static bool, IoU with "+1" sizes (module docstring).
     Returns:
       (max_output,) int32 positions into the K sorted boxes (0 where padded), (max_output,) bool.
     """
@@ -55,7 +65,7 @@ def _greedy_sorted(boxes, active, iou_threshold, max_output, groups=None):
     def body(state):
         i, active, out_pos, out_valid = state
         j = jnp.argmax(active)  # first (= best) remaining box
-        iou = pairwise_iou(boxes[j][None], boxes, xp=jnp)[0]
+        iou = _iou_fn(plus_one)(boxes[j][None], boxes, xp=jnp)[0]
         suppress = iou > iou_threshold
         if groups is not None:
             suppress = suppress & (groups == groups[j])
@@ -68,10 +78,10 @@ def _greedy_sorted(boxes, active, iou_threshold, max_output, groups=None):
     return out_pos, out_valid
 
 
-def _matrix_sorted(boxes, active, iou_threshold, max_output, groups=None):
+def _matrix_sorted(boxes, active, iou_threshold, max_output, groups=None, plus_one=False):
     """Same contract as :func:`_greedy_sorted`, via the full IoU matrix and a keep mask."""
     k = boxes.shape[0]
-    overlap = pairwise_iou(boxes, boxes, xp=jnp) > iou_threshold
+    overlap = _iou_fn(plus_one)(boxes, boxes, xp=jnp) > iou_threshold
     if groups is not None:
         overlap = overlap & (groups[:, None] == groups[None, :])
     positions = jnp.arange(k)
@@ -94,7 +104,7 @@ _IMPLS = {"greedy": _greedy_sorted, "matrix": _matrix_sorted}
 
 
 def nms(boxes, scores, iou_threshold, max_output, valid=None, pre_nms_top_k=None,
-        method="greedy"):
+        method="greedy", plus_one=False):
     """Greedy NMS with a fixed-size, padded output.
 
     Args:
@@ -107,6 +117,8 @@ def nms(boxes, scores, iou_threshold, max_output, valid=None, pre_nms_top_k=None
       pre_nms_top_k: optional static int; only the ``pre_nms_top_k`` best valid boxes enter NMS
         (e.g. 6000 of the RPN's anchors). ``None``: all N.
       method: ``"greedy"`` or ``"matrix"`` (same results; see the module docstring).
+      plus_one: static bool; ``True``: IoU with py-faster-rcnn's "+1" sizes (the authors' NMS),
+        ``False`` (default): IoU without "+1".
     Returns:
       keep_idx: (max_output,) int32 indices into the N input boxes, descending score; 0 in
         padding slots.
@@ -117,13 +129,14 @@ def nms(boxes, scores, iou_threshold, max_output, valid=None, pre_nms_top_k=None
         valid = jnp.ones((n,), bool)
     k = n if pre_nms_top_k is None else min(pre_nms_top_k, n)
     order, cand_valid = _top_candidates(scores, valid, k)
-    pos, keep_valid = _IMPLS[method](boxes[order], cand_valid, iou_threshold, max_output)
+    pos, keep_valid = _IMPLS[method](boxes[order], cand_valid, iou_threshold, max_output,
+                                     plus_one=plus_one)
     keep_idx = jnp.where(keep_valid, order[pos], 0).astype(jnp.int32)
     return keep_idx, keep_valid
 
 
 def class_wise_nms(boxes, scores, iou_threshold, max_output, score_threshold, valid=None,
-                   pre_nms_top_k=None, method="greedy"):
+                   pre_nms_top_k=None, method="greedy", plus_one=False):
     """Per-class NMS for detector post-processing; the ``max_output`` best over all classes.
 
     Candidates are the (row n, class c) pairs with ``c >= 1`` (class 0 is background and never
@@ -142,6 +155,7 @@ def class_wise_nms(boxes, scores, iou_threshold, max_output, score_threshold, va
       pre_nms_top_k: optional static int, only the best ``pre_nms_top_k`` candidates over all
         classes enter NMS; ``None``: all ``N * (C - 1)``.
       method: ``"greedy"`` or ``"matrix"``.
+      plus_one: static bool, IoU with "+1" sizes (as :func:`nms`).
     Returns:
       keep_idx: (max_output,) int32 row index into N (0 in padding slots).
       keep_class: (max_output,) int32 class in ``[1, C)`` (0 in padding slots).
@@ -160,7 +174,7 @@ def class_wise_nms(boxes, scores, iou_threshold, max_output, score_threshold, va
     order, cand_valid = _top_candidates(flat_scores, flat_valid, k)
     cand_class = flat_class[order]
     pos, keep_valid = _IMPLS[method](flat_boxes[order], cand_valid, iou_threshold, max_output,
-                                     groups=cand_class)
+                                     groups=cand_class, plus_one=plus_one)
     flat_idx = order[pos]
     keep_idx = jnp.where(keep_valid, flat_idx // (c - 1), 0).astype(jnp.int32)
     keep_class = jnp.where(keep_valid, cand_class[pos], 0).astype(jnp.int32)
