@@ -21,6 +21,7 @@ def get_config():
     d.num_workers = 0
 
     m = c.model
+    m.box_convention = "continuous"   # 0-based continuous pixels (the paper configs: the authors')
     b = m.backbone
     b.depth = "tiny"
     b.style = "torchvision"
@@ -64,6 +65,7 @@ def get_config():
     m.relation.max_objects = 5
     m.relation.hidden = (256, 256)
     m.relation.head = "mlp"
+    m.relation.pool_mode = "roi"      # the object pooling (RoIAlign)
     m.relation.mlp_dims = (512,)
     m.relation.box_masks = True
     m.relation.pixel_size = 24       # the overlap-comparison branch (reasoning/pair_cues.py)

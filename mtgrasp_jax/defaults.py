@@ -45,6 +45,9 @@ def paper_config() -> ml_collections.ConfigDict:
 
     c.model = m = ml_collections.ConfigDict()
     m.dtype = "float32"
+    m.box_convention = "py_faster_rcnn"  # the authors' box arithmetic (rounded anchors, "+1"
+                                    # widths, clip to the last pixel); "continuous": 0-based
+                                    # continuous pixels (model/network.py)
     m.backbone_weights = ""         # a file from `python -m mtgrasp_jax.weights convert`
     m.backbone = b = ml_collections.ConfigDict()
     b.depth = "101"             # "101", "50", "18" or "tiny"
@@ -104,6 +107,8 @@ def paper_config() -> ml_collections.ConfigDict:
     rel.max_objects = 10            # relation slots (pairs: D(D-1)); VMRD has <= 5 objects
     rel.hidden = (2048, 2048)
     rel.head = "conv5"              # o1 / o2 / union features: "conv5" (paper OP2L) or "mlp"
+    rel.pool_mode = "pool"          # "pool": the authors' caffe RoIPool (ops/roi_pool.py);
+                                    # "roi": the object pooling (roi.pool_mode)
     rel.mlp_dims = (512,)           # widths of each "mlp" branch
     # The synthetic default's pair cues (reasoning/pair_cues.py; not in the paper):
     rel.box_masks = False           # tell the "mlp" union branch where o1 and o2 lie
@@ -190,6 +195,8 @@ REMOVED_OPTIONS: dict[str, object] = {
 # they existed (a saved config lacking one was trained that way); every other missing field
 # takes today's default.
 ADDED_FIELDS: dict[str, object] = {
+    "model.box_convention": "continuous",
+    "model.relation.pool_mode": "roi",
     "model.backbone.stem_pool": "pytorch",
     "model.backbone.conv5_stride": 1,
     "model.roi.pool_mode": "align",

@@ -42,7 +42,9 @@ def test_cli_exports_a_trained_workdir(tiny_workdir, tiny_root, tmp_path, capsys
                                  "refine_boxes", "relation_directions"}
     assert meta["test"]["relation_directions"] == "averaged"
     assert meta["grasp"]["decode"] == "trained"
-    assert set(meta["relation"]) == {"max_objects", "score_threshold", "head", "box_masks",
+    assert meta["box_convention"] == "continuous" and meta["relation"]["pool_mode"] == "roi"
+    assert set(meta["relation"]) == {"max_objects", "score_threshold", "pool_mode", "head",
+                                     "box_masks",
                                      "region_stats", "pixel_size", "pixel_widths",
                                      "pixel_embed", "pixel_dims", "pixel_roi_align"}
     # the synthetic config's heads and test options, as the workdir's config has them

@@ -174,6 +174,24 @@ def pairwise_iou_plus_one(boxes_a, boxes_b, valid_a=None, valid_b=None, xp=np):
     return iou
 
 
+def encode_plus_one(boxes, anchors, stds=(1.0, 1.0, 1.0, 1.0), xp=np):
+    """py-faster-rcnn's ``bbox_transform`` (the authors' training targets), the inverse of
+    :func:`decode_plus_one`: sizes ``x2 - x1 + 1``, centres ``x1 + 0.5 w``; ``dx = (x - xa) /
+    wa``, ``dw = log(w / wa)``, then divided by ``stds``. Sizes are floored at 1e-6 so that
+    padded slots give finite (ignored) targets.
+
+    Args: boxes, anchors: (..., 4) x1y1x2y2 (broadcastable). Returns (..., 4) deltas.
+    """
+    w = xp.maximum(boxes[..., 2] - boxes[..., 0] + 1.0, 1e-6)
+    h = xp.maximum(boxes[..., 3] - boxes[..., 1] + 1.0, 1e-6)
+    wa = xp.maximum(anchors[..., 2] - anchors[..., 0] + 1.0, 1e-6)
+    ha = xp.maximum(anchors[..., 3] - anchors[..., 1] + 1.0, 1e-6)
+    x, y = boxes[..., 0] + 0.5 * w, boxes[..., 1] + 0.5 * h
+    xa, ya = anchors[..., 0] + 0.5 * wa, anchors[..., 1] + 0.5 * ha
+    d = xp.stack([(x - xa) / wa, (y - ya) / ha, xp.log(w / wa), xp.log(h / ha)], axis=-1)
+    return d / xp.asarray(stds, dtype=d.dtype)
+
+
 def decode_plus_one(deltas, anchors, stds=(1.0, 1.0, 1.0, 1.0), xp=np):
     """py-faster-rcnn's ``bbox_transform_inv`` (the authors' ``rpn/bbox_transform.py``).
 

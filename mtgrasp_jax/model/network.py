@@ -44,9 +44,10 @@ from mtgrasp_jax.model.resnet import (
     out_channels,
 )
 from mtgrasp_jax.model.roi_mlp import RoIMLP
-from mtgrasp_jax.ops.anchors import rpn_anchors
+from mtgrasp_jax.ops.anchors import rpn_anchors, rpn_anchors_py_faster_rcnn
 from mtgrasp_jax.ops.roi_align import roi_align_per_image
 from mtgrasp_jax.ops.roi_align_avg import roi_align_avg_per_image
+from mtgrasp_jax.ops.roi_pool import roi_pool_per_image
 from mtgrasp_jax.perception import dedup, detection, grasp, rpn
 from mtgrasp_jax.reasoning import pair_cues, relation
 from mtgrasp_jax.reasoning.relation import ordered_pairs, pairs_to_matrix
@@ -54,6 +55,11 @@ from mtgrasp_jax.reasoning.relation import ordered_pairs, pairs_to_matrix
 ROI_HEADS = ("conv5", "mlp")
 POOL_MODES = ("align", "align_avg")   # torchvision RoIAlign; the authors' RoIAlignAvg
 STEM_POOLS = ("pytorch", "caffe")     # model/resnet.max_pool_3x3_s2
+# Box arithmetic: "continuous" (0-based continuous pixels, docs/conventions.md) or
+# "py_faster_rcnn" (the authors': their rounded anchors, "+1" widths in the RPN and detection
+# targets, decoding, clipping to the last pixel and NMS IoU).
+BOX_CONVENTIONS = ("continuous", "py_faster_rcnn")
+RELATION_POOL_MODES = ("roi", "pool")   # the object pooling (roi.pool_mode); caffe RoIPool
 # How predict reads a pair's two directions: "averaged" (each pair with the mirror of its
 # reverse, labels.combine_directions) or "class_major" (the authors' test code: only the
 # direction (i, j) with i first in class-major order, class index then score).
@@ -72,6 +78,12 @@ def check_model_config(model_cfg) -> None:
     if model_cfg.roi.pool_mode not in POOL_MODES:
         raise ValueError(f"model.roi.pool_mode must be one of {POOL_MODES}, got "
                          f"{model_cfg.roi.pool_mode!r}")
+    if model_cfg.box_convention not in BOX_CONVENTIONS:
+        raise ValueError(f"model.box_convention must be one of {BOX_CONVENTIONS}, got "
+                         f"{model_cfg.box_convention!r}")
+    if model_cfg.relation.pool_mode not in RELATION_POOL_MODES:
+        raise ValueError(f"model.relation.pool_mode must be one of {RELATION_POOL_MODES}, got "
+                         f"{model_cfg.relation.pool_mode!r}")
     if model_cfg.test.relation_directions not in RELATION_DIRECTIONS:
         raise ValueError(f"model.test.relation_directions must be one of {RELATION_DIRECTIONS}, "
                          f"got {model_cfg.test.relation_directions!r}")
@@ -176,8 +188,14 @@ class MultiTaskNet(nn.Module):
         """(h*w*A, 4) RPN anchors of the canvas (a NumPy constant)."""
         h, w = (feature_size(n, self.cfg.backbone.stem_pool) for n in self.canvas)
         r = self.cfg.rpn
-        return rpn_anchors(h, w, stride=FEATURE_STRIDE, base_size=r.base_size,
-                           scales=tuple(r.scales), ratios=tuple(r.ratios))
+        make = rpn_anchors_py_faster_rcnn if self.plus_one else rpn_anchors
+        return make(h, w, stride=FEATURE_STRIDE, base_size=r.base_size, scales=tuple(r.scales),
+                    ratios=tuple(r.ratios))
+
+    @property
+    def plus_one(self) -> bool:
+        """Whether the box arithmetic is py-faster-rcnn's (``model.box_convention``)."""
+        return self.cfg.box_convention == "py_faster_rcnn"
 
     def extract(self, images):
         """(B, Hc, Wc, 3) RGB 0..255 -> C4 features (B, Hc/16, Wc/16, C4)."""
@@ -204,7 +222,18 @@ class MultiTaskNet(nn.Module):
         """Proposals per image (``perception.rpn.propose``): (B, post_nms, 4), (B, post_nms)."""
         r = self.cfg.rpn
         return rpn.propose(rpn_logits, rpn_deltas, self.anchors(), image_size, pre_nms,
-                           post_nms, r.nms_iou, r.min_size)
+                           post_nms, r.nms_iou, r.min_size, plus_one=self.plus_one)
+
+    def pool_pairs(self, features, boxes):
+        """The relation branches' pooling of boxes (B, N, 4) -> (B * N, g, g, C): the object
+        pooling (``relation.pool_mode = "roi"``) or the authors' caffe RoIPool ("pool",
+        ``ops/roi_pool.py``)."""
+        if self.cfg.relation.pool_mode != "pool":
+            return self.pool(features, boxes)
+        b, n = boxes.shape[:2]
+        pooled = roi_pool_per_image(features, boxes, output_size=self.cfg.roi.pool_size,
+                                    spatial_scale=1.0 / FEATURE_STRIDE)
+        return pooled.reshape((b * n,) + pooled.shape[2:])
 
     def roi_vectors(self, branch: str, pooled):
         """Pooled RoIs (R, g, g, C4) -> feature vectors (R, F) of one branch ("obj", "rel_o1",
@@ -247,9 +276,9 @@ class MultiTaskNet(nn.Module):
         pools the boxes and the pairs' union boxes and runs :meth:`relation_logits`
         -> (B, P, 3). first / second: static (P,) int arrays."""
         rel = self.cfg.relation
-        pooled = self.pool(features, boxes)
+        pooled = self.pool_pairs(features, boxes)
         union = box_ops.union_box(boxes[:, first], boxes[:, second], xp=jnp)
-        pooled_u = self.pool(features, union)
+        pooled_u = self.pool_pairs(features, union)
         masks = pixels = None
         if rel.region_stats or rel.box_masks:
             masks = pair_cues.union_masks(boxes[:, first], boxes[:, second], union,
@@ -317,9 +346,10 @@ class MultiTaskNet(nn.Module):
         """Class-wise NMS of the RoIs' class-specific boxes (canvas pixels): boxes (B, D, 4),
         classes, scores, valid (B, D), by score, and keep_idx (B, D), the RoI of each."""
         probs = jax.nn.softmax(cls_logits, axis=-1)
-        boxes = detection.class_boxes(rois, box_deltas, image_size, self.cfg.roi.box_stds)
+        boxes = detection.class_boxes(rois, box_deltas, image_size, self.cfg.roi.box_stds,
+                                      plus_one=self.plus_one)
         return detection.nms_detections(boxes, probs, roi_valid, self.cfg.test.nms_iou,
-                                        max_output, score_threshold)
+                                        max_output, score_threshold, plus_one=self.plus_one)
 
     def test_detections(self, feats, props, prop_valid, image_size, max_output,
                         score_threshold):
@@ -336,7 +366,8 @@ class MultiTaskNet(nn.Module):
 
         def one_pass(rois):
             pooled, logits, deltas = self.object_outputs(feats, rois)
-            boxes = detection.class_boxes(rois, deltas, image_size, c.roi.box_stds)
+            boxes = detection.class_boxes(rois, deltas, image_size, c.roi.box_stds,
+                                          plus_one=self.plus_one)
             return jax.nn.softmax(logits, axis=-1), boxes, pooled
 
         probs, boxes, pooled = one_pass(props)
@@ -346,7 +377,7 @@ class MultiTaskNet(nn.Module):
             probs2, boxes, pooled = one_pass(props)
             probs = 0.5 * (probs + probs2)
         det = detection.nms_detections(boxes, probs, prop_valid, c.test.nms_iou, max_output,
-                                       score_threshold)
+                                       score_threshold, plus_one=self.plus_one)
         return (*det, props, pooled)
 
     # ------------------------------------------------------------------ inference
@@ -431,14 +462,15 @@ class MultiTaskNet(nn.Module):
             batch["image_size"], positive_iou=c.rpn.positive_iou,
             negative_iou=c.rpn.negative_iou, num_samples=c.rpn.batch_per_image,
             positive_fraction=c.rpn.fg_fraction, allowed_border=float(c.rpn.allowed_border),
-            positive_top_k=int(c.rpn.positive_top_k), top_k_min_iou=c.rpn.top_k_min_iou)
+            positive_top_k=int(c.rpn.positive_top_k), top_k_min_iou=c.rpn.top_k_min_iou,
+            plus_one=self.plus_one)
         props, prop_valid = self.propose(rpn_logits, rpn_deltas, batch["image_size"],
                                          c.rpn.pre_nms_train, c.rpn.post_nms_train)
         roi_t = detection.roi_targets(
             k_roi, props, prop_valid, batch["boxes"], batch["classes"], batch["object_valid"],
             num_samples=c.roi.batch_per_image, fg_fraction=c.roi.fg_fraction,
             fg_iou=c.roi.fg_iou, bg_iou_hi=c.roi.bg_iou_hi, bg_iou_lo=c.roi.bg_iou_lo,
-            stds=tuple(c.roi.box_stds))
+            stds=tuple(c.roi.box_stds), plus_one=self.plus_one)
         rois = roi_t["rois"]
         pooled, cls_logits, box_deltas = self.object_outputs(feats, rois)
 

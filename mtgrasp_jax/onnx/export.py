@@ -55,6 +55,7 @@ def metadata(config, model, protos: dict, class_names) -> dict:
                  "by scale = min(short_side / min(h, w), max_size / max(h, w), Hc / h, Wc / w) "
                  "and placed top-left in a zero canvas",
         "backbone": {"depth": str(bb.depth), "style": bb.style, "norm": bb.norm},
+        "box_convention": c.box_convention,
         "feature_stride": FEATURE_STRIDE,
         "rpn": {"base_size": c.rpn.base_size, "scales": list(c.rpn.scales),
                 "ratios": list(c.rpn.ratios), "num_anchors": len(c.rpn.scales) * len(c.rpn.ratios),
@@ -71,6 +72,7 @@ def metadata(config, model, protos: dict, class_names) -> dict:
         "grasp": {"k": c.grasp.k, "anchor_size": c.grasp.anchor_size, "std": c.grasp.std,
                   "top_n": c.grasp.top_n, "decode": c.grasp.decode},
         "relation": {"max_objects": rel.max_objects, "score_threshold": rel.score_threshold,
+                     "pool_mode": rel.pool_mode,
                      "head": rel.head, "box_masks": bool(rel.box_masks),
                      "region_stats": bool(rel.region_stats),
                      # the pixel branch (off at 0): its input crop size s and its layers

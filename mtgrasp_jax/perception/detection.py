@@ -40,7 +40,7 @@ class ObjectHead(nn.Module):
 
 def roi_targets(key, proposals, proposal_valid, gt_boxes, gt_classes, gt_valid, num_samples=256,
                 fg_fraction=0.25, fg_iou=0.5, bg_iou_hi=0.5, bg_iou_lo=0.0,
-                stds=(0.1, 0.1, 0.2, 0.2)):
+                stds=(0.1, 0.1, 0.2, 0.2), plus_one: bool = False):
     """Sample RoIs for the detection head and assign their targets (Faster R-CNN).
 
     The valid GT boxes are appended to the proposals (as the reference), so every valid GT is a
@@ -60,6 +60,7 @@ def roi_targets(key, proposals, proposal_valid, gt_boxes, gt_classes, gt_valid, 
       ``boxes.encode(matched GT, roi, stds)``, zero except on foreground slots; matched_gt: (B, R)
       int32 GT slot; is_fg: (B, R) bool; max_iou: (B, R); source: (B, R) int32 index into the
       concatenation ``[proposals, gt_boxes]`` (P + M candidates).
+    ``plus_one``: the targets are ``boxes.encode_plus_one`` (py-faster-rcnn's).
     """
     proposals = jnp.asarray(proposals, jnp.float32)
     gt_boxes = jnp.asarray(gt_boxes, jnp.float32)
@@ -81,7 +82,8 @@ def roi_targets(key, proposals, proposal_valid, gt_boxes, gt_classes, gt_valid, 
     is_fg = is_pos & valid
     cls = gather_rows(jnp.asarray(gt_classes, jnp.int32), matched_gt)
     labels = jnp.where(is_fg, cls, 0).astype(jnp.int32)
-    box_targets = box_ops.encode(gather_rows(gt_boxes, matched_gt), rois, stds, xp=jnp)
+    encode = box_ops.encode_plus_one if plus_one else box_ops.encode
+    box_targets = encode(gather_rows(gt_boxes, matched_gt), rois, stds, xp=jnp)
     box_targets = jnp.where(is_fg[..., None], box_targets, 0.0)
     return dict(rois=rois, roi_valid=valid, labels=labels, box_targets=box_targets,
                 matched_gt=matched_gt, is_fg=is_fg, max_iou=gather_rows(max_iou, idx),
@@ -122,23 +124,29 @@ def rcnn_loss(cls_logits, box_deltas, targets, beta=1.0):
 # decoding
 
 
-def class_boxes(rois, box_deltas, image_size, stds):
+def class_boxes(rois, box_deltas, image_size, stds, plus_one: bool = False):
     """rois (B, R, 4), deltas (B, R, C, 4) -> class-specific boxes (B, R, C, 4), decoded with
-    ``stds`` (``roi.box_stds``) and clipped to each image's valid (h, w) (B, 2)."""
-    boxes = box_ops.decode(box_deltas, rois[:, :, None, :], tuple(stds), xp=jnp)
+    ``stds`` (``roi.box_stds``) and clipped to each image's valid (h, w) (B, 2); ``plus_one``:
+    py-faster-rcnn's decode and clip (``boxes.decode_plus_one``, ``clip_to_image_plus_one``)."""
     hw = image_size.astype(jnp.float32)[:, None, None, :]
+    if plus_one:
+        boxes = box_ops.decode_plus_one(box_deltas, rois[:, :, None, :], tuple(stds), xp=jnp)
+        return box_ops.clip_to_image_plus_one(boxes, hw[..., 0], hw[..., 1], xp=jnp)
+    boxes = box_ops.decode(box_deltas, rois[:, :, None, :], tuple(stds), xp=jnp)
     return box_ops.clip_to_image(boxes, hw[..., 0], hw[..., 1], xp=jnp)
 
 
-def nms_detections(boxes, probs, roi_valid, nms_iou, max_output, score_threshold):
+def nms_detections(boxes, probs, roi_valid, nms_iou, max_output, score_threshold,
+                   plus_one: bool = False):
     """Class-wise NMS of class-specific boxes (B, R, C, 4) with class probabilities (B, R, C).
 
     Returns boxes (B, D, 4), classes (B, D) int32, scores (B, D), valid (B, D) bool, sorted by
-    score, and keep_idx (B, D): the RoI each detection came from (``ops.nms.class_wise_nms``).
+    score, and keep_idx (B, D): the RoI each detection came from (``ops.nms.class_wise_nms``;
+    ``plus_one``: its "+1" IoU).
     """
     def one(b, s, v):
         idx, cls, score, keep = class_wise_nms(b, s, nms_iou, max_output, score_threshold,
-                                               valid=v)
+                                               valid=v, plus_one=plus_one)
         return b[idx, cls], cls, score, keep, idx
 
     return jax.vmap(one)(boxes, probs, roi_valid)

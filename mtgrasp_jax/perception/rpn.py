@@ -120,7 +120,7 @@ def rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou=0
 def rpn_targets(key, anchors, gt_boxes, gt_valid, image_size, positive_iou=0.7,
                 negative_iou=0.3, num_samples=256, positive_fraction=0.5,
                 stds=(1.0, 1.0, 1.0, 1.0), allowed_border=0.0, positive_top_k=0,
-                top_k_min_iou=None):
+                top_k_min_iou=None, plus_one: bool = False):
     """Sampled RPN classification labels and box regression targets.
 
     Args:
@@ -131,8 +131,8 @@ def rpn_targets(key, anchors, gt_boxes, gt_valid, image_size, positive_iou=0.7,
       ``num_samples`` (as many as available).
     Returns dict (candidates of :func:`rpn_label_candidates` plus):
       labels: (B, A) int32, 1 foreground, 0 background, -1 ignored (not sampled);
-      deltas: (B, A, 4) float32 ``boxes.encode(matched GT, anchor, stds)``; zero where
-        ``labels != 1``.
+      deltas: (B, A, 4) float32 ``boxes.encode(matched GT, anchor, stds)`` (``plus_one``:
+        ``boxes.encode_plus_one``, py-faster-rcnn's); zero where ``labels != 1``.
     """
     anchors = jnp.asarray(anchors, jnp.float32)
     gt_boxes = jnp.asarray(gt_boxes, jnp.float32)
@@ -144,7 +144,8 @@ def rpn_targets(key, anchors, gt_boxes, gt_valid, image_size, positive_iou=0.7,
         keys, cand["positive"], cand["negative"], num_samples, positive_fraction)
     labels = jnp.where(pos_sel, RPN_FG, jnp.where(neg_sel, RPN_BG, RPN_IGNORE)).astype(jnp.int32)
     matched_boxes = gather_rows(gt_boxes, cand["matched_gt"])  # (B, A, 4)
-    deltas = box_ops.encode(matched_boxes, anchors[None], stds, xp=jnp)
+    encode = box_ops.encode_plus_one if plus_one else box_ops.encode
+    deltas = encode(matched_boxes, anchors[None], stds, xp=jnp)
     deltas = jnp.where(pos_sel[..., None], deltas, 0.0)
     return dict(cand, labels=labels, deltas=deltas)
 
@@ -183,19 +184,24 @@ def rpn_loss(cls_logits, box_deltas, targets, beta=1.0 / 9.0):
 
 
 def propose(rpn_logits, rpn_deltas, anchors, image_size, pre_nms: int, post_nms: int,
-            nms_iou: float, min_size: float):
+            nms_iou: float, min_size: float, plus_one: bool = False):
     """Proposals per image, no gradient.
 
     rpn_logits (B, A), rpn_deltas (B, A, 4) of :class:`RPNHead`; anchors (A, 4); image_size
     (B, 2) valid ``(h, w)``. The deltas decode onto the anchors, the boxes are clipped to the
     image, those with a side under ``min_size`` are invalid, and NMS at ``nms_iou`` keeps up to
     ``post_nms`` of the ``pre_nms`` best by objectness. -> boxes (B, post_nms, 4) canvas
-    pixels, by score, and valid (B, post_nms) bool.
+    pixels, by score, and valid (B, post_nms) bool. ``plus_one``: py-faster-rcnn's box
+    arithmetic (``boxes.decode_plus_one``, ``clip_to_image_plus_one``, "+1" NMS IoU).
     """
     anchors = jnp.asarray(anchors)
-    boxes = box_ops.decode(jax.lax.stop_gradient(rpn_deltas), anchors, xp=jnp)
     hw = image_size.astype(jnp.float32)
-    boxes = box_ops.clip_to_image(boxes, hw[:, 0:1], hw[:, 1:2], xp=jnp)
+    if plus_one:
+        boxes = box_ops.decode_plus_one(jax.lax.stop_gradient(rpn_deltas), anchors, xp=jnp)
+        boxes = box_ops.clip_to_image_plus_one(boxes, hw[:, 0:1], hw[:, 1:2], xp=jnp)
+    else:
+        boxes = box_ops.decode(jax.lax.stop_gradient(rpn_deltas), anchors, xp=jnp)
+        boxes = box_ops.clip_to_image(boxes, hw[:, 0:1], hw[:, 1:2], xp=jnp)
     wh = boxes[..., 2:] - boxes[..., :2]
     valid = jnp.all(wh >= min_size, axis=-1)
     scores = jax.lax.stop_gradient(rpn_logits)
@@ -203,7 +209,7 @@ def propose(rpn_logits, rpn_deltas, anchors, image_size, pre_nms: int, post_nms:
     post = min(post_nms, pre)
 
     def one(b, s, v):
-        idx, keep = nms(b, s, nms_iou, post, valid=v, pre_nms_top_k=pre)
+        idx, keep = nms(b, s, nms_iou, post, valid=v, pre_nms_top_k=pre, plus_one=plus_one)
         return b[idx], keep
 
     props, keep = jax.vmap(one)(boxes, scores, valid)

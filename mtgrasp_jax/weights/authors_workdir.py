@@ -31,8 +31,10 @@ DEFAULT_CONFIG = "configs/vmrd.py"
 IMPORT_FORMAT = "mtgrasp_jax.authors_import/1"
 
 # Config values that do not change the variables' shapes but make the network compute another
-# function than the authors' with their weights (network_facts.md; differences.md).
+# function than the authors' with their weights (docs/architecture.md).
 AUTHORS_VALUES = {
+    "model.box_convention": "py_faster_rcnn",
+    "model.relation.pool_mode": "pool",
     "model.backbone.stem_pool": "caffe",
     "model.backbone.conv5_stride": 2,
     "model.roi.pool_mode": "align_avg",
