@@ -34,7 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from mtgrasp_jax.geometry import boxes as box_ops
-from mtgrasp_jax.labels import MIRROR_INDEX, class_list_by_name, combine_directions
+from mtgrasp_jax.labels import class_list_by_name, combine_directions
+from mtgrasp_jax.model.options import check_model_config
 from mtgrasp_jax.model.resnet import (
     FEATURE_STRIDE,
     ResNetC4,
@@ -50,53 +51,7 @@ from mtgrasp_jax.ops.roi_align_avg import roi_align_avg_per_image
 from mtgrasp_jax.ops.roi_pool import roi_pool_per_image
 from mtgrasp_jax.perception import dedup, detection, grasp, rpn
 from mtgrasp_jax.reasoning import pair_cues, relation
-from mtgrasp_jax.reasoning.relation import ordered_pairs, pairs_to_matrix
-
-ROI_HEADS = ("conv5", "mlp")
-POOL_MODES = ("align", "align_avg")   # torchvision RoIAlign; the authors' RoIAlignAvg
-STEM_POOLS = ("pytorch", "caffe")     # model/resnet.max_pool_3x3_s2
-# Box arithmetic: "continuous" (0-based continuous pixels, docs/conventions.md) or
-# "py_faster_rcnn" (the authors': their rounded anchors, "+1" widths in the RPN and detection
-# targets, decoding, clipping to the last pixel and NMS IoU).
-BOX_CONVENTIONS = ("continuous", "py_faster_rcnn")
-RELATION_POOL_MODES = ("roi", "pool")   # the object pooling (roi.pool_mode); caffe RoIPool
-# How predict reads a pair's two directions: "averaged" (each pair with the mirror of its
-# reverse, labels.combine_directions) or "class_major" (the authors' test code: only the
-# direction (i, j) with i first in class-major order, class index then score).
-RELATION_DIRECTIONS = ("averaged", "class_major")
-
-
-def check_model_config(model_cfg) -> None:
-    """ValueError for a ``model`` config section the network cannot build: an unknown
-    ``roi.head`` / ``relation.head`` / ``roi.pool_mode`` / ``backbone.stem_pool``, or
-    ``relation.box_masks`` without the "mlp" relation head (the masks join the union branch as
-    two extra channels of its flattened input)."""
-    for section in ("roi", "relation"):
-        kind = model_cfg[section].head
-        if kind not in ROI_HEADS:
-            raise ValueError(f"model.{section}.head must be one of {ROI_HEADS}, got {kind!r}")
-    if model_cfg.roi.pool_mode not in POOL_MODES:
-        raise ValueError(f"model.roi.pool_mode must be one of {POOL_MODES}, got "
-                         f"{model_cfg.roi.pool_mode!r}")
-    if model_cfg.box_convention not in BOX_CONVENTIONS:
-        raise ValueError(f"model.box_convention must be one of {BOX_CONVENTIONS}, got "
-                         f"{model_cfg.box_convention!r}")
-    if model_cfg.relation.pool_mode not in RELATION_POOL_MODES:
-        raise ValueError(f"model.relation.pool_mode must be one of {RELATION_POOL_MODES}, got "
-                         f"{model_cfg.relation.pool_mode!r}")
-    if model_cfg.test.relation_directions not in RELATION_DIRECTIONS:
-        raise ValueError(f"model.test.relation_directions must be one of {RELATION_DIRECTIONS}, "
-                         f"got {model_cfg.test.relation_directions!r}")
-    if model_cfg.grasp.decode not in grasp.DECODES:
-        raise ValueError(f"model.grasp.decode must be one of {grasp.DECODES}, got "
-                         f"{model_cfg.grasp.decode!r}")
-    if model_cfg.backbone.stem_pool not in STEM_POOLS:
-        raise ValueError(f"model.backbone.stem_pool must be one of {STEM_POOLS}, got "
-                         f"{model_cfg.backbone.stem_pool!r}")
-    if model_cfg.relation.box_masks and model_cfg.relation.head != "mlp":
-        raise ValueError("model.relation.box_masks needs model.relation.head = 'mlp' (the masks "
-                         "are two extra input channels of the union branch's MLP), got "
-                         f"{model_cfg.relation.head!r}")
+from mtgrasp_jax.reasoning.relation import class_major_directions, ordered_pairs, pairs_to_matrix
 
 
 def backbone_channels(backbone_cfg) -> tuple[int, int]:
@@ -114,20 +69,6 @@ def build_model(config) -> MultiTaskNet:
     return MultiTaskNet(cfg=ml_collections.FrozenConfigDict(config.model),
                         num_classes=len(class_list_by_name(config.data.classes)),
                         canvas=tuple(config.data.canvas))
-
-
-def class_major_directions(probs, classes, scores):
-    """The authors' reading of a pair: probs (B, D, D, 3) of every ordered pair (i, j) ->
-    (B, D, D, 3) where the pair keeps only the direction (i, j) with i first in class-major
-    order (class index ascending, then score descending, then slot), and (j, i) is its mirror
-    (PARENT <-> CHILD). classes, scores (B, D)."""
-    ci, cj = classes[:, :, None], classes[:, None, :]
-    si, sj = scores[:, :, None], scores[:, None, :]
-    d = classes.shape[1]
-    slot = jnp.arange(d)
-    first = (ci < cj) | ((ci == cj) & ((si > sj) | ((si == sj) & (slot[:, None] < slot[None]))))
-    mirrored = jnp.swapaxes(probs, 1, 2)[..., list(MIRROR_INDEX)]
-    return jnp.where(first[..., None], probs, mirrored)
 
 
 class MultiTaskNet(nn.Module):

@@ -158,7 +158,7 @@ def build_relation_head(model, variables):
     masks, region, s = bool(rel.box_masks), bool(rel.region_stats), int(rel.pixel_size)
     g = Graph("relation_head")
     xo, xu, cu = "pooled_objects", "pooled_unions", c4
-    if kind == "conv5":  # (network.check_model_config: no box masks with conv5 branches)
+    if kind == "conv5":  # (model.options.check_model_config: no box masks with conv5 branches)
         xo = ops.nhwc_to_nchw(g, xo, "objects_nchw")
         xu = ops.nhwc_to_nchw(g, xu, "unions_nchw")
     elif masks:  # the masks are two extra channels of the union branch (NHWC, last axis)

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mtgrasp_jax.geometry import boxes as box_ops
-from mtgrasp_jax.labels import NONE, NUM_RELATIONS
+from mtgrasp_jax.labels import MIRROR_INDEX, NONE, NUM_RELATIONS
 from mtgrasp_jax.ops.loss_terms import safe_div, softmax_cross_entropy
 
 _normal = nn.initializers.normal
@@ -138,3 +138,21 @@ def relation_loss(logits, labels, pair_valid):
     """
     ce = softmax_cross_entropy(logits, labels)
     return safe_div(jnp.sum(jnp.where(pair_valid, ce, 0.0)), jnp.sum(pair_valid))
+
+
+# --------------------------------------------------------------------------------------------
+# reading a pair at test
+
+
+def class_major_directions(probs, classes, scores):
+    """The authors' reading of a pair: probs (B, D, D, 3) of every ordered pair (i, j) ->
+    (B, D, D, 3) where the pair keeps only the direction (i, j) with i first in class-major
+    order (class index ascending, then score descending, then slot), and (j, i) is its mirror
+    (PARENT <-> CHILD). classes, scores (B, D)."""
+    ci, cj = classes[:, :, None], classes[:, None, :]
+    si, sj = scores[:, :, None], scores[:, None, :]
+    d = classes.shape[1]
+    slot = jnp.arange(d)
+    first = (ci < cj) | ((ci == cj) & ((si > sj) | ((si == sj) & (slot[:, None] < slot[None]))))
+    mirrored = jnp.swapaxes(probs, 1, 2)[..., list(MIRROR_INDEX)]
+    return jnp.where(first[..., None], probs, mirrored)

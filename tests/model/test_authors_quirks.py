@@ -7,9 +7,9 @@ import numpy as np
 from configs_loader import load_config
 
 from mtgrasp_jax.labels import CHILD, NONE, PARENT
-from mtgrasp_jax.model.network import class_major_directions
 from mtgrasp_jax.ops.anchors import default_grasp_angles
 from mtgrasp_jax.perception.grasp import top_grasps
+from mtgrasp_jax.reasoning.relation import class_major_directions
 
 
 def test_class_major_directions_hand_worked():

@@ -1,0 +1,55 @@
+"""The values the network's config sections may take, checked in one place before it is built.
+
+``check_model_config(model_cfg)`` raises ``ValueError`` naming the field, the value and the
+allowed ones; ``MultiTaskNet.setup`` calls it.
+"""
+
+from __future__ import annotations
+
+from mtgrasp_jax.perception import grasp
+
+ROI_HEADS = ("conv5", "mlp")
+POOL_MODES = ("align", "align_avg")   # torchvision RoIAlign; the authors' RoIAlignAvg
+STEM_POOLS = ("pytorch", "caffe")     # model/resnet.max_pool_3x3_s2
+# Box arithmetic: "continuous" (0-based continuous pixels, docs/conventions.md) or
+# "py_faster_rcnn" (the authors': their rounded anchors, "+1" widths in the RPN and detection
+# targets, decoding, clipping to the last pixel and NMS IoU).
+BOX_CONVENTIONS = ("continuous", "py_faster_rcnn")
+RELATION_POOL_MODES = ("roi", "pool")   # the object pooling (roi.pool_mode); caffe RoIPool
+# How predict reads a pair's two directions: "averaged" (each pair with the mirror of its
+# reverse, labels.combine_directions) or "class_major" (the authors' test code: only the
+# direction (i, j) with i first in class-major order, class index then score).
+RELATION_DIRECTIONS = ("averaged", "class_major")
+
+
+def check_model_config(model_cfg) -> None:
+    """ValueError for a ``model`` config section the network cannot build: an unknown
+    ``roi.head`` / ``relation.head`` / ``roi.pool_mode`` / ``backbone.stem_pool``, or
+    ``relation.box_masks`` without the "mlp" relation head (the masks join the union branch as
+    two extra channels of its flattened input)."""
+    for section in ("roi", "relation"):
+        kind = model_cfg[section].head
+        if kind not in ROI_HEADS:
+            raise ValueError(f"model.{section}.head must be one of {ROI_HEADS}, got {kind!r}")
+    if model_cfg.roi.pool_mode not in POOL_MODES:
+        raise ValueError(f"model.roi.pool_mode must be one of {POOL_MODES}, got "
+                         f"{model_cfg.roi.pool_mode!r}")
+    if model_cfg.box_convention not in BOX_CONVENTIONS:
+        raise ValueError(f"model.box_convention must be one of {BOX_CONVENTIONS}, got "
+                         f"{model_cfg.box_convention!r}")
+    if model_cfg.relation.pool_mode not in RELATION_POOL_MODES:
+        raise ValueError(f"model.relation.pool_mode must be one of {RELATION_POOL_MODES}, got "
+                         f"{model_cfg.relation.pool_mode!r}")
+    if model_cfg.test.relation_directions not in RELATION_DIRECTIONS:
+        raise ValueError(f"model.test.relation_directions must be one of {RELATION_DIRECTIONS}, "
+                         f"got {model_cfg.test.relation_directions!r}")
+    if model_cfg.grasp.decode not in grasp.DECODES:
+        raise ValueError(f"model.grasp.decode must be one of {grasp.DECODES}, got "
+                         f"{model_cfg.grasp.decode!r}")
+    if model_cfg.backbone.stem_pool not in STEM_POOLS:
+        raise ValueError(f"model.backbone.stem_pool must be one of {STEM_POOLS}, got "
+                         f"{model_cfg.backbone.stem_pool!r}")
+    if model_cfg.relation.box_masks and model_cfg.relation.head != "mlp":
+        raise ValueError("model.relation.box_masks needs model.relation.head = 'mlp' (the masks "
+                         "are two extra input channels of the union branch's MLP), got "
+                         f"{model_cfg.relation.head!r}")
