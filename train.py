@@ -33,14 +33,14 @@ class UsageError(Exception):
     """Bad arguments or input: the message is the one line train.py prints."""
 
 
-def _ignore(report) -> None:
+def _ignore(*report) -> None:
     pass
 
 
 def fail(message: str, status: int = 2):
     """Print the one error line and exit; what third-party threads report while the process
     ends (orbax's abandoned reads of a checkpoint that did not fit) is not printed after it."""
-    sys.unraisablehook = threading.excepthook = _ignore
+    sys.unraisablehook = threading.excepthook = sys.excepthook = _ignore
     print(f"error: {message}", file=sys.stderr, flush=True)
     sys.exit(status)
 

@@ -141,8 +141,15 @@ def out_folder_problem(out, replaced_whole: bool = False, flag: str = "--out") -
     return None
 
 
-def _ignore(unraisable) -> None:
+def _ignore(*report) -> None:
     pass
+
+
+def quiet_third_party_errors() -> None:
+    """After a command's error line: what orbax's and tensorstore's threads report while their
+    abandoned reads wind down (through ``sys.unraisablehook``, ``threading.excepthook`` or, from
+    C++ callbacks, ``sys.excepthook``; e.g. "Event loop is closed") is not printed."""
+    sys.unraisablehook = threading.excepthook = sys.excepthook = _ignore
 
 
 def exit_status(status: int):
@@ -151,8 +158,7 @@ def exit_status(status: int):
     a traceback) is not printed: the error line said what went wrong."""
     if status:
         sys.stderr.flush()
-        sys.unraisablehook = _ignore
-        threading.excepthook = _ignore
+        quiet_third_party_errors()
     sys.exit(status)
 
 
@@ -165,7 +171,9 @@ def run_or_error_line(fn, workdir):
     try:
         return fn(), None
     except (OSError, ValueError) as e:
-        sys.unraisablehook = _ignore
+        # The command exits after this error line; orbax's threads that still run the abandoned
+        # reads may raise at any moment until then.
+        quiet_third_party_errors()
         text = (str(e).strip().splitlines() or [type(e).__name__])[0]
         if "stored shape" in text:   # orbax: the arrays do not fit the network of config.json
             text = ("the checkpoint does not fit the network of its config.json "

@@ -61,9 +61,43 @@ class Checkpointer:
         if step is None:
             raise FileNotFoundError(f"{self.directory}: no checkpoint")
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, abstract_state)
+        self._check_shapes(step, abstract)
         out = self.manager.restore(step, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(abstract), data=ocp.args.JsonRestore()))
         return out["state"], out["data"]
 
+    def _check_shapes(self, step: int, abstract) -> None:
+        """``ValueError`` before any array is read when the stored arrays of ``step`` do not
+        have the shapes of ``abstract`` (a checkpoint of another network): orbax's own refusal
+        comes after its reads started, whose threads then report errors of their own while the
+        process ends. Unreadable metadata is left to the restore to report."""
+        try:
+            meta = ocp.StandardCheckpointHandler().metadata(self.directory / str(step) / "state")
+        except Exception:   # noqa: BLE001 (the restore says what is wrong)
+            return
+        stored = {_path_key(p): tuple(leaf.shape) for p, leaf in
+                  jax.tree_util.tree_flatten_with_path(getattr(meta, "item_metadata", meta))[0]
+                  if getattr(leaf, "shape", None) is not None}
+        for path, leaf in jax.tree_util.tree_flatten_with_path(abstract)[0]:
+            key = _path_key(path)
+            if key in stored and stored[key] != tuple(leaf.shape):
+                raise ValueError(f"{'/'.join(key)}: Requested shape: {tuple(leaf.shape)} is not "
+                                 f"compatible with the stored shape: {stored[key]}. (checkpoint "
+                                 f"{self.directory / str(step)})")
+
     def close(self):
         self.manager.close()
+
+
+def _path_key(path) -> tuple[str, ...]:
+    """A pytree path as names, whatever its key types (a dataclass field, a dict key, an
+    index), so that the stored tree and the state's compare."""
+    out = []
+    for k in path:
+        for attr in ("name", "key", "idx"):
+            if hasattr(k, attr):
+                out.append(str(getattr(k, attr)))
+                break
+        else:
+            out.append(str(k))
+    return tuple(out)

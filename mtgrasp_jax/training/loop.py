@@ -17,6 +17,7 @@ import gc
 import json
 import math
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -136,7 +137,11 @@ def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
             state, data_state = ckpt.restore(state)
         except ValueError as e:
             failure = _mismatch_message(ckpt.directory / str(start), workdir, config, e)
-            sys.unraisablehook = _ignore   # orbax's abandoned reads complain when collected
+            # orbax's abandoned reads complain when collected, and its threads may raise
+            # ("Event loop is closed") until the process ends: the run stops here with one
+            # error, so they stay quiet (the hooks are left so: a refused resume ends the
+            # command).
+            sys.unraisablehook = threading.excepthook = sys.excepthook = _ignore
         if failure is not None:
             try:
                 ckpt.close()
@@ -304,7 +309,7 @@ class _BudgetFit:
         self.pending = False
 
 
-def _ignore(unraisable) -> None:
+def _ignore(*report) -> None:
     pass
 
 
