@@ -127,11 +127,11 @@ def write_metrics(out: str, metrics: dict) -> str | None:
 
 
 def score_predictions(args) -> int:
+    from mtgrasp_jax.data.vmrd import VMRDReader
     from mtgrasp_jax.evaluation.annotated_relations import AnnotationMismatch
     from mtgrasp_jax.evaluation.predictions import PredictionFormatError
     from mtgrasp_jax.evaluation.report import format_report
     from mtgrasp_jax.evaluation.scoring import class_list_for_root, evaluate_prediction_file
-    from mtgrasp_jax.evaluation.split import read_split_records
 
     if not os.path.isfile(args.predictions):
         kind = "is a directory" if os.path.isdir(args.predictions) else "no such file"
@@ -143,7 +143,7 @@ def score_predictions(args) -> int:
         return error(problem)
     classes_name, classes = class_list_for_root(args.data_root, args.classes)
     try:
-        records = read_split_records(args.data_root, args.split, classes)
+        records = VMRDReader(args.data_root, classes=classes).read_split(args.split)
     except (OSError, ValueError) as e:
         return error(f"{args.data_root} ({args.split}): {e}")
     try:

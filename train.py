@@ -16,7 +16,6 @@ import importlib.machinery
 import importlib.util
 import os
 import sys
-import threading
 import traceback
 from pathlib import Path
 
@@ -33,14 +32,12 @@ class UsageError(Exception):
     """Bad arguments or input: the message is the one line train.py prints."""
 
 
-def _ignore(*report) -> None:
-    pass
-
-
 def fail(message: str, status: int = 2):
     """Print the one error line and exit; what third-party threads report while the process
     ends (orbax's abandoned reads of a checkpoint that did not fit) is not printed after it."""
-    sys.unraisablehook = threading.excepthook = sys.excepthook = _ignore
+    from mtgrasp_jax.training.checkpoint import quiet_third_party_errors
+
+    quiet_third_party_errors()
     print(f"error: {message}", file=sys.stderr, flush=True)
     sys.exit(status)
 

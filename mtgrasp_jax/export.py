@@ -30,7 +30,6 @@ import argparse
 import gc
 import json
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -141,22 +140,13 @@ def out_folder_problem(out, replaced_whole: bool = False, flag: str = "--out") -
     return None
 
 
-def _ignore(*report) -> None:
-    pass
-
-
-def quiet_third_party_errors() -> None:
-    """After a command's error line: what orbax's and tensorstore's threads report while their
-    abandoned reads wind down (through ``sys.unraisablehook``, ``threading.excepthook`` or, from
-    C++ callbacks, ``sys.excepthook``; e.g. "Event loop is closed") is not printed."""
-    sys.unraisablehook = threading.excepthook = sys.excepthook = _ignore
-
-
 def exit_status(status: int):
     """``sys.exit(status)`` of a command line; after a failure, what third-party threads report
     while the process ends (orbax's abandoned reads of a checkpoint that did not fit, each with
     a traceback) is not printed: the error line said what went wrong."""
     if status:
+        from mtgrasp_jax.training.checkpoint import quiet_third_party_errors
+
         sys.stderr.flush()
         quiet_third_party_errors()
     sys.exit(status)
@@ -173,6 +163,8 @@ def run_or_error_line(fn, workdir):
     except (OSError, ValueError) as e:
         # The command exits after this error line; orbax's threads that still run the abandoned
         # reads may raise at any moment until then.
+        from mtgrasp_jax.training.checkpoint import quiet_third_party_errors
+
         quiet_third_party_errors()
         text = (str(e).strip().splitlines() or [type(e).__name__])[0]
         if "stored shape" in text:   # orbax: the arrays do not fit the network of config.json

@@ -12,7 +12,7 @@ pictures show the robot's choice (``runtime.grasp_selection``: of the top 3, the
 the box centre). The relation of a pair is the argmax of the two directions' averaged
 probabilities (``labels.combine_directions``).
 
-The split is read and checked (``split.read_split_records``; under ``protocol="authors"`` the
+The split is read and checked (``data.vmrd.VMRDReader.read_split``; under ``protocol="authors"`` the
 one-sided relations of its annotations too, ``annotated_relations.read_one_sided``) before the
 first image is predicted, so bad data stops the run at once.
 """
@@ -31,7 +31,6 @@ from mtgrasp_jax.evaluation.metrics import evaluate_predictions
 from mtgrasp_jax.evaluation.predictions import ImagePrediction, save_predictions
 from mtgrasp_jax.evaluation.protocol import AUTHORS, OURS, check_protocol
 from mtgrasp_jax.evaluation.relations import RELATION_SCORE_THRESHOLD, gt_box_relation_scores
-from mtgrasp_jax.evaluation.split import read_split_records
 from mtgrasp_jax.runtime.prediction import relation_matrix
 
 
@@ -88,6 +87,7 @@ def evaluate_checkpoint(workdir, split: str | None = None, data_root: str | None
                         step: int | None = None, gt_box_relations: bool = False,
                         log=None) -> dict:
     from mtgrasp_jax.data.sources import class_list, dataset_root
+    from mtgrasp_jax.data.vmrd import VMRDReader
     from mtgrasp_jax.inference import Predictor
     from mtgrasp_jax.viz import save_image
 
@@ -97,10 +97,10 @@ def evaluate_checkpoint(workdir, split: str | None = None, data_root: str | None
     config = predictor.config
     split = split or config.data.test_split
     if data_root:
-        records = read_split_records(data_root, split, predictor.class_names)
+        records = VMRDReader(data_root, classes=predictor.class_names).read_split(split)
     else:
-        records = read_split_records(dataset_root(config), split, class_list(config),
-                                     strict=config.data.strict)
+        records = VMRDReader(dataset_root(config), classes=class_list(config),
+                             strict=config.data.strict).read_split(split)
     one_sided = read_one_sided(records) if protocol == AUTHORS else None
     out_dir = Path(out_dir) if out_dir else Path(workdir) / "eval"
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -49,17 +49,7 @@ def box_iou(boxes_a, boxes_b, protocol: str = OURS) -> np.ndarray:
     """
     a = np.asarray(boxes_a, np.float64).reshape(-1, 4)
     b = np.asarray(boxes_b, np.float64).reshape(-1, 4)
-    if check_protocol(protocol) == OURS:
-        return pairwise_iou(a, b)
-    iw = np.maximum(np.minimum(a[:, None, 2], b[None, :, 2])
-                    - np.maximum(a[:, None, 0], b[None, :, 0]) + 1.0, 0.0)
-    ih = np.maximum(np.minimum(a[:, None, 3], b[None, :, 3])
-                    - np.maximum(a[:, None, 1], b[None, :, 1]) + 1.0, 0.0)
-    inter = iw * ih
-    area_a = (a[:, 2] - a[:, 0] + 1.0) * (a[:, 3] - a[:, 1] + 1.0)
-    area_b = (b[:, 2] - b[:, 0] + 1.0) * (b[:, 3] - b[:, 1] + 1.0)
-    union = area_a[:, None] + area_b[None, :] - inter
-    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+    return pairwise_iou(a, b, plus_one=check_protocol(protocol) != OURS)
 
 
 def voc07_thresholds(protocol: str = OURS) -> np.ndarray:

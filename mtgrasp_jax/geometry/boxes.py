@@ -19,29 +19,37 @@ import numpy as np
 BBOX_XFORM_CLIP = math.log(1000.0 / 16.0)
 
 
-def area(boxes, xp=np):
-    """boxes: (..., 4) -> (...,) area, zero for inverted boxes."""
-    w = xp.maximum(boxes[..., 2] - boxes[..., 0], 0.0)
-    h = xp.maximum(boxes[..., 3] - boxes[..., 1], 0.0)
-    return w * h
+def area(boxes, xp=np, plus_one: bool = False):
+    """boxes: (..., 4) -> (...,) area, zero for inverted boxes; ``plus_one``: py-faster-rcnn's
+    inclusive sizes ``(x2 - x1 + 1) * (y2 - y1 + 1)``, each side floored at 0."""
+    w = boxes[..., 2] - boxes[..., 0]
+    h = boxes[..., 3] - boxes[..., 1]
+    if plus_one:
+        w, h = w + 1.0, h + 1.0
+    return xp.maximum(w, 0.0) * xp.maximum(h, 0.0)
 
 
-def pairwise_iou(boxes_a, boxes_b, valid_a=None, valid_b=None, xp=np):
+def pairwise_iou(boxes_a, boxes_b, valid_a=None, valid_b=None, xp=np, plus_one: bool = False):
     """IoU of every box in ``boxes_a`` with every box in ``boxes_b``.
 
     Args:
       boxes_a: (..., N, 4) x1y1x2y2. boxes_b: (..., M, 4).
       valid_a: optional (..., N) bool; valid_b: optional (..., M) bool. Pairs involving an
         invalid (padding) box get IoU 0 (not -1), so ``max`` over them is still well defined.
+      plus_one: py-faster-rcnn's inclusive "+1" sizes in the intersection and the areas
+        (:func:`pairwise_iou_plus_one`).
     Returns:
       (..., N, M) float IoU; 0 where the union is empty.
     """
     a = boxes_a[..., :, None, :]
     b = boxes_b[..., None, :, :]
-    iw = xp.maximum(xp.minimum(a[..., 2], b[..., 2]) - xp.maximum(a[..., 0], b[..., 0]), 0.0)
-    ih = xp.maximum(xp.minimum(a[..., 3], b[..., 3]) - xp.maximum(a[..., 1], b[..., 1]), 0.0)
-    inter = iw * ih
-    union = area(boxes_a, xp)[..., :, None] + area(boxes_b, xp)[..., None, :] - inter
+    iw = xp.minimum(a[..., 2], b[..., 2]) - xp.maximum(a[..., 0], b[..., 0])
+    ih = xp.minimum(a[..., 3], b[..., 3]) - xp.maximum(a[..., 1], b[..., 1])
+    if plus_one:
+        iw, ih = iw + 1.0, ih + 1.0
+    inter = xp.maximum(iw, 0.0) * xp.maximum(ih, 0.0)
+    union = (area(boxes_a, xp, plus_one)[..., :, None] + area(boxes_b, xp, plus_one)[..., None, :]
+             - inter)
     iou = xp.where(union > 0, inter / xp.where(union > 0, union, 1.0), 0.0)
     if valid_a is not None:
         iou = xp.where(valid_a[..., :, None], iou, 0.0)
@@ -141,9 +149,7 @@ def box_coverage_grid(boxes, frames, grid: int, xp=np):
 
 def area_plus_one(boxes, xp=np):
     """boxes: (..., 4) -> (...,) ``(x2 - x1 + 1) * (y2 - y1 + 1)``, each side floored at 0."""
-    w = xp.maximum(boxes[..., 2] - boxes[..., 0] + 1.0, 0.0)
-    h = xp.maximum(boxes[..., 3] - boxes[..., 1] + 1.0, 0.0)
-    return w * h
+    return area(boxes, xp, plus_one=True)
 
 
 def pairwise_iou_plus_one(boxes_a, boxes_b, valid_a=None, valid_b=None, xp=np):
@@ -157,21 +163,7 @@ def pairwise_iou_plus_one(boxes_a, boxes_b, valid_a=None, valid_b=None, xp=np):
     Args / returns as :func:`pairwise_iou`: (..., N, 4), (..., M, 4), optional valid masks
     -> (..., N, M); 0 where the union is not positive and for pairs with an invalid box.
     """
-    a = boxes_a[..., :, None, :]
-    b = boxes_b[..., None, :, :]
-    iw = xp.maximum(xp.minimum(a[..., 2], b[..., 2]) - xp.maximum(a[..., 0], b[..., 0]) + 1.0,
-                    0.0)
-    ih = xp.maximum(xp.minimum(a[..., 3], b[..., 3]) - xp.maximum(a[..., 1], b[..., 1]) + 1.0,
-                    0.0)
-    inter = iw * ih
-    union = (area_plus_one(boxes_a, xp)[..., :, None] + area_plus_one(boxes_b, xp)[..., None, :]
-             - inter)
-    iou = xp.where(union > 0, inter / xp.where(union > 0, union, 1.0), 0.0)
-    if valid_a is not None:
-        iou = xp.where(valid_a[..., :, None], iou, 0.0)
-    if valid_b is not None:
-        iou = xp.where(valid_b[..., None, :], iou, 0.0)
-    return iou
+    return pairwise_iou(boxes_a, boxes_b, valid_a, valid_b, xp, plus_one=True)
 
 
 def encode_plus_one(boxes, anchors, stds=(1.0, 1.0, 1.0, 1.0), xp=np):

@@ -12,6 +12,8 @@ killed mid-save leaves the previous checkpoint intact.
 
 from __future__ import annotations
 
+import sys
+import threading
 from pathlib import Path
 
 import jax
@@ -20,6 +22,18 @@ import orbax.checkpoint as ocp
 
 from mtgrasp_jax.atomic import write_text_atomic
 from mtgrasp_jax.defaults import load_saved_config
+
+
+def _ignore(*report) -> None:
+    pass
+
+
+def quiet_third_party_errors() -> None:
+    """After a command's error line: what orbax's and tensorstore's threads report while their
+    abandoned reads wind down (through ``sys.unraisablehook``, ``threading.excepthook`` or, from
+    C++ callbacks, ``sys.excepthook``; e.g. "Event loop is closed") is not printed. The hooks
+    stay so: the command ends after its error."""
+    sys.unraisablehook = threading.excepthook = sys.excepthook = _ignore
 
 
 def save_config(config, workdir) -> None:

@@ -17,7 +17,6 @@ import gc
 import json
 import math
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -31,7 +30,7 @@ from mtgrasp_jax.training.budget import (
     online_fraction,
     scaled_schedule,
 )
-from mtgrasp_jax.training.checkpoint import Checkpointer, save_config
+from mtgrasp_jax.training.checkpoint import Checkpointer, quiet_third_party_errors, save_config
 from mtgrasp_jax.training.optimizer import make_optimizer
 from mtgrasp_jax.training.step import (
     LOSS_TERMS,
@@ -141,7 +140,7 @@ def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
             # ("Event loop is closed") until the process ends: the run stops here with one
             # error, so they stay quiet (the hooks are left so: a refused resume ends the
             # command).
-            sys.unraisablehook = threading.excepthook = sys.excepthook = _ignore
+            quiet_third_party_errors()
         if failure is not None:
             try:
                 ckpt.close()
@@ -307,10 +306,6 @@ class _BudgetFit:
              f"{offline_s:.3f} s/step offline{online_txt}; {elapsed_s:.0f} s used, "
              f"{recompile_s:.0f} s of compiles to come")
         self.pending = False
-
-
-def _ignore(*report) -> None:
-    pass
 
 
 def _mismatch_message(path, workdir, config, error) -> str:
