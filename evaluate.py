@@ -21,6 +21,14 @@ their root) and VMRD's otherwise. Prints Tables I and II and writes the metrics 
 ``--protocol authors`` scores with the rules of the authors' evaluation code instead of ours
 (docs/metrics.md#protocols); the metrics JSON records the protocol.
 
+``--ckpt`` on several processes (docs/distributed.md): every process runs the same command with
+``--distributed`` or ``--coordinator=HOST:PORT --num-processes=N --process-id=I``; each
+predicts its share of the images, process 0 scores them all and writes the files (the metrics
+equal a single process's).
+
+A checkpoint whose files do not restore (truncated, corrupted) is one error line naming the
+step and the file, and the other steps ``--step`` can take.
+
 Exit status: 0 on success, 2 for bad arguments or malformed input: one line on stderr naming
 the argument, or the file, the image and the field, and no traceback. The arguments, the output
 paths and the split are checked before the slow work (reading the predictions, running the
@@ -92,6 +100,17 @@ def build_parser() -> argparse.ArgumentParser:
                         "(a diagnostic of the relation head alone; metrics key gt_box_relations)")
     p.add_argument("--out", default=None,
                    help="metrics JSON path (default: metrics.json beside --predictions)")
+    d = p.add_argument_group("several processes (--ckpt; docs/distributed.md)")
+    d.add_argument("--distributed", action="store_true",
+                   help="start jax.distributed, the process layout detected from the cluster "
+                        "(SLURM, Open MPI, Cloud TPU, GKE)")
+    d.add_argument("--coordinator", default=None,
+                   help="HOST:PORT of process 0's coordinator (with --num-processes and "
+                        "--process-id)")
+    d.add_argument("--num-processes", type=non_negative_int, default=None,
+                   help="processes of the run (with --coordinator)")
+    d.add_argument("--process-id", type=non_negative_int, default=None,
+                   help="this process's index, 0 .. N-1 (with --coordinator)")
     return p
 
 
@@ -163,10 +182,26 @@ def score_predictions(args) -> int:
     return 0
 
 
+def unreadable_message(e, workdir: str) -> str:
+    """The one line for a checkpoint step that does not restore: the step, the file, why, and
+    the other steps ``--step`` can take."""
+    from pathlib import Path
+
+    folder = Path(workdir) / "checkpoints"
+    steps = sorted(int(p.name) for p in folder.iterdir() if p.name.isdigit()) if (
+        folder.is_dir()) else []
+    others = [s for s in steps if s != e.step]
+    hint = (f"; evaluate another step with --step {others[-1]} (steps: "
+            f"{', '.join(map(str, others))})" if others else "; it is the only checkpoint")
+    return f"--ckpt {workdir}: {e}{hint}"
+
+
 def evaluate_model(args) -> int:
+    from mtgrasp_jax import distributed
     from mtgrasp_jax.data.sources import DataRootError
     from mtgrasp_jax.evaluation.model_eval import evaluate_checkpoint
     from mtgrasp_jax.evaluation.report import format_report
+    from mtgrasp_jax.training.checkpoint import CheckpointUnreadable, quiet_third_party_errors
 
     if not os.path.isdir(args.ckpt):
         return error(f"--ckpt {args.ckpt}: no such directory")
@@ -177,12 +212,24 @@ def evaluate_model(args) -> int:
     if args.out and (problem := output_path_problem(args.out, "--out")):
         return error(problem)
     try:
+        distributed.start(args.distributed, args.coordinator, args.num_processes,
+                          args.process_id)
+    except distributed.DistributedError as e:
+        return error(str(e))
+    try:
         metrics = evaluate_checkpoint(
             args.ckpt, split=args.split, data_root=args.data_root,
             relation_score_threshold=args.relation_score_threshold, protocol=args.protocol,
             num_pictures=args.pictures, step=args.step, gt_box_relations=args.gt_box_relations)
+    except CheckpointUnreadable as e:
+        quiet_third_party_errors()   # what orbax's abandoned reads report as the process ends
+        return error(unreadable_message(e, args.ckpt))
     except (DataRootError, FileNotFoundError, ValueError) as e:
         return error(str(e))
+    if metrics is None:   # a process other than 0: its predictions went to process 0
+        print(f"process {distributed.process_index()}: predicted its share of the images; "
+              "process 0 scored them")
+        return 0
     out = args.out or os.path.join(args.ckpt, "eval", "metrics.json")
     if args.out and (problem := write_metrics(out, metrics)):
         return error(problem)
@@ -196,6 +243,10 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.ckpt:
         return evaluate_model(args)
+    if args.distributed or args.coordinator or args.num_processes is not None or (
+            args.process_id is not None):
+        parser.error("--distributed, --coordinator, --num-processes and --process-id go with "
+                     "--ckpt (scoring a prediction file is one process's work)")
     if not args.data_root:
         parser.error("--predictions needs --data-root")
     return score_predictions(args)

@@ -4,7 +4,13 @@
     python train.py --config=configs/vmrd.py --config.data.root=/data/VMRD --workdir=runs/vmrd
 
 Dotted overrides work on every config field (--config.train.lr=0.002). Rerunning on an
-existing workdir resumes from its latest checkpoint.
+existing workdir resumes from its latest checkpoint (from the newest one that restores, when a
+file of the latest is truncated or corrupted: one line names the step and why).
+
+Several processes (docs/distributed.md): every host runs the same command with
+``--distributed`` (SLURM, Open MPI, Cloud TPU, GKE: the layout is detected) or with
+``--coordinator=HOST:PORT --num-processes=N --process-id=I``; train.batch_size is the global
+batch, split over all devices of all processes.
 
 Exit status: 0 when training ends; 2 for a bad argument or bad input (one line on stderr naming
 the file, the field or the flag), checked before the slow work where it can be; 3 when the loss
@@ -25,6 +31,16 @@ from ml_collections import ConfigDict, config_flags
 DEFAULT_CONFIG = "configs/synthetic.py"
 _CONFIG = config_flags.DEFINE_config_file("config", DEFAULT_CONFIG, "Experiment config.")
 _WORKDIR = flags.DEFINE_string("workdir", "runs/synthetic", "Checkpoints, logs and config.")
+_DISTRIBUTED = flags.DEFINE_bool(
+    "distributed", False, "Start jax.distributed, the process layout detected from the cluster "
+    "(SLURM, Open MPI, Cloud TPU, GKE).")
+_COORDINATOR = flags.DEFINE_string(
+    "coordinator", None, "HOST:PORT of process 0's coordinator (with --num-processes and "
+    "--process-id; for clusters --distributed does not detect).")
+_NUM_PROCESSES = flags.DEFINE_integer("num-processes", None, "Processes of the run (with "
+                                      "--coordinator).")
+_PROCESS_ID = flags.DEFINE_integer("process-id", None, "This process's index, 0 .. N-1 (with "
+                                   "--coordinator).")
 HELP_FLAGS = ("-h", "--help", "-?", "--helpshort", "--helpfull", "-helpfull", "-help")
 
 
@@ -141,7 +157,8 @@ def parse_flags(argv):
             raise UsageError(f"{type(e).__name__}: {_first_line(e)}") from None
         if len(rest) > 1:
             raise UsageError(f"unexpected argument {rest[1]!r} (train.py takes --config=FILE, "
-                             "--config.FIELD=VALUE and --workdir=DIR)")
+                             "--config.FIELD=VALUE, --workdir=DIR and the --distributed "
+                             "flags)")
     except UsageError as e:
         fail(str(e))
     return rest
@@ -176,13 +193,24 @@ def check_workdir(workdir: str) -> None:
 def main(argv):
     del argv  # parse_flags refuses extra arguments
     logging.set_verbosity(logging.WARNING)  # orbax logs every checkpoint step at INFO
+    from mtgrasp_jax import distributed
     from mtgrasp_jax.data.sources import DataRootError, dataset_root
     from mtgrasp_jax.data.vmrd import VMRDFormatError
 
     config, workdir = _CONFIG.value, _WORKDIR.value
     try:
+        distributed.start(_DISTRIBUTED.value, _COORDINATOR.value, _NUM_PROCESSES.value,
+                          _PROCESS_ID.value)
+    except distributed.DistributedError as e:
+        fail(str(e))
+    try:
         check_workdir(workdir)
-        dataset_root(config)   # a VMRD root is checked; the synthetic scenes are made once
+        # a VMRD root is checked; the synthetic scenes are made once, by process 0
+        if distributed.is_primary():
+            dataset_root(config)
+        distributed.barrier("mtgrasp_dataset_ready")
+        if not distributed.is_primary():
+            dataset_root(config)
     except (UsageError, DataRootError) as e:
         fail(str(e))
     except (OSError, ValueError) as e:

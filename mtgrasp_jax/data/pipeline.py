@@ -6,7 +6,8 @@ Training::
       .shuffle(seed)                    # a different permutation every epoch (grain reseeds)
       .repeat()                         # infinite
       .random_map(make example)         # load JPEG, augment, resize_and_pad, to_fixed_shapes
-      .batch(B, drop_remainder=True)    # stacked numpy arrays, the layout of data/record.py
+      [process share]                   # several processes: this one's B/N of each global batch
+      .batch(B/N, drop_remainder=True)  # stacked numpy arrays, the layout of data/record.py
       .to_iter_dataset(...)             # READ_THREADS threads prefetch
       [.mp_prefetch(num_workers)]       # optional worker processes (data.num_workers > 0)
 
@@ -14,6 +15,12 @@ The per-element RNG of ``random_map`` is derived by grain from ``seed`` and the 
 position in the (repeated, shuffled) stream, so an example depends only on (seed, step) and not
 on the number of workers or threads; ``iter(ds).get_state()`` / ``set_state(state)`` restore
 the stream exactly (the state goes into the checkpoint).
+
+Several processes (``jax.distributed``): global batch ``t`` is elements ``[t*B, (t+1)*B)`` of
+that one stream whatever the number of processes N, and process ``p`` reads only its rows
+``[t*B + p*B/N, t*B + (p+1)*B/N)`` (the rows of the global batch its devices hold: processes
+own contiguous blocks of the data axis, ``training/step.make_mesh``). So N processes train on
+the same images, with the same augmentation, as one process with the same global batch.
 
 Batch layout and coordinate conventions: ``data/record.py`` (canvas pixels, top-left
 placement, ``scale`` = original -> canvas factor).
@@ -119,26 +126,65 @@ def _read_options():
     return grain.ReadOptions(num_threads=READ_THREADS, prefetch_buffer_size=4 * READ_THREADS)
 
 
-def make_train_dataset(records, data_cfg, batch_size, seed) -> grain.IterDataset:
-    """The infinite, shuffled, augmented training stream.
+class _ProcessShare(grain.MapDataset):
+    """Element ``i`` of process ``index``'s share: its rows of every global batch of ``size``
+    elements (``size // count`` contiguous rows per process; see the module docstring)."""
+
+    def __init__(self, parent: grain.MapDataset, size: int, index: int, count: int):
+        super().__init__(parent)
+        self.size, self.index, self.count = size, index, count
+        self.local = size // count
+
+    def __len__(self) -> int:
+        return len(self._parent) // self.size * self.local
+
+    def _global(self, i: int) -> int:
+        step, row = divmod(int(i), self.local)
+        return step * self.size + self.index * self.local + row
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return self.slice(i)
+        return self._parent[self._global(i)]
+
+    def _getitems(self, indices):
+        return self._parent._getitems([self._global(i) for i in indices])
+
+    def __str__(self):
+        return f"ProcessShare(size={self.size}, index={self.index}, count={self.count})"
+
+
+def make_train_dataset(records, data_cfg, batch_size, seed, process_index: int = 0,
+                       process_count: int = 1) -> grain.IterDataset:
+    """The infinite, shuffled, augmented training stream (of one process's share).
 
     Args:
       records: sequence of ``SceneRecord`` (e.g. ``VMRDReader(...).read_split('trainval')``).
       data_cfg: :func:`default_data_config` keys.
-      batch_size: B (the last partial batch of each pass is never formed; the stream is
-        infinite).
+      batch_size: B, the global batch (the last partial batch of each pass is never formed;
+        the stream is infinite).
       seed: int in [0, 2**32), seeds the shuffle and the augmentation.
+      process_index, process_count: this process p and the number of processes N (N divides
+        B); the stream yields p's ``B // N`` rows of each global batch.
     Returns:
       a ``grain.IterDataset``; ``iter()`` gives a ``grain.DatasetIterator`` with
-      ``get_state()`` / ``set_state()``; each element is a batch dict (``data/record.py``).
+      ``get_state()`` / ``set_state()``; each element is a batch dict (``data/record.py``) of
+      ``B // N`` examples.
     """
     if not records:
         raise ValueError("make_train_dataset: no records")
+    batch_size, count, index = int(batch_size), int(process_count), int(process_index)
+    if count < 1 or not 0 <= index < count or batch_size % count:
+        raise ValueError(f"make_train_dataset: batch size {batch_size} cannot be split over "
+                         f"{count} processes (process {index}); expected a multiple of the "
+                         "process count")
     ds = (grain.MapDataset.source(_Indexed(records))
           .shuffle(seed=int(seed))
           .repeat()
-          .random_map(_MakeExample(data_cfg, augment=True), seed=int(seed))
-          .batch(int(batch_size), drop_remainder=True, batch_fn=stack_examples))
+          .random_map(_MakeExample(data_cfg, augment=True), seed=int(seed)))
+    if count > 1:
+        ds = _ProcessShare(ds, batch_size, index, count)
+    ds = ds.batch(batch_size // count, drop_remainder=True, batch_fn=stack_examples)
     it = ds.to_iter_dataset(_read_options())
     workers = int(data_cfg.num_workers)
     if workers > 0:

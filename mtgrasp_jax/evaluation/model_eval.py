@@ -15,16 +15,24 @@ probabilities (``labels.combine_directions``).
 The split is read and checked (``data.vmrd.VMRDReader.read_split``; under ``protocol="authors"`` the
 one-sided relations of its annotations too, ``annotated_relations.read_one_sided``) before the
 first image is predicted, so bad data stops the run at once.
+
+Several processes (``jax.distributed``, ``evaluate.py --distributed``): process ``p`` of N
+predicts images ``p, p+N, p+2N, ...`` of the split (and draws the pictures among them), the
+predictions are gathered to process 0, which scores them and writes ``metrics.json`` and
+``predictions.json``; the metrics are those of one process (``fps`` is the images over the
+processes' summed inference seconds, the rate of one process). The other processes return None.
 """
 
 from __future__ import annotations
 
+import pickle
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from mtgrasp_jax import distributed
 from mtgrasp_jax.atomic import write_json_atomic
 from mtgrasp_jax.evaluation.annotated_relations import read_one_sided
 from mtgrasp_jax.evaluation.metrics import evaluate_predictions
@@ -85,7 +93,7 @@ def evaluate_checkpoint(workdir, split: str | None = None, data_root: str | None
                         relation_score_threshold: float = RELATION_SCORE_THRESHOLD,
                         protocol: str = OURS, num_pictures: int = 6,
                         step: int | None = None, gt_box_relations: bool = False,
-                        log=None) -> dict:
+                        log=None) -> dict | None:
     from mtgrasp_jax.data.sources import class_list, dataset_root
     from mtgrasp_jax.data.vmrd import VMRDReader
     from mtgrasp_jax.inference import Predictor
@@ -105,27 +113,37 @@ def evaluate_checkpoint(workdir, split: str | None = None, data_root: str | None
     out_dir = Path(out_dir) if out_dir else Path(workdir) / "eval"
     out_dir.mkdir(parents=True, exist_ok=True)
 
-    preds: dict[str, ImagePrediction] = {}
+    rank, count = distributed.process_index(), distributed.process_count()
+    mine = list(range(rank, len(records), count))
+    who = f" (process {rank}/{count})" if count > 1 else ""
+    local: dict[str, ImagePrediction] = {}
     seconds = 0.0
     t_start = time.time()
-    for n, rec in enumerate(records):
+    for k, n in enumerate(mine):
+        rec = records[n]
         image = rec.load_image()
-        if n == 0:
+        if k == 0:
             predictor(image)  # warm-up: compilation is not inference time
         t = time.perf_counter()
         pred = predictor(image)
         seconds += time.perf_counter() - t
-        preds[rec.image_id] = to_image_prediction(pred)
+        local[rec.image_id] = to_image_prediction(pred)
         if n < num_pictures:
             save_image(out_dir / f"{rec.image_id}.png",
                        draw_prediction(image, pred, predictor.class_names,
                                        relation_score_threshold))
-        if (n + 1) % 25 == 0 or n + 1 == len(records):
-            rate = (n + 1) / max(time.time() - t_start, 1e-9)
-            print(f"\reval {n + 1}/{len(records)} images | {rate:.1f} img/s | ETA "
-                  f"{(len(records) - n - 1) / max(rate, 1e-9):.0f}s", end="", file=log,
+        if (k + 1) % 25 == 0 or k + 1 == len(mine):
+            rate = (k + 1) / max(time.time() - t_start, 1e-9)
+            print(f"\reval{who} {k + 1}/{len(mine)} images | {rate:.1f} img/s | ETA "
+                  f"{(len(mine) - k - 1) / max(rate, 1e-9):.0f}s", end="", file=log,
                   flush=True)
     print(file=log)
+    shares = [pickle.loads(b) for b in distributed.gather_bytes(pickle.dumps((local, seconds)))]
+    if not distributed.is_primary():
+        return None
+    gathered = {k: v for share, _ in shares for k, v in share.items()}
+    preds = {rec.image_id: gathered[rec.image_id] for rec in records}
+    seconds = sum(s for _, s in shares)
     metrics = evaluate_predictions(records, preds, predictor.class_names,
                                    relation_score_threshold, protocol, one_sided)
     metrics["fps"] = len(records) / max(seconds, 1e-9)

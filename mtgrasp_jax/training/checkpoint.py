@@ -4,14 +4,26 @@ Layout of a workdir::
 
     DIR/config.json              the full config (``evaluate.py --ckpt DIR`` needs nothing else)
     DIR/checkpoints/<step>/      orbax: ``state`` (TrainState pytree), ``data`` (iterator state)
+        data_processes/          several processes: grain's ``process_<i>-of-<N>.json``, each
+                                 process's iterator state (written by that process only)
+    DIR/checkpoints_unrestorable/<step>/   a step that did not restore, moved aside (kept)
     DIR/metrics.jsonl            one JSON object per logged step (training/loop.py)
 
 Orbax writes each step into a temporary directory and renames it when complete, so a process
-killed mid-save leaves the previous checkpoint intact.
+killed mid-save leaves the previous checkpoint intact. Several processes (``jax.distributed``)
+all take part in every save and restore (orbax's multi-process checkpointing: each array shard
+is written once, by one process; ``data`` and the commit by process 0).
+
+A step whose files do not restore (a truncated or corrupted file) raises
+:class:`CheckpointUnreadable` naming the step, the file and why; ``restore_newest`` then falls
+back to the step before.
 """
 
 from __future__ import annotations
 
+import json
+import re
+import shutil
 import sys
 import threading
 from pathlib import Path
@@ -36,8 +48,25 @@ def quiet_third_party_errors() -> None:
     sys.unraisablehook = threading.excepthook = sys.excepthook = _ignore
 
 
+class CheckpointMismatch(ValueError):
+    """The stored arrays do not have the shapes (or names) of the state to restore: a
+    checkpoint of another network."""
+
+
+class CheckpointUnreadable(ValueError):
+    """A step that does not restore: ``step``, ``file`` (the file or folder at fault, as
+    precisely as the error tells) and ``reason`` (one line)."""
+
+    def __init__(self, step: int, file: str, reason: str):
+        self.step, self.file, self.reason = step, file, reason
+        super().__init__(f"checkpoint step {step} does not restore: {file}: {reason}")
+
+
 def save_config(config, workdir) -> None:
-    """``workdir/config.json`` (atomically); read back with :func:`load_config`."""
+    """``workdir/config.json`` (atomically; process 0 only: one file, one writer); read back
+    with :func:`load_config`."""
+    if jax.process_index() != 0:
+        return
     write_text_atomic(Path(workdir) / "config.json", config.to_json_best_effort(indent=2))
 
 
@@ -48,43 +77,142 @@ def load_config(workdir) -> ml_collections.ConfigDict:
 
 
 class Checkpointer:
-    """Save every N steps, keep K; restore the latest (exact resume)."""
+    """Save every N steps, keep K; restore the latest that restores (exact resume).
+
+    With several processes every method is called by every process (orbax synchronises them).
+    """
+
+    DATA_PROCESSES = "data_processes"
+    ASIDE = "checkpoints_unrestorable"
 
     def __init__(self, workdir, keep: int = 3):
-        self.directory = Path(workdir).absolute() / "checkpoints"
+        self.workdir = Path(workdir).absolute()
+        self.directory = self.workdir / "checkpoints"
         self.manager = ocp.CheckpointManager(
             self.directory,
             options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
                                                  enable_async_checkpointing=False),
-            item_names=("state", "data"),
         )
 
     def latest_step(self) -> int | None:
         return self.manager.latest_step()
 
-    def save(self, step: int, state, data_state: dict | None) -> None:
-        self.manager.save(step, args=ocp.args.Composite(
-            state=ocp.args.StandardSave(state),
-            data=ocp.args.JsonSave(data_state or {})), force=True)
+    def all_steps(self) -> list[int]:
+        return sorted(self.manager.all_steps())
+
+    def save(self, step: int, state, data_state: dict | None = None, iterator=None) -> None:
+        """Save ``state`` and the data position: ``data_state`` (default
+        ``iterator.get_state()``; process 0's is the ``data`` item) and, with several
+        processes, each one's ``iterator`` state in ``data_processes``."""
+        if data_state is None and iterator is not None:
+            data_state = iterator.get_state()
+        items = dict(state=ocp.args.StandardSave(state),
+                     data=ocp.args.JsonSave(data_state or {}))
+        if jax.process_count() > 1 and iterator is not None:
+            from grain.checkpoint import CheckpointSave
+
+            items[self.DATA_PROCESSES] = CheckpointSave(item=iterator)
+        self.manager.save(step, args=ocp.args.Composite(**items), force=True)
         self.manager.wait_until_finished()
 
-    def restore(self, abstract_state, step: int | None = None):
-        """Returns (state, data_state) of ``step`` (default: latest). ``abstract_state``: a
-        pytree of the target structure (arrays or ``jax.ShapeDtypeStruct`` with shardings)."""
+    def restore(self, abstract_state, step: int | None = None, iterator=None):
+        """Returns (state, data_state) of ``step`` (default: latest); ``abstract_state``: a
+        pytree of the target structure (arrays or ``jax.ShapeDtypeStruct`` with shardings).
+        ``iterator``: also restore the data position into it (this process's own state when
+        the step has one, else process 0's: the stream position is global,
+        ``data/pipeline.py``); data_state is then the state set, else None (the data item is
+        not read). ``CheckpointMismatch`` for another network's checkpoint,
+        ``CheckpointUnreadable`` for files that do not restore."""
         step = self.latest_step() if step is None else step
         if step is None:
             raise FileNotFoundError(f"{self.directory}: no checkpoint")
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, abstract_state)
         self._check_shapes(step, abstract)
-        out = self.manager.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(abstract), data=ocp.args.JsonRestore()))
-        return out["state"], out["data"]
+        items = dict(state=ocp.args.StandardRestore(abstract))
+        own = self._own_data_file(step)
+        if iterator is not None and own is not None:
+            from grain.checkpoint import CheckpointRestore
+
+            items[self.DATA_PROCESSES] = CheckpointRestore(item=iterator)
+        elif iterator is not None:
+            items["data"] = ocp.args.JsonRestore()
+        try:
+            out = self.manager.restore(step, args=ocp.args.Composite(**items))
+            data_state = None
+            if iterator is not None and own is None:
+                data_state = out["data"]
+                iterator.set_state(data_state)
+            elif iterator is not None:
+                data_state = json.loads(own.read_text())
+        except CheckpointMismatch:
+            raise
+        except Exception as e:   # noqa: BLE001 (tensorstore, orbax and JSON errors alike)
+            file, reason = _unreadable(self.directory / str(step), e)
+            raise CheckpointUnreadable(step, file, reason) from None
+        return out["state"], data_state
+
+    def restore_newest(self, abstract_state, iterator=None, log=None):
+        """(state, data_state, step) of the newest step that restores, trying older ones when
+        one does not (each failure is one ``log`` line naming the step and why); the steps that
+        failed are then moved aside into ``DIR/checkpoints_unrestorable/`` (kept, never
+        deleted), so that the run can save those steps again. None when there is no checkpoint;
+        ``CheckpointUnreadable`` (the newest step's) when none restores. Every process tries the
+        same steps: a step restores only if it restored on every process."""
+        from mtgrasp_jax import distributed
+
+        failed: list[CheckpointUnreadable] = []
+        for step in reversed(self.all_steps()):
+            try:
+                state, data_state = self.restore(abstract_state, step, iterator)
+                error = None
+            except CheckpointUnreadable as e:
+                error = e
+            if not distributed.agree(error is None):
+                error = error or CheckpointUnreadable(step, str(self.directory / str(step)),
+                                                      "did not restore on another process")
+                failed.append(error)
+                if log is not None:
+                    log(f"{error}; trying the step before")
+                continue
+            if failed:
+                self._move_aside([e.step for e in failed], log)
+            return state, data_state, step
+        if failed:
+            raise failed[0]
+        return None
+
+    def _own_data_file(self, step: int) -> Path | None:
+        """This process's iterator-state file of ``step``, when the step has one for every
+        process of this run (the same answer on every process)."""
+        n = jax.process_count()
+        if n == 1:
+            return None
+        folder = self.directory / str(step) / self.DATA_PROCESSES
+        files = [folder / f"process_{i}-of-{n}.json" for i in range(n)]
+        return files[jax.process_index()] if all(f.exists() for f in files) else None
+
+    def _move_aside(self, steps, log) -> None:
+        from mtgrasp_jax import distributed
+
+        aside = self.workdir / self.ASIDE
+        if distributed.is_primary():
+            aside.mkdir(exist_ok=True)
+            for step in steps:
+                target, n = aside / str(step), 1
+                while target.exists():
+                    target, n = aside / f"{step}.{n}", n + 1
+                shutil.move(str(self.directory / str(step)), str(target))
+                if log is not None:
+                    log(f"moved the checkpoint of step {step} that does not restore to {target}")
+        distributed.barrier("mtgrasp_checkpoint_moved_aside")
+        self.manager.reload()
 
     def _check_shapes(self, step: int, abstract) -> None:
-        """``ValueError`` before any array is read when the stored arrays of ``step`` do not
-        have the shapes of ``abstract`` (a checkpoint of another network): orbax's own refusal
-        comes after its reads started, whose threads then report errors of their own while the
-        process ends. Unreadable metadata is left to the restore to report."""
+        """``CheckpointMismatch`` before any array is read when the stored arrays of ``step``
+        do not have the names and shapes of ``abstract`` (a checkpoint of another network):
+        orbax's own refusal comes after its reads started, whose threads then report errors of
+        their own while the process ends. Unreadable metadata is left to the restore to
+        report."""
         try:
             meta = ocp.StandardCheckpointHandler().metadata(self.directory / str(step) / "state")
         except Exception:   # noqa: BLE001 (the restore says what is wrong)
@@ -92,12 +220,21 @@ class Checkpointer:
         stored = {_path_key(p): tuple(leaf.shape) for p, leaf in
                   jax.tree_util.tree_flatten_with_path(getattr(meta, "item_metadata", meta))[0]
                   if getattr(leaf, "shape", None) is not None}
+        where = f"(checkpoint {self.directory / str(step)})"
+        wanted = set()
         for path, leaf in jax.tree_util.tree_flatten_with_path(abstract)[0]:
             key = _path_key(path)
+            wanted.add(key)
             if key in stored and stored[key] != tuple(leaf.shape):
-                raise ValueError(f"{'/'.join(key)}: Requested shape: {tuple(leaf.shape)} is not "
-                                 f"compatible with the stored shape: {stored[key]}. (checkpoint "
-                                 f"{self.directory / str(step)})")
+                raise CheckpointMismatch(f"{'/'.join(key)}: Requested shape: {tuple(leaf.shape)} "
+                                         f"is not compatible with the stored shape: "
+                                         f"{stored[key]}. {where}")
+        if stored and (missing := sorted(set(wanted) - set(stored))):
+            raise CheckpointMismatch(f"{'/'.join(missing[0])}: not in the checkpoint "
+                                     f"({len(missing)} such arrays). {where}")
+        if stored and (extra := sorted(set(stored) - set(wanted))):
+            raise CheckpointMismatch(f"{'/'.join(extra[0])}: in the checkpoint but not in this "
+                                     f"network ({len(extra)} such arrays). {where}")
 
     def close(self):
         self.manager.close()
@@ -115,3 +252,36 @@ def _path_key(path) -> tuple[str, ...]:
         else:
             out.append(str(k))
     return tuple(out)
+
+
+_SPEC_DUMP = re.compile(r"\s*See full TensorStore details.*$", re.S)
+_VALUE_SIZE = re.compile(r"value of size (\d+)")
+
+
+def _unreadable(step_dir: Path, error: BaseException) -> tuple[str, str]:
+    """(the file at fault, the reason in one line) of a restore that failed: the innermost
+    error of the chain says most (tensorstore's, under orbax's); a data file that is shorter
+    than its index says ("value of size N") is named when it is the one file of that size."""
+    chain, e = [], error
+    while e is not None and len(chain) < 20:
+        chain.append(e)
+        e = e.__cause__ or e.__context__
+    text = ""
+    for e in reversed(chain):
+        text = _SPEC_DUMP.sub("", str(e).strip()).strip()
+        if text:
+            break
+    reason = (text.splitlines()[0] if text else type(chain[-1]).__name__)
+    file = str(step_dir)
+    quoted = re.search(r'at local file "([^"]+)"', reason) or re.search(r"'(/[^']+)'", reason)
+    if quoted:
+        file = quoted.group(1).rstrip("/")
+    reason = re.sub(r' in OCDBT database at local file "[^"]+"', "", reason)
+    if (size := _VALUE_SIZE.search(reason)) and Path(file).is_dir():
+        same = [p for p in Path(file).rglob("*") if p.is_file()
+                and p.stat().st_size == int(size.group(1))]
+        if len(same) == 1:
+            file = str(same[0])
+    if len(reason) > 300:
+        reason = reason[:297] + "..."
+    return file, reason

@@ -9,6 +9,17 @@ Logs: a progress line every ``train.log_every`` steps on stderr (step, losses, s
 ``DIR/metrics.jsonl`` (every logged step, all loss terms), and TensorBoard event files under
 ``DIR/tb`` (tensorboardX). A non-finite loss stops training with ``NonFiniteLossError`` naming
 the step and the term; nothing is saved after it, so the last good checkpoint stays intact.
+
+A latest checkpoint that does not restore (a truncated or corrupted file) is reported in one
+line naming the step and why, and the run resumes from the newest one that does
+(``Checkpointer.restore_newest``; the bad one is moved aside, not deleted).
+
+Several processes (``jax.distributed`` started by ``train.py --distributed``, docs/distributed.md)
+run the same loop: each reads its rows of every global batch (``data/pipeline.py``), all take
+part in every checkpoint save and restore, every process prints the progress line (prefixed
+``[process i/N]``) and stops on a non-finite loss (the metrics are replicated), and only
+process 0 writes ``config.json``, ``metrics.jsonl``, TensorBoard and ``schedule_fit.json``.
+Decisions taken from a clock (``train.max_minutes``, the budget fit) are process 0's.
 """
 
 from __future__ import annotations
@@ -23,6 +34,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from mtgrasp_jax import distributed
 from mtgrasp_jax.atomic import write_text_atomic
 from mtgrasp_jax.training.budget import (
     apply_values,
@@ -30,7 +42,13 @@ from mtgrasp_jax.training.budget import (
     online_fraction,
     scaled_schedule,
 )
-from mtgrasp_jax.training.checkpoint import Checkpointer, quiet_third_party_errors, save_config
+from mtgrasp_jax.training.checkpoint import (
+    Checkpointer,
+    CheckpointMismatch,
+    CheckpointUnreadable,
+    quiet_third_party_errors,
+    save_config,
+)
 from mtgrasp_jax.training.optimizer import make_optimizer
 from mtgrasp_jax.training.step import (
     LOSS_TERMS,
@@ -54,6 +72,8 @@ def _now() -> float:
 
 
 def _log(msg: str) -> None:
+    if jax.process_count() > 1:
+        msg = f"[process {jax.process_index()}/{jax.process_count()}] {msg}"
     print(msg, file=sys.stderr, flush=True)
 
 
@@ -91,11 +111,34 @@ class _Writers:
 
 
 def make_train_iterator(config, records):
+    """This process's share of the training stream: its ``train.batch_size // N`` rows of
+    every global batch (``data/pipeline.make_train_dataset``)."""
     from mtgrasp_jax.data.pipeline import make_train_dataset
 
-    per_process = config.train.batch_size // jax.process_count()
-    ds = make_train_dataset(records, config.data, per_process, seed=config.seed)
+    ds = make_train_dataset(records, config.data, config.train.batch_size, seed=config.seed,
+                            process_index=jax.process_index(),
+                            process_count=jax.process_count())
     return iter(ds)
+
+
+def _check_process_rows(mesh, batch_size: int) -> None:
+    """``ValueError`` unless this process's devices hold rows ``[p*b, (p+1)*b)`` of the global
+    batch (``b = batch_size // N``), the rows its data share is (``make_train_iterator``)."""
+    n, p = jax.process_count(), jax.process_index()
+    if n == 1:
+        return
+    if batch_size % n:
+        raise ValueError(f"train.batch_size={batch_size} is not divisible by the {n} processes")
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    held = NamedSharding(mesh, PartitionSpec("data")).addressable_devices_indices_map(
+        (batch_size,))
+    rows = sorted({r for index in held.values() for r in range(*index[0].indices(batch_size))})
+    b = batch_size // n
+    if rows != list(range(p * b, (p + 1) * b)):
+        raise ValueError(f"process {p}'s devices hold rows {rows} of the global batch, not the "
+                         f"block {p * b}..{(p + 1) * b - 1} its data share is (the device order "
+                         "of jax.devices() is not by process)")
 
 
 def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
@@ -115,6 +158,7 @@ def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
     if tc.batch_size % len(mesh.devices.reshape(-1)):
         raise ValueError(f"train.batch_size={tc.batch_size} is not divisible by the "
                          f"{mesh.devices.size} devices")
+    _check_process_rows(mesh, tc.batch_size)
     records = load_records(config, config.data.train_split)
     _log(f"data: {len(records)} {config.data.train_split} images "
          f"({config.data.dataset}); devices: {mesh.devices.size} x {jax.devices()[0].platform}")
@@ -129,12 +173,17 @@ def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
     model = build_model(config)
     t0 = _now()
     state, tx = init_state(config, model)
+    state = place_state(state, mesh)   # the restore reads into the state's sharding
     it = make_train_iterator(config, records)
     if start is not None:
         failure, hook = None, sys.unraisablehook
         try:
-            state, data_state = ckpt.restore(state)
-        except ValueError as e:
+            state, _, start = ckpt.restore_newest(state, it, log=_log) or (state, None, None)
+        except CheckpointUnreadable as e:
+            failure = (f"{e}; no older checkpoint of {ckpt.directory} restores either (see "
+                       "the lines above; move them away or use a new --workdir)")
+            quiet_third_party_errors()
+        except CheckpointMismatch as e:
             failure = _mismatch_message(ckpt.directory / str(start), workdir, config, e)
             # orbax's abandoned reads complain when collected, and its threads may raise
             # ("Event loop is closed") until the process ends: the run stops here with one
@@ -148,10 +197,9 @@ def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
             finally:
                 sys.unraisablehook = hook
             raise ValueError(failure)
-        it.set_state(data_state)
-        _log(f"resumed from {ckpt.directory}/{start} (step {int(state.step)})")
+        if start is not None:
+            _log(f"resumed from {ckpt.directory}/{start} (step {int(state.step)})")
     save_config(config, workdir)   # after the restore: a refused resume keeps the run's own
-    state = place_state(state, mesh)
     _log(f"model ready in {_now() - t0:.1f}s; "
          f"{sum(x.size for x in jax.tree_util.tree_leaves(state.params)) / 1e6:.2f}M params")
 
@@ -210,8 +258,10 @@ def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
             if crash_after_step is not None and step >= crash_after_step:
                 raise RuntimeError(f"simulated crash after step {step}")
             out_of_time = tc.max_minutes > 0 and (_now() - t_start) / 60 > tc.max_minutes
+            if tc.max_minutes > 0:
+                out_of_time = bool(distributed.from_primary(out_of_time))  # one clock
             if step % tc.checkpoint_every == 0 or step == tc.num_steps or out_of_time:
-                ckpt.save(step, state, it.get_state())
+                ckpt.save(step, state, iterator=it)
             if out_of_time:
                 _log(f"stopping at step {step}: train.max_minutes={tc.max_minutes} reached")
                 break
@@ -294,15 +344,19 @@ class _BudgetFit:
         minimum = max(int(config.train.warmup_steps) + 1, step + 1)
         n = fit_num_steps(budget_s, elapsed_s + recompile_s, step, offline_s, online_s, frac,
                           self.margin, minimum=minimum)
-        values = scaled_schedule(config, n)
+        record = dict(values=scaled_schedule(config, n), nominal_num_steps=nominal,
+                      budget_s=budget_s, elapsed_s=elapsed_s, recompile_s=recompile_s,
+                      fitted_at_step=step, offline_step_s=offline_s, online_step_s=online_s,
+                      margin=self.margin)
+        record = distributed.from_primary(record)   # every process trains process 0's fit
+        values = record["values"]
         apply_values(config, values)
-        record = dict(values=values, nominal_num_steps=nominal, budget_s=budget_s,
-                      elapsed_s=elapsed_s, recompile_s=recompile_s, fitted_at_step=step,
-                      offline_step_s=offline_s, online_step_s=online_s, margin=self.margin)
-        write_text_atomic(self.workdir / self.FILE, json.dumps(record, indent=1) + "\n")
+        if distributed.is_primary():
+            write_text_atomic(self.workdir / self.FILE, json.dumps(record, indent=1) + "\n")
         online_txt = (f", online from step {values['model.relation.online_after_steps']} at "
                       f"{online_s:.3f} s/step" if frac < 1.0 else "")
-        _log(f"fit_to_budget: {n} steps (nominal {nominal}) fit {budget_s / 60:.1f} min: "
+        _log(f"fit_to_budget: {values['train.num_steps']} steps (nominal {nominal}) fit "
+             f"{budget_s / 60:.1f} min: "
              f"{offline_s:.3f} s/step offline{online_txt}; {elapsed_s:.0f} s used, "
              f"{recompile_s:.0f} s of compiles to come")
         self.pending = False
