@@ -23,9 +23,10 @@ class DistributedError(RuntimeError):
     """The runtime could not be started: the message is the one line a command prints."""
 
 
-def flag_problem(auto: bool, coordinator: str | None, num_processes: int | None,
+def flag_problem(coordinator: str | None, num_processes: int | None,
                  process_id: int | None) -> str | None:
-    """Why these flag values cannot start the runtime, or None (also None for none given)."""
+    """Why the explicit process layout (``--coordinator``, ``--num-processes``,
+    ``--process-id``) cannot start the runtime, or None (also None when none is given)."""
     explicit = {"--coordinator": coordinator, "--num-processes": num_processes,
                 "--process-id": process_id}
     given = [k for k, v in explicit.items() if v is not None]
@@ -50,7 +51,7 @@ def start(auto: bool = False, coordinator: str | None = None, num_processes: int
     """Start ``jax.distributed`` when asked (``auto`` or the three explicit values); returns
     whether it was started. ``DistributedError`` (one line) for bad values, no cluster found,
     or a coordinator that cannot be reached within ``timeout_s``."""
-    problem = flag_problem(auto, coordinator, num_processes, process_id)
+    problem = flag_problem(coordinator, num_processes, process_id)
     if problem:
         raise DistributedError(problem)
     if not auto and coordinator is None:

@@ -62,6 +62,38 @@ class CheckpointUnreadable(ValueError):
         super().__init__(f"checkpoint step {step} does not restore: {file}: {reason}")
 
 
+_CLOSED_LOOP = "Event loop is closed"
+
+
+def quiet_abandoned_reads() -> None:
+    """After a restore that failed while the process goes on (training resumes from an older
+    step): the reads orbax abandoned finish later on tensorstore's threads and report
+    ``RuntimeError: Event loop is closed`` (their asyncio loop ended with the failed restore);
+    those reports, and only those, are not printed. The hooks pass everything else on."""
+    def closed(exc) -> bool:
+        return isinstance(exc, RuntimeError) and _CLOSED_LOOP in str(exc)
+
+    if getattr(sys.unraisablehook, "_mtgrasp_quiet", False):
+        return
+    unraisable, thread, main = sys.unraisablehook, threading.excepthook, sys.excepthook
+
+    def on_unraisable(report):
+        if not closed(report.exc_value):
+            unraisable(report)
+
+    def on_thread(report):
+        if not closed(report.exc_value):
+            thread(report)
+
+    def on_main(kind, value, tb):
+        if not closed(value):
+            main(kind, value, tb)
+
+    for hook in (on_unraisable, on_thread, on_main):
+        hook._mtgrasp_quiet = True
+    sys.unraisablehook, threading.excepthook, sys.excepthook = on_unraisable, on_thread, on_main
+
+
 def save_config(config, workdir) -> None:
     """``workdir/config.json`` (atomically; process 0 only: one file, one writer); read back
     with :func:`load_config`."""
@@ -147,6 +179,7 @@ class Checkpointer:
         except CheckpointMismatch:
             raise
         except Exception as e:   # noqa: BLE001 (tensorstore, orbax and JSON errors alike)
+            quiet_abandoned_reads()
             file, reason = _unreadable(self.directory / str(step), e)
             raise CheckpointUnreadable(step, file, reason) from None
         return out["state"], data_state

@@ -73,6 +73,30 @@ def test_state_restore_reproduces_next_batch(synthetic_records, cfg):
     assert not np.array_equal(other["image"], first["image"])
 
 
+@pytest.mark.parametrize("count", [2, 4])
+def test_process_shares_are_the_rows_of_one_global_batch(synthetic_records, cfg, count):
+    # process p of N reads rows p*B/N .. (p+1)*B/N - 1 of the one-process stream's batches,
+    # with the same augmentation; its state resumes its own share
+    whole = iter(P.make_train_dataset(synthetic_records, cfg, batch_size=4, seed=3))
+    shares = [iter(P.make_train_dataset(synthetic_records, cfg, batch_size=4, seed=3,
+                                        process_index=p, process_count=count))
+              for p in range(count)]
+    for _ in range(3):
+        batch, parts = next(whole), [next(s) for s in shares]
+        assert all(len(part["index"]) == 4 // count for part in parts)
+        for k in BATCH_KEYS:
+            np.testing.assert_array_equal(np.concatenate([part[k] for part in parts]), batch[k],
+                                          err_msg=k)
+    state, expected = shares[1].get_state(), next(shares[1])
+    again = iter(P.make_train_dataset(synthetic_records, cfg, batch_size=4, seed=3,
+                                      process_index=1, process_count=count))
+    again.set_state(state)
+    np.testing.assert_array_equal(next(again)["image"], expected["image"])
+    with pytest.raises(ValueError, match="cannot be split over 3 processes"):
+        P.make_train_dataset(synthetic_records, cfg, batch_size=4, seed=3, process_index=0,
+                             process_count=3)
+
+
 def test_eval_dataset_in_order_without_augmentation(synthetic_records, cfg):
     batches = list(P.make_eval_dataset(synthetic_records, cfg))
     assert len(batches) == len(synthetic_records)

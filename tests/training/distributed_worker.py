@@ -1,13 +1,12 @@
 """One process of the tests' multi-process training runs (tests/training/test_distributed.py).
 
     python distributed_worker.py ROOT WORKDIR STEPS RECORD [--crash-after K]
-        [--coordinator HOST:PORT --num-processes N --process-id I]
+        [--checkpoint-every C] [--coordinator HOST:PORT --num-processes N --process-id I]
 
-Trains the tiny config (``tests/tiny_setup.py``, checkpoints every 2 steps) for STEPS steps on
+Trains the tiny config (``tests/tiny_setup.py``; a checkpoint every C = 2 steps) for STEPS steps on
 the scenes at ROOT into WORKDIR, and writes RECORD.p<I>.json: the ``index`` rows of every batch
 this process fed (one list per step). ``--crash-after K`` ends the process without any cleanup
-after step K (as a kill would; exit status 75) once the record is written. The JAX compilation
-cache of the test run (``tests/conftest.py``) is used when its variable is set.
+after step K (as a kill would; exit status 75) once the record is written.
 """
 
 import argparse
@@ -28,19 +27,13 @@ def main() -> None:
     p.add_argument("steps", type=int)
     p.add_argument("record")
     p.add_argument("--crash-after", type=int, default=None)
+    p.add_argument("--checkpoint-every", type=int, default=2)
     p.add_argument("--coordinator")
     p.add_argument("--num-processes", type=int)
     p.add_argument("--process-id", type=int)
     args = p.parse_args()
 
     import jax
-
-    cache = os.environ.get("MTGRASP_TEST_JAX_CACHE") or os.environ.get(
-        "MTGRASP_TEST_JAX_CACHE_RUN")
-    if cache:
-        jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     from tiny_setup import tiny_config
 
     from mtgrasp_jax import distributed
@@ -49,6 +42,7 @@ def main() -> None:
     distributed.start(False, args.coordinator, args.num_processes, args.process_id)
     config = tiny_config(args.root)
     config.train.num_steps = args.steps
+    config.train.checkpoint_every = args.checkpoint_every
     fed = []
     real = loop.shard_batch
 

@@ -1,0 +1,228 @@
+"""Two processes on localhost (CPU, gloo collectives, one device each) train and evaluate as one
+process with two host devices does (issue 32).
+
+The runs are shared by the tests of this module (a few launches of the tiny config):
+
+* ``one``: 1 process, 2 host devices, 6 steps uninterrupted (the reference);
+* ``two``: 2 processes, 6 steps planned, checkpoints at 2 and 4, both killed after step 5
+  (``distributed_worker.py``, which also records the image rows each process fed);
+* a file of ``two``'s latest checkpoint (step 4) is truncated, and ``train.py`` relaunched on
+  2 processes (``--coordinator --num-processes --process-id``): it names step 4 and why in one
+  line, resumes from step 2 and trains to step 6.
+"""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mtgrasp_jax.distributed import flag_problem, free_port
+
+REPO = Path(__file__).resolve().parents[2]
+WORKER = Path(__file__).with_name("distributed_worker.py")
+TERMS = ("loss", "rpn_cls", "rpn_box", "rcnn_cls", "rcnn_box", "grasp_cls", "grasp_reg",
+         "relation")
+CRASHED = 75   # distributed_worker.CRASHED
+
+
+def _env(host_devices: int) -> dict:
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split()
+             if "xla_force_host_platform_device_count" not in f]
+    if host_devices > 1:
+        flags.append(f"--xla_force_host_platform_device_count={host_devices}")
+    env = dict(os.environ, XLA_FLAGS=" ".join(flags), JAX_PLATFORMS="cpu",
+               PYTHONPATH=os.pathsep.join([str(REPO), str(REPO / "tests")]))
+    # the test run's compilation cache (tests/conftest.py), for the command lines too: the
+    # relaunch reads the steps the first launch compiled
+    cache = os.environ.get("MTGRASP_TEST_JAX_CACHE") or os.environ.get(
+        "MTGRASP_TEST_JAX_CACHE_RUN")
+    if cache:
+        env.update(JAX_COMPILATION_CACHE_DIR=cache,
+                   JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5",
+                   JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    return env
+
+
+def _start(argv, n_processes: int | None, host_devices: int = 1) -> list:
+    """Popen ``argv`` (+ the coordinator flags of each process when ``n_processes``)."""
+    port = free_port()
+    runs = []
+    for i in range(n_processes or 1):
+        extra = ([f"--coordinator=127.0.0.1:{port}", f"--num-processes={n_processes}",
+                  f"--process-id={i}"] if n_processes else [])
+        runs.append(subprocess.Popen([sys.executable, *map(str, argv), *extra], cwd=REPO,
+                                     env=_env(host_devices), stdout=subprocess.PIPE,
+                                     stderr=subprocess.PIPE, text=True))
+    return runs
+
+
+def _finish(runs, timeout=600) -> list[tuple[int, str, str]]:
+    """(status, stdout, stderr) of each process; all are killed if one outlives ``timeout``."""
+    out, deadline = [], time.monotonic() + timeout
+    try:
+        for p in runs:
+            o, e = p.communicate(timeout=max(deadline - time.monotonic(), 1))
+            out.append((p.returncode, o, e))
+    finally:
+        for p in runs:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+    return out
+
+
+def _metrics(workdir) -> dict:
+    """step -> the logged metrics (the last line of a step logged twice, as a resumed run
+    logs the steps after its checkpoint again)."""
+    lines = (Path(workdir) / "metrics.jsonl").read_text().splitlines()
+    return {d["step"]: d for d in map(json.loads, lines)}
+
+
+def _assert_same_losses(a: dict, b: dict, steps) -> None:
+    for s in steps:
+        for k in TERMS:
+            np.testing.assert_allclose(a[s][k], b[s][k], rtol=1e-5, err_msg=f"step {s} {k}")
+
+
+@pytest.fixture(scope="module")
+def runs(tiny_root, tmp_path_factory):
+    base = tmp_path_factory.mktemp("distributed")
+    t0 = time.monotonic()
+    one = _start([WORKER, tiny_root, base / "one", 6, base / "one_rows",
+                  "--checkpoint-every", 6], None, host_devices=2)
+    two = _start([WORKER, tiny_root, base / "two", 6, base / "two_rows", "--crash-after", 5],
+                 2)
+    one, two = _finish(one), _finish(two)
+    t1 = time.monotonic()
+    assert one[0][0] == 0, one[0][2][-3000:]
+    for status, _, err in two:
+        assert status == CRASHED, err[-3000:]
+    # truncate the largest file of the latest checkpoint (step 4); keep a copy for evaluate.py
+    files = [p for p in (base / "two" / "checkpoints" / "4" / "state").rglob("*") if p.is_file()]
+    bad = max(files, key=lambda p: p.stat().st_size)
+    size = bad.stat().st_size // 3
+    os.truncate(bad, size)
+    shutil.copytree(base / "two", base / "two_truncated")
+    config = base / "tiny6.py"
+    config.write_text(
+        "import sys\n"
+        f"sys.path[:0] = [{str(REPO / 'tests')!r}]\n"
+        "from tiny_setup import tiny_config\n\n\n"
+        "def get_config():\n"
+        f"    c = tiny_config({str(tiny_root)!r})\n"
+        "    c.train.num_steps = 6\n"
+        "    c.train.checkpoint_every = 6\n"   # the resumed run saves step 6 only
+        "    return c\n")
+    resumed = _finish(_start([REPO / "train.py", f"--config={config}",
+                              f"--workdir={base / 'two'}"], 2))
+    print(f"distributed runs: {t1 - t0:.1f} s for the first launches, "
+          f"{time.monotonic() - t1:.1f} s for the relaunch")
+    return dict(base=base, bad=bad, bad_size=size, resumed=resumed)
+
+
+def test_two_processes_train_as_one_process_with_two_devices(runs):
+    base = runs["base"]
+    one, two = _metrics(base / "one"), _metrics(base / "two")
+    _assert_same_losses(one, two, range(1, 7))   # steps 1-5: the first launch, 3-6: resumed
+    # every process fed its own rows of the same global batches
+    rows_one = json.loads((base / "one_rows.p0.json").read_text())
+    p0, p1 = (json.loads((base / f"two_rows.p{i}.json").read_text()) for i in (0, 1))
+    assert len(p0) == len(p1) == 5 and len(rows_one) == 6
+    for step, (a, b) in enumerate(zip(p0, p1, strict=True)):
+        assert len(a) == len(b) == 1 and a != b, (step, a, b)
+        assert a + b == rows_one[step], (step, a, b, rows_one[step])
+    assert {r for rows in p0 for r in rows} != {r for rows in p1 for r in rows}
+    # one writer of the shared logs: each step of the first launch logged once
+    lines = [json.loads(x)["step"] for x in (base / "two" / "metrics.jsonl").read_text()
+             .splitlines()]
+    assert lines == [1, 2, 3, 4, 5, 3, 4, 5, 6], lines
+
+
+def test_relaunch_after_a_kill_resumes_past_a_truncated_checkpoint(runs):
+    base, bad = runs["base"], runs["bad"]
+    for i, (status, _, err) in enumerate(runs["resumed"]):
+        assert status == 0, err[-3000:]
+        assert "Traceback" not in err, err[-3000:]
+        failed = [x for x in err.splitlines() if "does not restore: " in x]
+        assert len(failed) == 1, err
+        assert failed[0].startswith(f"[process {i}/2] checkpoint step 4 does not restore: "
+                                    f"{bad}: "), failed[0]
+        assert f"resumed from {base / 'two' / 'checkpoints' / '2'} (step 2)" in err, err
+        assert sum(ln.startswith(f"[process {i}/2] step ") for ln in err.splitlines()) == 4
+    # the bad checkpoint is kept, moved aside; the run saved step 6
+    kept = base / "two" / "checkpoints_unrestorable" / "4" / bad.relative_to(
+        base / "two" / "checkpoints" / "4")
+    assert kept.stat().st_size == runs["bad_size"]
+    assert sorted(p.name for p in (base / "two" / "checkpoints").iterdir()) == ["2", "6"]
+    for i in (0, 1):
+        assert (base / "two" / "checkpoints" / "6" / "data_processes"
+                / f"process_{i}-of-2.json").exists()
+    _assert_same_losses(_metrics(base / "one"), _metrics(base / "two"), range(3, 7))
+
+
+def test_evaluate_names_the_checkpoint_that_does_not_restore(runs, capsys, monkeypatch):
+    import threading
+
+    import evaluate
+
+    for hook in ("unraisablehook", "excepthook"):   # the error path quiets them
+        monkeypatch.setattr(sys, hook, getattr(sys, hook))
+    monkeypatch.setattr(threading, "excepthook", threading.excepthook)
+    workdir = runs["base"] / "two_truncated"
+    bad = workdir / runs["bad"].relative_to(runs["base"] / "two")
+    assert evaluate.main(["--ckpt", str(workdir)]) == 2
+    err = capsys.readouterr().err
+    lines = [x for x in err.splitlines() if x.startswith("error: ")]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert lines[0].startswith(f"error: --ckpt {workdir}: checkpoint step 4 does not restore: "
+                               f"{bad}: "), lines[0]
+    assert lines[0].endswith("; evaluate another step with --step 2 (steps: 2)"), lines[0]
+
+
+def test_two_process_evaluation_equals_one_process(runs, tmp_path):
+    from mtgrasp_jax.evaluation.model_eval import evaluate_checkpoint
+
+    workdir = runs["base"] / "two"
+    two = _start([REPO / "evaluate.py", "--ckpt", workdir, "--out", tmp_path / "two.json",
+                  "--pictures", 0], 2)
+    one = evaluate_checkpoint(workdir, out_dir=tmp_path / "one", num_pictures=0)  # meanwhile
+    two = _finish(two)
+    for status, _, err in two:
+        assert status == 0, err[-3000:]
+    assert "process 1: predicted its share" in two[1][1]
+    two_predictions = json.loads((workdir / "eval" / "predictions.json").read_text())
+    one_predictions = json.loads((tmp_path / "one" / "predictions.json").read_text())
+    two_metrics = json.loads((tmp_path / "two.json").read_text())
+    assert one["num_images"] == 4 and two_metrics.pop("fps") > 0
+    one.pop("fps")
+    assert json.loads(json.dumps(one)) == two_metrics
+    assert one_predictions == two_predictions
+    assert len(one_predictions) == 4
+    assert sum(len(p["detections"]) for p in one_predictions.values()) > 0
+
+
+@pytest.mark.parametrize("flags, expected", [
+    ((None, None, None), None),
+    (("h:1", 2, 1), None),
+    (("h:1", None, None), "--coordinator needs --num-processes, --process-id too"),
+    (("h", 2, 0), "--coordinator=h: expected HOST:PORT"),
+    (("h:1", 2, 2), "--process-id=2: expected 0 <= id < --num-processes (2)"),
+])
+def test_distributed_flag_problems(flags, expected):
+    problem = flag_problem(*flags)
+    assert problem == expected if expected is None else problem.startswith(expected), problem
+
+
+def test_evaluate_refuses_distributed_flags_without_ckpt(tmp_path, capsys):
+    import evaluate
+
+    with pytest.raises(SystemExit):
+        evaluate.main(["--predictions", str(tmp_path / "p.json"), "--data-root",
+                       str(tmp_path), "--distributed"])
+    assert "go with --ckpt" in capsys.readouterr().err
