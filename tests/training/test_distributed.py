@@ -8,7 +8,9 @@ The runs are shared by the tests of this module (a few launches of the tiny conf
   (``distributed_worker.py``, which also records the image rows each process fed);
 * a file of ``two``'s latest checkpoint (step 4) is truncated, and ``train.py`` relaunched on
   2 processes (``--coordinator --num-processes --process-id``): it names step 4 and why in one
-  line, resumes from step 2 and trains to step 6.
+  line, resumes from step 2 and trains to step 6;
+* meanwhile ``evaluate.py --ckpt`` on 2 processes and ``evaluate_checkpoint`` in this process
+  evaluate step 2 of a copy of ``two``.
 """
 
 import json
@@ -119,11 +121,22 @@ def runs(tiny_root, tmp_path_factory):
         "    c.train.num_steps = 6\n"
         "    c.train.checkpoint_every = 6\n"   # the resumed run saves step 6 only
         "    return c\n")
-    resumed = _finish(_start([REPO / "train.py", f"--config={config}",
-                              f"--workdir={base / 'two'}"], 2))
+    resumed = _start([REPO / "train.py", f"--config={config}", f"--workdir={base / 'two'}"], 2)
+    # meanwhile (the processes wait on each other's compiles): evaluate step 2 on 2 processes
+    # and on this one
+    evaluated = base / "two_evaluated"
+    shutil.copytree(base / "two", evaluated, ignore=shutil.ignore_patterns("4"))
+    two_eval = _start([REPO / "evaluate.py", "--ckpt", evaluated, "--step", 2, "--out",
+                       base / "two_metrics.json", "--pictures", 0], 2)
+    from mtgrasp_jax.evaluation.model_eval import evaluate_checkpoint
+
+    one_metrics = evaluate_checkpoint(evaluated, step=2, out_dir=base / "one_eval",
+                                      num_pictures=0)
+    resumed, two_eval = _finish(resumed), _finish(two_eval)
     print(f"distributed runs: {t1 - t0:.1f} s for the first launches, "
-          f"{time.monotonic() - t1:.1f} s for the relaunch")
-    return dict(base=base, bad=bad, bad_size=size, resumed=resumed)
+          f"{time.monotonic() - t1:.1f} s for the relaunch and the evaluations")
+    return dict(base=base, bad=bad, bad_size=size, resumed=resumed, evaluated=evaluated,
+                two_eval=two_eval, one_metrics=one_metrics)
 
 
 def test_two_processes_train_as_one_process_with_two_devices(runs):
@@ -185,20 +198,15 @@ def test_evaluate_names_the_checkpoint_that_does_not_restore(runs, capsys, monke
     assert lines[0].endswith("; evaluate another step with --step 2 (steps: 2)"), lines[0]
 
 
-def test_two_process_evaluation_equals_one_process(runs, tmp_path):
-    from mtgrasp_jax.evaluation.model_eval import evaluate_checkpoint
-
-    workdir = runs["base"] / "two"
-    two = _start([REPO / "evaluate.py", "--ckpt", workdir, "--out", tmp_path / "two.json",
-                  "--pictures", 0], 2)
-    one = evaluate_checkpoint(workdir, out_dir=tmp_path / "one", num_pictures=0)  # meanwhile
-    two = _finish(two)
+def test_two_process_evaluation_equals_one_process(runs):
+    base, two = runs["base"], runs["two_eval"]
     for status, _, err in two:
         assert status == 0, err[-3000:]
     assert "process 1: predicted its share" in two[1][1]
-    two_predictions = json.loads((workdir / "eval" / "predictions.json").read_text())
-    one_predictions = json.loads((tmp_path / "one" / "predictions.json").read_text())
-    two_metrics = json.loads((tmp_path / "two.json").read_text())
+    two_predictions = json.loads((runs["evaluated"] / "eval" / "predictions.json").read_text())
+    one_predictions = json.loads((base / "one_eval" / "predictions.json").read_text())
+    two_metrics = json.loads((base / "two_metrics.json").read_text())
+    one = dict(runs["one_metrics"])
     assert one["num_images"] == 4 and two_metrics.pop("fps") > 0
     one.pop("fps")
     assert json.loads(json.dumps(one)) == two_metrics
