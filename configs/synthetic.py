@@ -61,9 +61,11 @@ def get_config():
     m.roi.head = "mlp"
     m.roi.mlp_dims = (512, 512)
     m.grasp.head_width = 64
+    m.grasp.trunk_norm = "none"        # biased convs, no BatchNorm (trained from scratch)
     m.grasp.anchor_size = 12.0
     m.relation.max_objects = 5
     m.relation.hidden = (256, 256)
+    m.relation.mlp_norm = "none"       # fc -> ReLU, He-initialised
     m.relation.head = "mlp"
     m.relation.pool_mode = "roi"      # the object pooling (RoIAlign)
     m.relation.mlp_dims = (512,)

@@ -103,9 +103,13 @@ def paper_config() -> ml_collections.ConfigDict:
     g.head_width = 256
     g.top_n = 3
     g.decode = "trained"            # "authors": their test-time decoding (configs/vmrd_authors.py)
+    g.trunk_norm = "eval_bn"        # the authors' trunk: bias-free convs + BatchNorm in eval mode
+                                    # (trainable affine); "none": biased convs, no norm
     m.relation = rel = ml_collections.ConfigDict()
     rel.max_objects = 10            # relation slots (pairs: D(D-1)); VMRD has <= 5 objects
     rel.hidden = (2048, 2048)
+    rel.mlp_norm = "batch_norm"     # the authors' BatchNorm1d after each hidden fc (trained on
+                                    # the valid pairs' statistics); "none": fc -> ReLU
     rel.head = "conv5"              # o1 / o2 / union features: "conv5" (paper OP2L) or "mlp"
     rel.pool_mode = "pool"          # "pool": the authors' caffe RoIPool (ops/roi_pool.py);
                                     # "roi": the object pooling (roi.pool_mode)
@@ -200,6 +204,8 @@ ADDED_FIELDS: dict[str, object] = {
     "model.backbone.stem_pool": "pytorch",
     "model.backbone.conv5_stride": 1,
     "model.roi.pool_mode": "align",
+    "model.grasp.trunk_norm": "none",
+    "model.relation.mlp_norm": "none",
 }
 
 

@@ -580,3 +580,65 @@ def test_target_functions_compile_once():
         jax.block_until_ready(rel(s["props"][:, :5], s["cls"][:, :1].repeat(5, 1),
                                   s["pvalid"][:, :5], s["gt"], s["cls"], s["valid"], s["rel"]))
     assert (c1[0], c2[0], c3[0], c4[0]) == (1, 1, 1, 1)
+
+
+def _py_faster_rcnn_overlaps(anchors, gt):
+    """py-faster-rcnn's ``bbox_overlaps`` (inclusive "+1" sizes), transcribed as loops."""
+    out = np.zeros((len(anchors), len(gt)))
+    for i, a in enumerate(anchors):
+        area_a = (a[2] - a[0] + 1) * (a[3] - a[1] + 1)
+        for j, g in enumerate(gt):
+            iw = min(a[2], g[2]) - max(a[0], g[0]) + 1
+            ih = min(a[3], g[3]) - max(a[1], g[1]) + 1
+            if iw > 0 and ih > 0:
+                inter = iw * ih
+                out[i, j] = inter / (area_a + (g[2] - g[0] + 1) * (g[3] - g[1] + 1) - inter)
+    return out
+
+
+def test_rpn_and_roi_labels_with_plus_one_are_py_faster_rcnns():
+    """plus_one: ``anchor_target_layer``'s inside rule (x1 >= 0, y1 >= 0, x2 < w, y2 < h)
+    and "+1" overlaps for the anchor labels; ``proposal_target_layer``'s "+1" overlaps for the
+    RoI foreground / background split; on py-faster-rcnn anchors (integer and half-pixel
+    corners, some exactly on the image's edge) and random integer GT boxes."""
+    rng = np.random.default_rng(11)
+    anchors = anchor_ops.rpn_anchors_py_faster_rcnn(6, 8, stride=16, base_size=16,
+                                                    scales=(2, 4), ratios=(0.5, 1.0, 2.0))
+    h, w = 95, 125   # the valid image: some anchors end exactly on its edge
+    on_edge = (anchors[:, 2] == w) | (anchors[:, 3] == h)
+    x1 = rng.integers(0, 85, (2, 4))
+    y1 = rng.integers(0, 58, (2, 4))
+    gt = np.stack([x1, y1, x1 + rng.integers(8, 38, (2, 4)), y1 + rng.integers(8, 36, (2, 4))],
+                  -1).astype(np.float32)
+    valid = np.array([[True, True, True, False], [True, True, False, False]])
+    size = np.array([[h, w], [h, w]], np.int32)
+    c = jax.tree.map(np.asarray, _jit(rpn.rpn_label_candidates, plus_one=True)(
+        anchors, gt, valid, size))
+    inside = ((anchors[:, 0] >= 0) & (anchors[:, 1] >= 0) & (anchors[:, 2] < w)
+              & (anchors[:, 3] < h))
+    assert on_edge.any() and not inside[on_edge].any()
+    plain = np.asarray(_jit(rpn.rpn_label_candidates)(anchors, gt, valid, size)["inside"][0])
+    assert plain[on_edge].any()   # the continuous rule counts x2 == w as inside
+    for i in range(2):
+        np.testing.assert_array_equal(c["inside"][i], inside)
+        ref = _py_faster_rcnn_overlaps(anchors.astype(np.float64), gt[i][valid[i]])
+        np.testing.assert_allclose(c["max_iou"][i], ref.max(1), rtol=1e-5, atol=1e-6)
+        gt_best = ref[inside].max(0)   # each GT's best inside anchors are positive too
+        best = (np.isclose(ref, gt_best, rtol=1e-6, atol=0) & (gt_best > 0)).any(1)
+        pos = inside & ((ref.max(1) >= 0.7) | best)
+        np.testing.assert_array_equal(c["positive"][i], pos)
+        np.testing.assert_array_equal(c["negative"][i], inside & ~pos & (ref.max(1) < 0.3))
+
+    props = np.concatenate([gt + rng.normal(0, 6, gt.shape), anchors[None, :40].repeat(2, 0)],
+                           1).astype(np.float32)
+    pvalid = np.ones(props.shape[:2], bool)
+    classes = np.ones((2, 4), np.int32)
+    t = jax.tree.map(np.asarray, _jit(detection.roi_targets, num_samples=64, plus_one=True)(
+        jax.random.PRNGKey(0), props, pvalid, gt, classes, valid))
+    for i in range(2):
+        cand = np.concatenate([props[i], gt[i]]).astype(np.float64)
+        ref = _py_faster_rcnn_overlaps(cand, gt[i][valid[i]]).max(1)
+        src = t["source"][i][t["roi_valid"][i]]
+        np.testing.assert_allclose(t["max_iou"][i][t["roi_valid"][i]], ref[src], rtol=1e-5,
+                                   atol=1e-6)
+        np.testing.assert_array_equal(t["is_fg"][i][t["roi_valid"][i]], ref[src] >= 0.5)

@@ -23,7 +23,9 @@ All coordinates are CANVAS pixels, x1y1x2y2 boxes and (cx, cy, w, h, theta) gras
 normalisation (``model/resnet.normalise_image``) happens here.
 
 Variable collections: ``params`` (trainable, but the frozen stages are masked in the optimizer)
-and ``frozen`` (FrozenBatchNorm statistics, never trained).
+and ``frozen`` (BatchNorm statistics, never trained by gradient: the backbone's and the conv5
+copies' FrozenBatchNorm and the grasp trunk's, fixed; the relation MLP's BatchNorm1d running
+statistics, which the train step moves (``model/batch_norm.py``)).
 """
 
 from __future__ import annotations
@@ -118,8 +120,9 @@ class MultiTaskNet(nn.Module):
         self.rpn = rpn.RPNHead(num_anchors=len(c.rpn.scales) * len(c.rpn.ratios),
                                hidden=c.rpn.hidden, dtype=dtype)
         self.object_head = detection.ObjectHead(self.num_classes)
-        self.grasp_head = grasp.GraspHead(k=c.grasp.k, width=c.grasp.head_width, dtype=dtype)
-        self.relation_head = relation.RelationHead(hidden=tuple(rel.hidden))
+        self.grasp_head = grasp.GraspHead(k=c.grasp.k, width=c.grasp.head_width,
+                                          trunk_norm=c.grasp.trunk_norm, dtype=dtype)
+        self.relation_head = relation.RelationHead(hidden=tuple(rel.hidden), norm=rel.mlp_norm)
         if c.dedup.enabled:
             self.dedup_head = dedup.DuplicateHead(obj_dim=c.dedup.obj_dim,
                                                   dims=tuple(c.dedup.dims))
@@ -202,20 +205,24 @@ class MultiTaskNet(nn.Module):
         deltas, logits = self.grasp_head(pooled.reshape((b * f,) + pooled.shape[2:]))
         return deltas.reshape(b, f, -1, 5), logits.reshape(b, f, -1, 2)
 
-    def relation_outputs(self, features, boxes, valid, images):
+    def relation_outputs(self, features, boxes, valid, images, train: bool = False):
         """OP2L on every ordered pair of the D object slots.
 
         features (B, h, w, C4); boxes (B, D, 4), valid (B, D); images (B, Hc, Wc, 3) RGB 0..255
         (read only by the pixel branch) -> logits (B, D(D-1), 3) on ``ordered_pairs(D)``,
-        pair_valid (B, D(D-1)).
+        pair_valid (B, D(D-1)). train: the relation MLP's BatchNorm (``relation.mlp_norm``)
+        normalises with the valid pairs' statistics.
         """
         pi, pj = ordered_pairs(boxes.shape[1])
-        return self.pair_logits(features, boxes, pi, pj, images), valid[:, pi] & valid[:, pj]
+        pair_valid = valid[:, pi] & valid[:, pj]
+        return self.pair_logits(features, boxes, pi, pj, images, pair_valid, train), pair_valid
 
-    def pair_logits(self, features, boxes, first, second, images):
+    def pair_logits(self, features, boxes, first, second, images, pair_valid=None,
+                    train: bool = False):
         """OP2L on the given ordered pairs (first[p], second[p]) of the D boxes (B, D, 4):
         pools the boxes and the pairs' union boxes and runs :meth:`relation_logits`
-        -> (B, P, 3). first / second: static (P,) int arrays."""
+        -> (B, P, 3). first / second: static (P,) int arrays; pair_valid (B, P), train: as
+        :meth:`relation_outputs`."""
         rel = self.cfg.relation
         pooled = self.pool_pairs(features, boxes)
         union = box_ops.union_box(boxes[:, first], boxes[:, second], xp=jnp)
@@ -227,10 +234,11 @@ class MultiTaskNet(nn.Module):
         if rel.pixel_size:
             pixels = pair_cues.union_pixels(images, boxes[:, first], boxes[:, second], union,
                                             int(rel.pixel_size), self.cfg.backbone.style)
-        return self.relation_logits(pooled, pooled_u, first, second, masks, pixels)
+        return self.relation_logits(pooled, pooled_u, first, second, masks, pixels,
+                                    pair_valid, train)
 
     def relation_logits(self, pooled_objects, pooled_unions, first, second, union_masks=None,
-                        pair_pixels=None):
+                        pair_pixels=None, pair_valid=None, train: bool = False):
         """The relation head's composition on pooled features (the one definition; the ONNX
         exporter's verification calls it too).
 
@@ -238,7 +246,8 @@ class MultiTaskNet(nn.Module):
         boxes of the P pairs (first[p], second[p]) of each image, first / second (P,) int
         indices into the D slots; union_masks (B*P, g, g, 2) (``pair_cues.union_masks``, with
         box masks or region statistics); pair_pixels (B*P, s, s, 5)
-        (``pair_cues.union_pixels``, with the pixel branch) -> logits (B, P, 3).
+        (``pair_cues.union_pixels``, with the pixel branch) -> logits (B, P, 3). pair_valid
+        (B, P) and train: the relation MLP's BatchNorm in training (``RelationHead``).
 
         The union vector is the union branch's (with the masks as extra channels under
         ``relation.box_masks``), then the region statistics' and the pixel branch's vectors.
@@ -260,7 +269,7 @@ class MultiTaskNet(nn.Module):
             fu = jnp.concatenate([fu, region], axis=-1)
         if pair_pixels is not None:
             fu = jnp.concatenate([fu, self.rel_pixels(pair_pixels).reshape(b, p, -1)], axis=-1)
-        return self.relation_head(f1[:, first], f2[:, second], fu)
+        return self.relation_head(f1[:, first], f2[:, second], fu, pair_valid, train)
 
     def dedup_outputs(self, features, boxes, classes, scores, valid):
         """``model.dedup`` on the first K detections (``perception/dedup.py``).
@@ -429,7 +438,8 @@ class MultiTaskNet(nn.Module):
                                                   batch["object_valid"][:, :d])
         pi, pj = ordered_pairs(d)
         rel_logits, rel_valid = self.relation_outputs(
-            feats, batch["boxes"][:, :d], batch["object_valid"][:, :d], batch["image"])
+            feats, batch["boxes"][:, :d], batch["object_valid"][:, :d], batch["image"],
+            train=True)
         out = dict(
             rpn_logits=rpn_logits, rpn_deltas=rpn_deltas, rpn_targets=rpn_t,
             cls_logits=cls_logits, box_deltas=box_deltas, roi_targets=roi_t,
@@ -447,7 +457,7 @@ class MultiTaskNet(nn.Module):
                 det_boxes, det_classes, det_valid, batch["boxes"], batch["classes"],
                 batch["object_valid"], batch["relations"])
             logits2, valid2 = self.relation_outputs(feats, det_boxes, det_valid,
-                                                    batch["image"])
+                                                    batch["image"], train=True)
             out["rel_logits_online"] = logits2
             out["rel_labels_online"] = labels[:, pi, pj]
             out["rel_valid_online"] = valid2 & valid[:, pi, pj]

@@ -7,6 +7,7 @@ allowed ones; ``MultiTaskNet.setup`` calls it.
 from __future__ import annotations
 
 from mtgrasp_jax.perception import grasp
+from mtgrasp_jax.reasoning import relation
 
 ROI_HEADS = ("conv5", "mlp")
 POOL_MODES = ("align", "align_avg")   # torchvision RoIAlign; the authors' RoIAlignAvg
@@ -24,9 +25,10 @@ RELATION_DIRECTIONS = ("averaged", "class_major")
 
 def check_model_config(model_cfg) -> None:
     """ValueError for a ``model`` config section the network cannot build: an unknown
-    ``roi.head`` / ``relation.head`` / ``roi.pool_mode`` / ``backbone.stem_pool``, or
-    ``relation.box_masks`` without the "mlp" relation head (the masks join the union branch as
-    two extra channels of its flattened input)."""
+    ``roi.head`` / ``relation.head`` / ``roi.pool_mode`` / ``backbone.stem_pool`` /
+    ``grasp.trunk_norm`` / ``relation.mlp_norm``, or ``relation.box_masks`` without the "mlp"
+    relation head (the masks join the union branch as two extra channels of its flattened
+    input)."""
     for section in ("roi", "relation"):
         kind = model_cfg[section].head
         if kind not in ROI_HEADS:
@@ -46,6 +48,12 @@ def check_model_config(model_cfg) -> None:
     if model_cfg.grasp.decode not in grasp.DECODES:
         raise ValueError(f"model.grasp.decode must be one of {grasp.DECODES}, got "
                          f"{model_cfg.grasp.decode!r}")
+    if model_cfg.grasp.trunk_norm not in grasp.TRUNK_NORMS:
+        raise ValueError(f"model.grasp.trunk_norm must be one of {grasp.TRUNK_NORMS}, got "
+                         f"{model_cfg.grasp.trunk_norm!r}")
+    if model_cfg.relation.mlp_norm not in relation.MLP_NORMS:
+        raise ValueError(f"model.relation.mlp_norm must be one of {relation.MLP_NORMS}, got "
+                         f"{model_cfg.relation.mlp_norm!r}")
     if model_cfg.backbone.stem_pool not in STEM_POOLS:
         raise ValueError(f"model.backbone.stem_pool must be one of {STEM_POOLS}, got "
                          f"{model_cfg.backbone.stem_pool!r}")

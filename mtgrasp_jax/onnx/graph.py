@@ -216,10 +216,26 @@ def dense(g: Graph, x: str, params: dict, name: str) -> str:
                          g.const(params["bias"], f"{name}/B")], name)
 
 
-def dense_relu_stack(g: Graph, x: str, params: dict, count: int, name: str) -> str:
-    """Gemm + Relu per layer fc0 .. fc{count - 1}."""
+def layer_folded(params: dict, frozen: dict, layer: str, bn: str) -> tuple[np.ndarray, np.ndarray]:
+    """(kernel, bias) of ``params[layer]``, with the inference-mode BatchNorm ``bn`` that
+    follows it folded in when the module has one (``model.batch_norm``: the grasp trunk's
+    ``eval_bn``, the relation MLP's ``batch_norm``; a bias-free layer then gets a bias)."""
+    from mtgrasp_jax.model.batch_norm import fold_batch_norm
+
+    kernel, bias = params[layer]["kernel"], params[layer].get("bias")
+    if bn in params:
+        return fold_batch_norm(kernel, bias, params[bn], frozen[bn])
+    return f32(kernel), None if bias is None else f32(bias)
+
+
+def dense_relu_stack(g: Graph, x: str, params: dict, count: int, name: str,
+                     frozen: dict | None = None) -> str:
+    """Gemm + Relu per layer fc0 .. fc{count - 1} (each with its BatchNorm bn{i}, in
+    ``params`` / ``frozen``, folded in when it has one)."""
     for i in range(count):
-        x = g.op("Relu", [dense(g, x, params[f"fc{i}"], f"{name}/fc{i}")], f"{name}/relu{i}")
+        w, b = layer_folded(params, frozen or {}, f"fc{i}", f"bn{i}")
+        x = g.op("Relu", [dense(g, x, dict(kernel=w, bias=b), f"{name}/fc{i}")],
+                 f"{name}/relu{i}")
     return x
 
 

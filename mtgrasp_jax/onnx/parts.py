@@ -118,12 +118,12 @@ def build_object_grasp_heads(model, variables):
     pg = params["grasp_head"]
     z = x
     for i in range(m.grasp_head.num_blocks):
-        p, name = pg[f"block{i}"], f"grasp_head/block{i}"
-        t = g.op("Relu", [ops.conv(g, z, p["conv1"]["kernel"], p["conv1"]["bias"], 1, 0,
-                                   f"{name}/conv1")], f"{name}/relu1")
-        t = g.op("Relu", [ops.conv(g, t, p["conv2"]["kernel"], p["conv2"]["bias"], 1, 1,
-                                   f"{name}/conv2")], f"{name}/relu2")
-        t = ops.conv(g, t, p["conv3"]["kernel"], p["conv3"]["bias"], 1, 0, f"{name}/conv3")
+        name = f"grasp_head/block{i}"
+        layer = lambda n, blk=f"block{i}": ops.layer_folded(  # noqa: E731
+            pg[blk], frozen.get("grasp_head", {}).get(blk, {}), f"conv{n}", f"bn{n}")
+        t = g.op("Relu", [ops.conv(g, z, *layer(1), 1, 0, f"{name}/conv1")], f"{name}/relu1")
+        t = g.op("Relu", [ops.conv(g, t, *layer(2), 1, 1, f"{name}/conv2")], f"{name}/relu2")
+        t = ops.conv(g, t, *layer(3), 1, 0, f"{name}/conv3")
         z = g.op("Relu", [g.op("Add", [z, t], f"{name}/residual")], f"{name}/out")
     reg = ops.conv(g, z, pg["reg"]["kernel"], pg["reg"]["bias"], 1, 1, "grasp_head/reg")
     gcl = ops.conv(g, z, pg["cls"]["kernel"], pg["cls"]["bias"], 1, 1, "grasp_head/cls")
@@ -185,7 +185,8 @@ def build_relation_head(model, variables):
                                  params["rel_pixels"], "rel_pixels"))
     x = g.op("Concat", feats, "relation_head/concat", axis=1)
     pr = params["relation_head"]
-    x = ops.dense_relu_stack(g, x, pr, len(m.relation_head.hidden), "relation_head")
+    x = ops.dense_relu_stack(g, x, pr, len(m.relation_head.hidden), "relation_head",
+                             frozen.get("relation_head", {}))
     out = g.op("Identity", [ops.dense(g, x, pr["cls"], "relation_head/cls")], "relation_logits")
     inputs = [value_info("pooled_objects", ["D", gs, gs, c4]),
               value_info("pooled_unions", ["P", gs, gs, c4]),

@@ -60,14 +60,16 @@ def roi_targets(key, proposals, proposal_valid, gt_boxes, gt_classes, gt_valid, 
       ``boxes.encode(matched GT, roi, stds)``, zero except on foreground slots; matched_gt: (B, R)
       int32 GT slot; is_fg: (B, R) bool; max_iou: (B, R); source: (B, R) int32 index into the
       concatenation ``[proposals, gt_boxes]`` (P + M candidates).
-    ``plus_one``: the targets are ``boxes.encode_plus_one`` (py-faster-rcnn's).
+    ``plus_one``: py-faster-rcnn's "+1" IoU for the sampling and ``boxes.encode_plus_one``
+    targets.
     """
     proposals = jnp.asarray(proposals, jnp.float32)
     gt_boxes = jnp.asarray(gt_boxes, jnp.float32)
     gt_valid = jnp.asarray(gt_valid, bool)
     cand_boxes = jnp.concatenate([proposals, gt_boxes], axis=1)  # (B, P+M, 4)
     cand_valid = jnp.concatenate([jnp.asarray(proposal_valid, bool), gt_valid], axis=1)
-    iou = box_ops.pairwise_iou(cand_boxes, gt_boxes, cand_valid, gt_valid, xp=jnp)
+    iou = box_ops.pairwise_iou(cand_boxes, gt_boxes, cand_valid, gt_valid, xp=jnp,
+                               plus_one=plus_one)
     max_iou = jnp.max(iou, axis=-1)
     matched = jnp.argmax(iou, axis=-1).astype(jnp.int32)
     any_gt = jnp.any(gt_valid, axis=-1, keepdims=True)

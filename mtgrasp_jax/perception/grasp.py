@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from mtgrasp_jax.geometry import grasps as grasp_ops
+from mtgrasp_jax.model.batch_norm import EvalBatchNorm
 from mtgrasp_jax.ops import anchors as anchor_ops
 from mtgrasp_jax.ops.loss_terms import safe_div, smooth_l1, softmax_cross_entropy
 
@@ -23,19 +24,36 @@ GRASPABLE = 1
 _normal = nn.initializers.normal
 
 
-class _Bottleneck(nn.Module):
-    """Plain bottleneck ResBlock (1x1 -> 3x3 -> 1x1, identity shortcut), no normalisation.
+TRUNK_NORMS = ("none", "eval_bn")   # model.grasp.trunk_norm
+# He initialisation (fan-in, ReLU) from an untruncated normal: PyTorch's kaiming_normal_, the
+# authors' grasp trunk.
+_kaiming = nn.initializers.variance_scaling(2.0, "fan_in", "normal")
 
-    The grasp head is trained from scratch: the blocks have conv biases and no normalisation
-    (the authors' code has train-mode BatchNorm here; docs/architecture.md).
+
+class _Bottleneck(nn.Module):
+    """Bottleneck ResBlock (1x1 -> 3x3 -> 1x1, identity shortcut, ReLU after the sum).
+
+    ``norm = "none"``: convs with biases and no normalisation, the last conv zero-initialised
+    (the block starts as the identity). ``norm = "eval_bn"`` (the authors'): bias-free
+    He-initialised convs, each followed by an :class:`EvalBatchNorm` (bn1, bn2, bn3).
     """
 
     width: int
+    norm: str = "none"
     dtype: jnp.dtype = jnp.float32
 
     @nn.compact
     def __call__(self, x):
         c = x.shape[-1]
+        if self.norm == "eval_bn":
+            def conv_bn(y, features, size, n):
+                y = nn.Conv(features, (size, size), padding=size // 2, use_bias=False,
+                            kernel_init=_kaiming, dtype=self.dtype, name=f"conv{n}")(y)
+                return EvalBatchNorm(name=f"bn{n}")(y)
+
+            y = nn.relu(conv_bn(x, self.width, 1, 1))
+            y = nn.relu(conv_bn(y, self.width, 3, 2))
+            return nn.relu(x + conv_bn(y, c, 1, 3))
         y = nn.relu(nn.Conv(self.width, (1, 1), dtype=self.dtype, name="conv1")(x))
         y = nn.relu(nn.Conv(self.width, (3, 3), padding=1, dtype=self.dtype, name="conv2")(y))
         y = nn.Conv(c, (1, 1), dtype=self.dtype, kernel_init=nn.initializers.zeros,
@@ -48,18 +66,20 @@ class GraspHead(nn.Module):
 
     Returns deltas (R, g*g*k, 5) (Eq. 1, normalised by the target std) and logits
     (R, g*g*k, 2) (index 1 = graspable), ordered (iy, ix, a) like ``ops.anchors.grasp_anchors``.
+    ``trunk_norm``: the bottlenecks' normalisation (``_Bottleneck``).
     """
 
     k: int = 4
     width: int = 256
     num_blocks: int = 3
+    trunk_norm: str = "none"
     dtype: jnp.dtype = jnp.float32
 
     @nn.compact
     def __call__(self, pooled):
         x = pooled.astype(self.dtype)
         for i in range(self.num_blocks):
-            x = _Bottleneck(self.width, self.dtype, name=f"block{i}")(x)
+            x = _Bottleneck(self.width, self.trunk_norm, self.dtype, name=f"block{i}")(x)
         deltas = nn.Conv(5 * self.k, (3, 3), padding=1, dtype=self.dtype,
                          kernel_init=_normal(0.001), name="reg")(x)
         logits = nn.Conv(2 * self.k, (3, 3), padding=1, dtype=self.dtype,

@@ -55,7 +55,7 @@ class RPNHead(nn.Module):
 
 def rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou=0.7,
                          negative_iou=0.3, allowed_border=0.0, positive_top_k=0,
-                         top_k_min_iou=None):
+                         top_k_min_iou=None, plus_one: bool = False):
     """RPN anchor labelling before sampling (Faster R-CNN rules), batched.
 
     Args:
@@ -72,6 +72,9 @@ def rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou=0
         ``positive_iou`` (a thin bar between two rows of anchor centres) gets k positives
         instead of one. 0: the paper's rule only. top_k_min_iou: the IoU those anchors must
         reach instead (None: ``negative_iou``).
+      plus_one: py-faster-rcnn's rules (``anchor_target_layer``): the "+1" IoU
+        (``boxes.pairwise_iou(plus_one=True)``) and ``x2 < w + border``, ``y2 < h + border``
+        (strict) for inside.
     Returns dict:
       inside: (B, A) bool, the anchor lies within ``[-border, w + border] x [-border, h + border]``
         (all True for a negative border); anchors that cross the boundary are ignored
@@ -93,10 +96,12 @@ def rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou=0
     if b < 0:
         inside = jnp.ones((size.shape[0], anchors.shape[0]), bool)
     else:
+        below = jnp.less if plus_one else jnp.less_equal
         inside = ((anchors[None, :, 0] >= -b) & (anchors[None, :, 1] >= -b)
-                  & (anchors[None, :, 2] <= w + b) & (anchors[None, :, 3] <= h + b))  # (B, A)
+                  & below(anchors[None, :, 2], w + b) & below(anchors[None, :, 3], h + b))
 
-    iou = box_ops.pairwise_iou(anchors[None], gt_boxes, valid_b=gt_valid, xp=jnp)  # (B, A, M)
+    iou = box_ops.pairwise_iou(anchors[None], gt_boxes, valid_b=gt_valid, xp=jnp,
+                               plus_one=plus_one)  # (B, A, M)
     max_iou = jnp.max(iou, axis=-1)
     matched = jnp.argmax(iou, axis=-1).astype(jnp.int32)
 
@@ -137,7 +142,8 @@ def rpn_targets(key, anchors, gt_boxes, gt_valid, image_size, positive_iou=0.7,
     anchors = jnp.asarray(anchors, jnp.float32)
     gt_boxes = jnp.asarray(gt_boxes, jnp.float32)
     cand = rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou,
-                                negative_iou, allowed_border, positive_top_k, top_k_min_iou)
+                                negative_iou, allowed_border, positive_top_k, top_k_min_iou,
+                                plus_one)
     bsz = gt_boxes.shape[0]
     keys = jax.random.split(key, bsz)
     pos_sel, neg_sel = jax.vmap(sampling.sample_mask, in_axes=(0, 0, 0, None, None))(

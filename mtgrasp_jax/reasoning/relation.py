@@ -17,6 +17,7 @@ import numpy as np
 
 from mtgrasp_jax.geometry import boxes as box_ops
 from mtgrasp_jax.labels import MIRROR_INDEX, NONE, NUM_RELATIONS
+from mtgrasp_jax.model.batch_norm import MaskedBatchNorm
 from mtgrasp_jax.ops.loss_terms import safe_div, softmax_cross_entropy
 
 _normal = nn.initializers.normal
@@ -38,23 +39,34 @@ def pairs_to_matrix(values, n: int, fill=0.0):
     return out.at[:, pi, pj].set(values)
 
 
-class RelationHead(nn.Module):
-    """OP2L classifier: concatenated (o1, o2, union) features (P, 3*F) -> MLP -> (P, 3) logits.
+MLP_NORMS = ("none", "batch_norm")   # model.relation.mlp_norm
 
-    The hidden layers are He-initialised (ReLU): with N(0, 0.01) hidden layers, as for a
-    final classifier, the gradient reaching the o1 / o2 / union branches shrinks by about
-    0.01 * sqrt(width) per layer, and the branches hardly learn (the head then tells "no
-    relation" from the boxes' layout but not which object lies on top). The last layer keeps
-    N(0, 0.01).
+
+class RelationHead(nn.Module):
+    """OP2L classifier: concatenated (o1, o2, union) features (..., 3*F) -> MLP -> (..., 3)
+    logits.
+
+    ``norm = "none"``: fc -> ReLU per hidden layer, He-initialised (with N(0, 0.01) hidden
+    layers, as for a final classifier, and no normalisation, the gradient reaching the o1 / o2 /
+    union branches shrinks by about 0.01 * sqrt(width) per layer, and the branches hardly learn).
+    ``norm = "batch_norm"`` (the authors'): fc -> BatchNorm1d -> ReLU, N(0, 0.01) fc layers
+    (the BatchNorm undoes their scale); the BatchNorm (``MaskedBatchNorm``) trains on the valid
+    pairs' statistics (``valid``, the pair mask, shaped like the features without their last
+    axis) when ``train``. The last layer is N(0, 0.01) either way; biases start at 0.
     """
 
     hidden: Sequence[int] = (2048, 2048)
+    norm: str = "none"
 
     @nn.compact
-    def __call__(self, f1, f2, fu):
+    def __call__(self, f1, f2, fu, valid=None, train: bool = False):
         x = jnp.concatenate([f1, f2, fu], axis=-1).astype(jnp.float32)
+        init = _normal(0.01) if self.norm == "batch_norm" else nn.initializers.he_normal()
         for i, h in enumerate(self.hidden):
-            x = nn.relu(nn.Dense(h, kernel_init=nn.initializers.he_normal(), name=f"fc{i}")(x))
+            x = nn.Dense(h, kernel_init=init, name=f"fc{i}")(x)
+            if self.norm == "batch_norm":
+                x = MaskedBatchNorm(name=f"bn{i}")(x, valid, train)
+            x = nn.relu(x)
         return nn.Dense(NUM_RELATIONS, kernel_init=_normal(0.01), name="cls")(x)
 
 

@@ -11,7 +11,8 @@ import jax
 @flax.struct.dataclass
 class TrainState:
     """step: int32 scalar; params: trainable ``params`` collection; frozen: the ``frozen``
-    collection (FrozenBatchNorm statistics); opt_state: optax state; rng: PRNG key data."""
+    collection (BatchNorm statistics: fixed ones, and the relation MLP's running statistics
+    that the train step updates); opt_state: optax state; rng: PRNG key data."""
 
     step: jax.Array
     params: Any

@@ -161,18 +161,23 @@ def make_train_step(config, model, tx, mesh: Mesh, online_relations: bool = Fals
     data = NamedSharding(mesh, PartitionSpec("data"))
 
     def loss_fn(params, frozen, batch, key):
-        out = model.apply({"params": params, "frozen": frozen}, batch, key, online_relations,
-                          method=MultiTaskNet.train_outputs)
+        # "frozen" is mutable: the relation MLP's BatchNorm1d moves its running statistics
+        # (model/batch_norm.py); every other statistic comes back unchanged.
+        out, updated = model.apply({"params": params, "frozen": frozen}, batch, key,
+                                   online_relations, method=MultiTaskNet.train_outputs,
+                                   mutable=["frozen"])
         total, terms = compute_losses(out, config)
-        return total, dict(terms, num_proposals=jnp.mean(out["num_proposals"]))
+        aux = dict(terms, num_proposals=jnp.mean(out["num_proposals"]))
+        return total, (aux, updated.get("frozen", frozen))
 
     def step(state: TrainState, batch):
         key = jax.random.fold_in(state.rng, state.step)
-        (total, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+        (total, (aux, frozen)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
             state.params, state.frozen, batch, key)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = jax.tree_util.tree_map(lambda p, u: p + u, state.params, updates)
-        new = state.replace(step=state.step + 1, params=params, opt_state=opt_state)
+        new = state.replace(step=state.step + 1, params=params, frozen=frozen,
+                            opt_state=opt_state)
         metrics = dict(aux, loss=total, grad_norm=_global_norm(grads))
         return new, metrics
 

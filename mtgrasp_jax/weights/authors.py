@@ -24,19 +24,21 @@ authors                                     project (``params`` unless said othe
 ``VMRN_obj_rpn.RPN_cls_score`` (2A)         ``rpn/cls`` (A): logit a = row A + a - row a
 ``VMRN_obj_rpn.RPN_bbox_pred``              ``rpn/box`` (same channel order 4a + d)
 ``VMRN_obj_cls_score`` / ``_bbox_pred``     ``object_head/cls`` / ``box`` (kernel = W.T)
-``VMRN_rel_cls_score.fc1`` + ``bn1``        ``relation_head/fc0``, BatchNorm1d folded in
-``VMRN_rel_cls_score.fc2`` + ``bn2``        ``relation_head/fc1``, BatchNorm1d folded in
+``VMRN_rel_cls_score.fc{n}``                ``relation_head/fc{n-1}`` (n = 1, 2)
+``VMRN_rel_cls_score.bn{n}``                ``relation_head/bn{n-1}`` (scale, bias; running
+                                            statistics: ``frozen/relation_head/bn{n-1}``)
 ``VMRN_rel_cls_score.outlayer``             ``relation_head/cls``
-``MGN_top.i.conv{n}`` + ``bn{n}``           ``grasp_head/block{i}/conv{n}``, BN folded in
+``MGN_top.i.conv{n}``                       ``grasp_head/block{i}/conv{n}`` (bias-free)
+``MGN_top.i.bn{n}``                         ``grasp_head/block{i}/bn{n}`` (as the relation BN)
 ``MGN_classifier.loc``                      ``grasp_head/reg``: anchors a -> k-1-a, dθ negated
 ``MGN_classifier.conf``                     ``grasp_head/cls``: anchors a -> k-1-a
 ==========================================  ================================================
 
-BatchNorm weight, bias, running_mean, running_var are gamma, beta, mean, var (eps 1e-5, eval
-mode); ``*.num_batches_tracked`` is read by nobody (and absent from PyTorch 0.4.0 files).
-Folding an eval-mode BN ``y = (x - mean) s + beta``, ``s = gamma / sqrt(var + eps)``, into the
-layer before it: ``W' = W s`` per output channel, ``b' = b s + beta - mean s`` (b = 0 for the
-bias-free grasp convs). The grasp head's anchors: the authors' angles (-67.5, -22.5, 22.5, 67.5)
+BatchNorm weight, bias, running_mean, running_var are scale, bias, mean, var (eps 1e-5);
+``*.num_batches_tracked`` is read by nobody (and absent from PyTorch 0.4.0 files). The heads'
+BatchNorms (``model.grasp.trunk_norm = "eval_bn"``, ``model.relation.mlp_norm = "batch_norm"``,
+``model/batch_norm.py``) keep their trainable scale and bias in ``params`` and their statistics
+in ``frozen``. The grasp head's anchors: the authors' angles (-67.5, -22.5, 22.5, 67.5)
 count counter-clockwise on screen, the project's clockwise (``docs/conventions.md``), so the
 authors' anchor a is the project's k - 1 - a and its dθ output changes sign (weights and bias).
 """
@@ -52,7 +54,6 @@ import numpy as np
 from mtgrasp_jax.weights.layout import Tree, WeightsError, flatten_tree, unflatten_tree
 
 AUTHORS = "ZhangHanbo/Visual-Manipulation-Relationship-Network-Pytorch@a2f7b43"
-BN_EPS = 1e-5                        # PyTorch's BatchNorm default, the authors' everywhere
 
 Shape = tuple[int, ...]
 Leaf = tuple[str, tuple[str, ...]]   # (collection, path inside it)
@@ -89,18 +90,6 @@ def _kernel(w: np.ndarray) -> np.ndarray:
     return np.transpose(w, (2, 3, 1, 0))
 
 
-def _bn_scale(gamma, var) -> np.ndarray:
-    return np.asarray(gamma, np.float64) / np.sqrt(np.asarray(var, np.float64) + BN_EPS)
-
-
-def _fold(w, b, gamma, beta, mean, var) -> tuple[np.ndarray, np.ndarray]:
-    """W (out, ...) and b (out,) of a layer followed by eval-mode BN -> one layer's W', b'."""
-    s = _bn_scale(gamma, var)
-    w2 = np.asarray(w, np.float64) * s.reshape((-1,) + (1,) * (np.ndim(w) - 1))
-    b2 = (np.asarray(b, np.float64) - np.asarray(mean, np.float64)) * s + np.asarray(beta)
-    return w2, b2
-
-
 def _reverse_anchors(x: np.ndarray, per_anchor: int, negate: int | None) -> np.ndarray:
     """Output channels (k * per_anchor, ...) of anchor a -> those of anchor k - 1 - a, with
     channel ``negate`` of each anchor's ``per_anchor`` sign-flipped."""
@@ -132,16 +121,6 @@ def _t_dense(w, b):
     return [np.transpose(w), b]
 
 
-def _t_dense_bn(w, b, gamma, beta, mean, var):
-    w2, b2 = _fold(w, b, gamma, beta, mean, var)
-    return [np.transpose(w2), b2]
-
-
-def _t_conv_bn(w, gamma, beta, mean, var):
-    w2, b2 = _fold(w, np.zeros(w.shape[0]), gamma, beta, mean, var)
-    return [_kernel(w2), b2]
-
-
 def _t_grasp_reg(w, b):  # (x, y, w, h, theta) per anchor: theta is channel 4
     return [_kernel(_reverse_anchors(w, 5, 4)), _reverse_anchors(b, 5, 4)]
 
@@ -152,7 +131,7 @@ def _t_grasp_cls(w, b):  # (not graspable, graspable) per anchor
 
 TRANSFORMS: dict[str, Callable[..., list]] = {
     "conv": _t_conv, "bn": _t_bn, "conv_bias": _t_conv_bias, "rpn_cls": _t_rpn_cls,
-    "dense": _t_dense, "dense_bn": _t_dense_bn, "conv_bn": _t_conv_bn,
+    "dense": _t_dense,
     "grasp_reg": _t_grasp_reg, "grasp_cls": _t_grasp_cls,
 }
 
@@ -252,11 +231,9 @@ def _conv5_name(seq: str) -> Callable[[tuple[str, ...]], str | None]:
     return name
 
 
-def _biased(tree: _Tree, kind: str, key: str, path: tuple[str, ...], conv: bool,
-            optional: tuple[str, ...] = (), bn: str | None = None) -> Rule | None:
+def _biased(tree: _Tree, kind: str, key: str, path: tuple[str, ...], conv: bool) -> Rule | None:
     """A layer with kernel + bias at ``params/path`` from the authors' ``key.weight`` and
-    ``key.bias`` (none for "conv_bn": their grasp convs are bias-free), with the BatchNorm
-    ``bn`` that follows it folded in."""
+    ``key.bias``."""
     k = tree.take("params", *path, "kernel")
     b = tree.take("params", *path, "bias")
     if k is None or b is None:
@@ -264,14 +241,35 @@ def _biased(tree: _Tree, kind: str, key: str, path: tuple[str, ...], conv: bool,
     w_shape = _oihw(k) if conv else (k[1], k[0])
     if kind == "rpn_cls":
         w_shape = (2 * w_shape[0],) + w_shape[1:]
-    sources = [(f"{key}.weight", w_shape)]
-    if kind != "conv_bn":
-        sources.append((f"{key}.bias", (w_shape[0],)))
-    if bn is not None:
-        keys, optional = _bn_keys(bn, w_shape[0])
-        sources += keys
-    return Rule(kind, tuple(sources), ((("params", path + ("kernel",)), k),
-                                       (("params", path + ("bias",)), b)), optional)
+    return Rule(kind, ((f"{key}.weight", w_shape), (f"{key}.bias", (w_shape[0],))),
+                ((("params", path + ("kernel",)), k), (("params", path + ("bias",)), b)))
+
+
+def _bias_free_conv(tree: _Tree, key: str, path: tuple[str, ...]) -> Rule | None:
+    k = tree.take("params", *path, "kernel")
+    if k is None:
+        return None
+    return Rule("conv", ((f"{key}.weight", _oihw(k)),), ((("params", path + ("kernel",)), k),))
+
+
+# A head's BatchNorm (model/batch_norm.py): trainable scale / bias, statistics in "frozen".
+_HEAD_BN_LEAVES = (("params", "scale"), ("params", "bias"), ("frozen", "mean"),
+                   ("frozen", "var"))
+
+
+def _head_bn(tree: _Tree, key: str, path: tuple[str, ...], option: str) -> Rule | None:
+    """The authors' BatchNorm ``key`` -> the head's BatchNorm at ``path`` (``option``: the
+    config value that gives the network one, named when it has none)."""
+    if not any(p == path + (n,) for (_, p) in tree.flat for _, n in _HEAD_BN_LEAVES):
+        tree.problems.append(f"the network has no {'/'.join(path)} (the authors' {key}): "
+                             f"{option}")
+        return None
+    shapes = [tree.take(c, *path, n) for c, n in _HEAD_BN_LEAVES]
+    if any(s is None for s in shapes):
+        return None
+    keys, optional = _bn_keys(key, shapes[0][0])
+    return Rule("bn", tuple(keys), tuple(((c, path + (n,)), s) for (c, n), s
+                                         in zip(_HEAD_BN_LEAVES, shapes, strict=True)), optional)
 
 
 def _names(tree: _Tree, top: str) -> set[str]:
@@ -312,8 +310,9 @@ def authors_rules(shapes: Mapping[str, Tree]) -> list[Rule]:
             f"the relation head has {len(fcs)} hidden layers, the authors' MLP 2 (fc1 + bn1, "
             "fc2 + bn2): model.relation.hidden must have two widths")
     for i, fc in enumerate(fcs[:2]):
-        add(_biased(tree, "dense_bn", f"{rel}.fc{i + 1}", ("relation_head", fc), conv=False,
-                    bn=f"{rel}.bn{i + 1}"))
+        add(_biased(tree, "dense", f"{rel}.fc{i + 1}", ("relation_head", fc), conv=False))
+        add(_head_bn(tree, f"{rel}.bn{i + 1}", ("relation_head", f"bn{i}"),
+                     "model.relation.mlp_norm must be 'batch_norm'"))
     add(_biased(tree, "dense", f"{rel}.outlayer", ("relation_head", "cls"), conv=False))
 
     blocks = sorted((n for n in _names(tree, "grasp_head") if re.fullmatch(r"block\d+", n)),
@@ -321,8 +320,9 @@ def authors_rules(shapes: Mapping[str, Tree]) -> list[Rule]:
     for blk in blocks:
         i = blk.removeprefix("block")
         for n in (1, 2, 3):
-            add(_biased(tree, "conv_bn", f"MGN_top.{i}.conv{n}", ("grasp_head", blk, f"conv{n}"),
-                        conv=True, bn=f"MGN_top.{i}.bn{n}"))
+            add(_bias_free_conv(tree, f"MGN_top.{i}.conv{n}", ("grasp_head", blk, f"conv{n}")))
+            add(_head_bn(tree, f"MGN_top.{i}.bn{n}", ("grasp_head", blk, f"bn{n}"),
+                         "model.grasp.trunk_norm must be 'eval_bn'"))
     add(_biased(tree, "grasp_reg", "MGN_classifier.loc", ("grasp_head", "reg"), conv=True))
     add(_biased(tree, "grasp_cls", "MGN_classifier.conf", ("grasp_head", "cls"), conv=True))
 

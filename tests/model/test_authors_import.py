@@ -321,11 +321,14 @@ def test_resnet101_key_and_shape_map():
                                               (1, 1, 512, 15)),
         "MGN_classifier.loc.weight": ("grasp_reg", ("params", ("grasp_head", "reg", "kernel")),
                                       (3, 3, 1024, 20)),
-        "MGN_top.2.bn3.running_var": ("conv_bn",
-                                      ("params", ("grasp_head", "block2", "conv3", "bias")),
+        "MGN_top.2.bn3.running_var": ("bn", ("frozen", ("grasp_head", "block2", "bn3", "var")),
                                       (1024,)),
-        "VMRN_rel_cls_score.bn2.weight": ("dense_bn", ("params", ("relation_head", "fc1",
-                                                                  "kernel")), (2048, 2048)),
+        "MGN_top.0.conv2.weight": ("conv", ("params", ("grasp_head", "block0", "conv2",
+                                                       "kernel")), (3, 3, 256, 256)),
+        "VMRN_rel_cls_score.bn2.weight": ("bn", ("params", ("relation_head", "bn1", "scale")),
+                                          (2048,)),
+        "VMRN_rel_cls_score.fc2.weight": ("dense", ("params", ("relation_head", "fc1",
+                                                               "kernel")), (2048, 2048)),
         "VMRN_base.6.22.bn3.running_mean": ("bn", ("frozen", ("backbone", "layer3", "block_22",
                                                               "bn3", "mean")), (1024,)),
         "VMRN_rel_top_union.0.0.downsample.0.weight": (
@@ -394,7 +397,8 @@ def test_object_head_is_the_linears(tiny):
     close(deltas, linear(x, sd, "VMRN_obj_bbox_pred").reshape(5, -1, 4))
 
 
-def test_relation_head_folds_batchnorm1d(tiny):
+def test_relation_head_is_the_classifier_in_eval_mode(tiny):
+    """fc1 -> BatchNorm1d (running statistics) -> ReLU -> fc2 -> ... -> outlayer."""
     _, model, variables, sd, _ = tiny
     f1, f2, fu = np.random.default_rng(5).normal(0, 1, (3, 6, 128))
     ours = apply(model, variables, lambda m, a, b, c: m.relation_head(a, b, c),
@@ -438,26 +442,31 @@ def test_grasp_head_reorders_anchors_and_flips_the_angle(tiny):
     assert np.max(np.abs(turn)) < 1e-3
 
 
-def test_bn_folding_and_frozen_statistics(tiny):
-    """The folded grasp conv and relation fc equal W s, b s + beta - mean s; the frozen
-    BatchNorms keep the authors' four vectors as they are; the RPN logit is fg - bg."""
+def test_batchnorms_keep_the_authors_vectors(tiny):
+    """Every BatchNorm keeps the authors' four vectors as they are: the frozen ones (backbone,
+    conv5 copies) in ``frozen``, the heads' (grasp trunk, relation MLP) with scale and bias in
+    ``params`` (trainable) and the statistics in ``frozen``; the heads' bias-free convs and
+    the fcs are the authors' weights transposed; the RPN logit is fg - bg."""
     _, _, variables, sd, _ = tiny
     p, fz = variables["params"], variables["frozen"]
-    s = f64(sd["MGN_top.1.bn2.weight"]) / np.sqrt(f64(sd["MGN_top.1.bn2.running_var"]) + EPS)
-    w = f64(sd["MGN_top.1.conv2.weight"]) * s[:, None, None, None]
-    close(p["grasp_head"]["block1"]["conv2"]["kernel"], w.transpose(2, 3, 1, 0), 1e-6)
-    close(p["grasp_head"]["block1"]["conv2"]["bias"],
-          f64(sd["MGN_top.1.bn2.bias"]) - f64(sd["MGN_top.1.bn2.running_mean"]) * s, 1e-6)
-    r = "VMRN_rel_cls_score"
-    s = f64(sd[f"{r}.bn1.weight"]) / np.sqrt(f64(sd[f"{r}.bn1.running_var"]) + EPS)
-    close(p["relation_head"]["fc0"]["kernel"], (f64(sd[f"{r}.fc1.weight"]) * s[:, None]).T, 1e-6)
-    close(p["relation_head"]["fc0"]["bias"],
-          (f64(sd[f"{r}.fc1.bias"]) - f64(sd[f"{r}.bn1.running_mean"])) * s
-          + f64(sd[f"{r}.bn1.bias"]), 1e-6)
+    leaves = (("scale", "weight"), ("bias", "bias"), ("mean", "running_mean"),
+              ("var", "running_var"))
     bn = fz["backbone"]["layer2"]["block_0"]["downsample_bn"]
-    for ours, theirs in (("scale", "weight"), ("bias", "bias"), ("mean", "running_mean"),
-                         ("var", "running_var")):
+    for ours, theirs in leaves:
         np.testing.assert_array_equal(bn[ours], sd[f"VMRN_base.5.0.downsample.1.{theirs}"])
+    r = "VMRN_rel_cls_score"
+    for path, key in ((("grasp_head", "block1", "bn2"), "MGN_top.1.bn2"),
+                      (("relation_head", "bn0"), f"{r}.bn1"),
+                      (("relation_head", "bn1"), f"{r}.bn2")):
+        for ours, theirs in leaves:
+            tree = p if ours in ("scale", "bias") else fz
+            for name in path:
+                tree = tree[name]
+            np.testing.assert_array_equal(tree[ours], sd[f"{key}.{theirs}"])
+    np.testing.assert_array_equal(p["grasp_head"]["block1"]["conv2"]["kernel"],
+                                  sd["MGN_top.1.conv2.weight"].transpose(2, 3, 1, 0))
+    assert set(p["grasp_head"]["block1"]["conv2"]) == {"kernel"}
+    np.testing.assert_array_equal(p["relation_head"]["fc0"]["kernel"], sd[f"{r}.fc1.weight"].T)
     a = sd["VMRN_obj_rpn.RPN_cls_score.bias"].shape[0] // 2
     np.testing.assert_allclose(p["rpn"]["cls"]["bias"], sd["VMRN_obj_rpn.RPN_cls_score.bias"][a:]
                                - sd["VMRN_obj_rpn.RPN_cls_score.bias"][:a], rtol=1e-6)

@@ -1,6 +1,7 @@
 """``configs/vmrd.py``'s network layout, shrunk (``tiny_setup.tiny_paper_config``): conv5
-object head and three conv5 relation copies, frozen BatchNorm, caffe style, backbone and conv5
-weights loaded from a file through ``mtgrasp_jax.weights``; two train steps and ``predict``."""
+object head and three conv5 relation copies, frozen BatchNorm (and the heads' BatchNorms),
+caffe style, backbone and conv5 weights loaded from a file through ``mtgrasp_jax.weights``;
+two train steps and ``predict``."""
 
 import jax
 import numpy as np
@@ -10,6 +11,7 @@ from mtgrasp_jax.model.network import MultiTaskNet
 from mtgrasp_jax.training.step import LOSS_TERMS, build_model, init_state, shard_batch
 from mtgrasp_jax.weights import expected_torch_keys
 from mtgrasp_jax.weights import main as weights_cli
+from mtgrasp_jax.weights.layout import flatten_tree
 
 
 def _random_torch_weights(path):
@@ -64,10 +66,18 @@ def test_paper_layout_loads_weights_trains_and_predicts(tiny_root, tmp_path):
         m = jax.device_get(metrics)
         for k in ("loss", *LOSS_TERMS):
             assert np.isfinite(m[k]), k
-    # frozen BN statistics and the frozen stem never change; the conv5 copies train apart
-    for a, b in zip(jax.tree.leaves(frozen_before), jax.tree.leaves(jax.device_get(state.frozen)),
-                    strict=True):
-        np.testing.assert_array_equal(a, b)
+    # frozen BN statistics (the grasp trunk's eval-mode ones too) and the frozen stem never
+    # change, the relation MLP's BatchNorm1d running statistics move; the conv5 copies train
+    # apart
+    after = flatten_tree(jax.device_get(state.frozen))
+    moved = []
+    for path, v in flatten_tree(frozen_before).items():
+        if path[0] == "relation_head":
+            moved.append(not np.array_equal(v, after[path]))
+        else:
+            np.testing.assert_array_equal(v, after[path])
+    assert len(moved) == 2 * len(cfg.model.relation.hidden) and all(moved)  # mean, var
+    assert {"bn1", "bn2", "bn3"} <= set(state.params["grasp_head"]["block0"])
     for a, b in zip(jax.tree.leaves(stem_before),
                     jax.tree.leaves(jax.device_get(state.params["backbone"]["stem"])),
                     strict=True):
