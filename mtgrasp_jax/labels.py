@@ -7,9 +7,11 @@ Object classes (docs/conventions.md): index 0 is ``__background__`` in every lis
 
 * ``VMRD_CLASSES``: VMRD's 31 classes, in the order of the authors' code (docs/data.md);
 * ``SYNTHETIC_CLASSES``: the 8 shape classes of the built-in synthetic scenes
-  (``data/synthetic.py``, docs/data.md).
+  (``data/synthetic.py``, docs/data.md);
+* ``SIM_CLASSES``: the 7 object classes of the MuJoCo simulator (``sim/objects.py``,
+  docs/sim.md).
 
-A config picks one by name (``data.classes``: ``"vmrd"`` or ``"synthetic"``,
+A config picks one by name (``data.classes``: ``"vmrd"``, ``"synthetic"`` or ``"sim"``,
 :func:`class_list_by_name`).
 
 Relation ids, for an ordered pair (o1, o2) of objects:
@@ -36,16 +38,24 @@ SYNTHETIC_CLASSES: tuple[str, ...] = (
     BACKGROUND, "bar", "disc", "ring", "triangle", "cross", "l_shape", "ellipse", "star",
 )
 
-CLASS_LISTS = ("vmrd", "synthetic")    # the names ``data.classes`` accepts
-CLASS_LIST_TITLES = {"vmrd": "VMRD", "synthetic": "synthetic-scenes"}  # for messages
+SIM_CLASSES: tuple[str, ...] = (
+    BACKGROUND, "box", "cube", "bar", "plate", "cylinder", "disc", "l_shape",
+)
+
+CLASS_LISTS = ("vmrd", "synthetic", "sim")    # the names ``data.classes`` accepts
+CLASS_LIST_TITLES = {"vmrd": "VMRD", "synthetic": "synthetic-scenes",
+                     "sim": "simulator"}  # for messages
 
 
 def class_list_by_name(name: str) -> tuple[str, ...]:
-    """The class names (background first) of the list called ``name``: 'vmrd' or 'synthetic'."""
+    """The class names (background first) of the list called ``name``: 'vmrd', 'synthetic' or
+    'sim'."""
     if name == "vmrd":
         return VMRD_CLASSES
     if name == "synthetic":
         return SYNTHETIC_CLASSES
+    if name == "sim":
+        return SIM_CLASSES
     raise ValueError(f"class list: expected one of {CLASS_LISTS}, got {name!r}")
 
 PARENT = 0

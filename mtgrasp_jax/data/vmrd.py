@@ -53,9 +53,9 @@ import numpy as np
 
 from mtgrasp_jax.data.jpeg import image_problem
 from mtgrasp_jax.data.record import SceneRecord
-from mtgrasp_jax.data.synthetic import is_synthetic_root
+from mtgrasp_jax.data.synthetic import is_synthetic_root, read_manifest
 from mtgrasp_jax.geometry.grasps import corners_to_rect
-from mtgrasp_jax.labels import CHILD, NONE, PARENT, VMRD_CLASSES, mirror_relation
+from mtgrasp_jax.labels import CHILD, CLASS_LISTS, NONE, PARENT, VMRD_CLASSES, mirror_relation
 
 log = logging.getLogger(__name__)
 
@@ -427,8 +427,15 @@ _REL = {PARENT: "parent", CHILD: "child", NONE: "none"}
 
 def default_class_list(root) -> str:
     """The class list to read ``root`` with: ``"synthetic"`` when it holds the built-in scenes
-    (their generator's manifest, ``synthetic.read_manifest``), else ``"vmrd"``."""
-    return "synthetic" if is_synthetic_root(root) else "vmrd"
+    (their generator's manifest, ``synthetic.read_manifest``), the manifest's ``"class_list"``
+    when it names one of ``labels.CLASS_LISTS`` (the simulator's scenes write ``"sim"``), else
+    ``"vmrd"``."""
+    if is_synthetic_root(root):
+        return "synthetic"
+    m = read_manifest(root)
+    if isinstance(m, dict) and m.get("class_list") in CLASS_LISTS:
+        return m["class_list"]
+    return "vmrd"
 
 
 if __name__ == "__main__":   # python -m mtgrasp_jax.data.vmrd check|show: vmrd_check.py

@@ -1,6 +1,6 @@
 """The VMRD reader's command line: ``python -m mtgrasp_jax.data.vmrd check|show`` (docs/data.md).
 
-    python -m mtgrasp_jax.data.vmrd check ROOT [--classes vmrd|synthetic]
+    python -m mtgrasp_jax.data.vmrd check ROOT [--classes vmrd|synthetic|sim]
     python -m mtgrasp_jax.data.vmrd show ROOT --id ID --out PICTURE [--split S] [--augment SEED]
 
 ``check`` reads every split with the reader (``data/vmrd.py``) not strict, decoding every image
@@ -193,7 +193,8 @@ def picture_path_problem(path) -> str | None:
 
 
 CLASSES_HELP = ("the class list (labels.py): default synthetic where ROOT holds the built-in "
-                "synthetic scenes (their manifest.json), else vmrd")
+                "synthetic scenes (their manifest.json), the manifest's class_list where it "
+                "names one (sim for the simulator's scenes), else vmrd")
 
 
 def main(argv=None) -> int:

@@ -1,0 +1,191 @@
+"""The free-floating parallel-jaw gripper executing a runtime ``RobotGrasp``.
+
+The robot frame of the grasp is the simulator's world frame (``sim.world``). The executor:
+
+1. orients the gripper: its local -z along ``grasp.approach``, its closing axis (local x) along
+   ``grasp.closing`` made perpendicular to the approach;
+2. opens to ``grasp.width`` plus ``OPEN_MARGIN`` (at most ``world.MAX_OPENING``), comes in above
+   the grasp point (``PREGRASP`` metres back along the approach) from high above the table,
+   then moves along the approach until the finger tips are ``depth_in`` past the grasp point, or
+   until a finger or the palm presses on something (a guarded move: it stops at first contact,
+   as a force-sensing arm would);
+3. closes (the fingers push with at most ``world.FINGER_FORCE`` each), lifts ``LIFT`` metres
+   straight up and waits;
+4. reports which object it holds (the one both fingers touch that rose with the gripper), and
+   which other objects moved (more than ``MOVED_DIST`` or ``MOVED_ANGLE_DEG``) or fell off the
+   table; then puts the held object away (parks it), parks the gripper and lets the scene
+   settle, and reports the objects that moved once more.
+
+Every move drives the gripper's mocap target in small steps; the gripper follows through a
+stiff weld, so it has real velocities (and its contacts friction). Times are simulated seconds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mtgrasp_jax.sim import world as W
+
+OPEN_MARGIN = 0.01      # m added to the grasp's width when opening
+PREGRASP = 0.10         # m back along the approach before the final move
+DEPTH_IN = 0.02         # m the finger tips go past the grasp point
+LIFT = 0.15             # m
+APPROACH_SPEED = 0.08   # m/s for the final (guarded) approach and the lift
+TRAVEL_SPEED = 0.3      # m/s elsewhere
+SAFE_Z = 0.40           # m: the gripper travels at this height above the table
+GUARD_PENETRATION = 0.0015  # m: a gripper contact this deep stops the guarded move
+MOVED_DIST = 0.02       # m
+MOVED_ANGLE_DEG = 20.0
+
+
+@dataclass
+class GraspOutcome:
+    """What one grasp did (object indices of the world).
+
+    held: the object lifted, or None; moved: other objects that moved during the grasp (from
+    before the approach to the end of the lift); fell: objects (other than the held one) that
+    ended below the table top; moved_after: other objects that moved by the time the scene
+    settled after the held object was taken away; contact_stop: the guarded approach stopped
+    early (metres short of its goal); sim_time: simulated seconds; steps: physics steps.
+    """
+
+    held: int | None
+    moved: list[int] = field(default_factory=list)
+    fell: list[int] = field(default_factory=list)
+    moved_after: list[int] = field(default_factory=list)
+    contact_stop: float = 0.0
+    sim_time: float = 0.0
+    steps: int = 0
+    opening: float = 0.0
+
+    @property
+    def success(self) -> bool:
+        return self.held is not None
+
+
+def gripper_rotation(approach, closing) -> np.ndarray:
+    """(3, 3) gripper -> world rotation: local z = -approach, local x = closing made
+    perpendicular to it (any perpendicular when closing is parallel to the approach)."""
+    z = -np.asarray(approach, float)
+    z /= np.linalg.norm(z)
+    x = np.asarray(closing, float) - np.dot(closing, z) * z
+    if np.linalg.norm(x) < 1e-6:
+        x = np.cross(z, [0.0, 1.0, 0.0] if abs(z[1]) < 0.9 else [1.0, 0.0, 0.0])
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z], 1)
+
+
+def _body_pos_for_tips(tips, rot) -> np.ndarray:
+    return np.asarray(tips, float) + rot[:, 2] * W.TIP_DEPTH
+
+
+class _Mover:
+    def __init__(self, world: W.World):
+        self.w = world
+        self.steps = 0
+
+    def gripper_pressing(self) -> bool:
+        d = self.w.data
+        n = d.ncon
+        if n == 0:
+            return False
+        g1, g2, dist = d.contact.geom1[:n], d.contact.geom2[:n], d.contact.dist[:n]
+        grip = np.isin(g1, list(self.w.gripper_geoms)) | np.isin(g2, list(self.w.gripper_geoms))
+        return bool(np.any(grip & (dist < -GUARD_PENETRATION)))
+
+    def move(self, start, end, rot, speed, guard=False) -> float:
+        """Move the gripper body from ``start`` to ``end``; returns the distance left (> 0 when a
+        guarded move stopped at a contact)."""
+        start, end = np.asarray(start, float), np.asarray(end, float)
+        dist = float(np.linalg.norm(end - start))
+        n = max(1, int(np.ceil(dist / (speed * W.TIMESTEP))))
+        for k in range(1, n + 1):
+            self.w.set_gripper(start + (end - start) * (k / n), rot)
+            self.w.step()
+            self.steps += 1
+            if guard and k % 2 == 0 and self.gripper_pressing():
+                return dist * (1 - k / n)
+        return 0.0
+
+    def wait(self, seconds: float) -> None:
+        n = int(round(seconds / W.TIMESTEP))
+        self.w.step(n)
+        self.steps += n
+
+
+def _angle_between(ra, rb) -> float:
+    c = (np.trace(ra.T @ rb) - 1) / 2
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def moved_objects(world: W.World, pos0, rot0, objects) -> list[int]:
+    """The ``objects`` whose pose differs from ``pos0`` / ``rot0`` ((N, 3), (N, 3, 3)) by more
+    than ``MOVED_DIST`` or ``MOVED_ANGLE_DEG``."""
+    pos, rot = world.positions(), world.rotations()
+    return [i for i in objects
+            if np.linalg.norm(pos[i] - pos0[i]) > MOVED_DIST
+            or _angle_between(rot0[i], rot[i]) > MOVED_ANGLE_DEG]
+
+
+def held_object(world: W.World, z_before) -> int | None:
+    """The object both fingers touch that rose at least half the lift, or None."""
+    d = world.data
+    n = d.ncon
+    fl, fr = world.finger_geoms
+    touching = {fl: set(), fr: set()}
+    for k in range(n):
+        g1, g2 = int(d.contact.geom1[k]), int(d.contact.geom2[k])
+        for f, o in ((g1, g2), (g2, g1)):
+            if f in touching and world.geom_object[o] >= 0:
+                touching[f].add(int(world.geom_object[o]))
+    z = world.positions()[:, 2]
+    both = [i for i in touching[fl] & touching[fr] if z[i] - z_before[i] > 0.5 * LIFT]
+    if not both:
+        return None
+    return max(both, key=lambda i: z[i] - z_before[i])
+
+
+def execute_grasp(world: W.World, grasp, depth_in: float = DEPTH_IN,
+                  settle_time: float = 1.5) -> GraspOutcome:
+    """Execute ``grasp`` (a ``runtime.RobotGrasp`` in the world frame, or anything with
+    ``position``, ``approach``, ``closing``, ``width``) in ``world``; see the module docstring.
+    Leaves the held object parked, the gripper parked and the scene settled."""
+    mv = _Mover(world)
+    active = world.active()
+    pos0, rot0 = world.positions(), world.rotations()
+    rot = gripper_rotation(grasp.approach, grasp.closing)
+    p = np.asarray(grasp.position, float)
+    a = np.asarray(grasp.approach, float) / np.linalg.norm(grasp.approach)
+    opening = float(min(W.MAX_OPENING, float(grasp.width) + OPEN_MARGIN))
+    world.set_opening(opening)
+    pre = _body_pos_for_tips(p - a * PREGRASP, rot)
+    goal = _body_pos_for_tips(p + a * depth_in, rot)
+    high = np.array([pre[0], pre[1], max(SAFE_Z, pre[2])])
+    world.set_gripper(high, rot, teleport=True)  # free space high above the table: jump there
+    for adr in world.finger_qpos:
+        world.data.qpos[adr] = opening / 2
+    mv.wait(0.1)
+    mv.move(high, pre, rot, TRAVEL_SPEED)
+    short = mv.move(pre, goal, rot, APPROACH_SPEED, guard=True)
+    here = world.data.mocap_pos[world.mocap].copy()
+    world.set_opening(0.0)
+    mv.wait(0.5)
+    z_before = world.positions()[:, 2].copy()
+    top = here + np.array([0.0, 0.0, LIFT])
+    mv.move(here, top, rot, APPROACH_SPEED)
+    mv.wait(0.3)
+    held = held_object(world, z_before)
+    others = [i for i in active if i != held]
+    moved = moved_objects(world, pos0, rot0, others)
+    fell = [i for i in others if world.fallen(i)]
+    if held is not None:
+        world.park(held)
+    world.park_gripper()
+    world.settle(max_time=settle_time)
+    moved_after = moved_objects(world, pos0, rot0, [i for i in others if world.on_table[i]])
+    fell = sorted(set(fell) | {i for i in others if world.fallen(i)})
+    return GraspOutcome(held=held, moved=moved, fell=fell, moved_after=moved_after,
+                        contact_stop=short, sim_time=float(world.data.time),
+                        steps=mv.steps, opening=opening)

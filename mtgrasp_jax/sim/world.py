@@ -1,0 +1,322 @@
+"""The simulated world: a table, a fixed RGB-D camera, a free-floating gripper, the objects.
+
+Frames (metres, right-handed):
+
+* **world frame** = the robot frame of the benchmark: origin at the centre of the table top,
+  z up, x to the right and y away from the camera as the camera sees it. The table top is the
+  plane z = 0 (``TABLE_HALF`` half extents); a floor lies at z = ``FLOOR_Z`` (objects that
+  fall off the table and removed objects end up there).
+* **object body frame**: ``sim.objects`` (origin at the object's bounding-box centre).
+* **gripper frame** (the gripper body, welded to a mocap target that the executor moves):
+  origin between the two fingers at the height of the palm; local z points
+  *away* from the fingers (the approach direction is local -z), local x is the closing
+  direction; the finger tips (the tool centre point) lie at local ``(0, 0, -TIP_DEPTH)``.
+* camera frames: ``sim.camera``.
+
+One MuJoCo model per scene holds every object of the scene as a free body; objects not on the
+table (not yet dropped, or taken away) are parked on the floor far outside the camera's view.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mtgrasp_jax.sim.gl import mujoco
+from mtgrasp_jax.sim.objects import ObjectInstance
+
+TABLE_HALF = (0.40, 0.30)            # table top half extents (m), x and y
+TABLE_THICK = 0.02
+FLOOR_Z = -0.75
+TIMESTEP = 0.002                     # s
+PARK_XY = (2.0, 0.0)                 # where parked objects go (far from the camera's view)
+GRIPPER_PARK = (0.0, 1.2, 0.45)      # the gripper's rest pose, outside the camera's view
+FINGER_HALF = (0.005, 0.011, 0.032)  # finger pad half extents (m): thickness, jaw, length
+PALM_HALF = (0.065, 0.016, 0.012)
+TIP_DEPTH = 2 * PALM_HALF[2] / 2 + 2 * FINGER_HALF[2]   # palm centre -> finger tips (m)
+MAX_OPENING = 0.11                   # m, inner distance between the fingers when fully open
+FINGER_FORCE = 25.0                  # N, the most each finger pushes with
+
+# The camera: fixed, looking at the table centre from above and in front (docs/sim.md).
+CAMERA_POS = (0.0, -0.20, 0.62)
+CAMERA_TARGET = (0.0, 0.0, 0.0)
+CAMERA_FOVY = 32.0                   # degrees (vertical)
+IMAGE_SIZE = (240, 320)              # (H, W) pixels
+
+
+def look_at(pos, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """(3, 3) rotation whose columns are the MuJoCo camera axes in the world frame: x right,
+    y up in the image, z pointing backwards (the camera looks along -z)."""
+    f = np.asarray(target, float) - np.asarray(pos, float)
+    f /= np.linalg.norm(f)
+    x = np.cross(f, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(-f, x)
+    return np.stack([x, y, -f], 1)
+
+
+def _f(v) -> str:
+    return " ".join(f"{float(x):.6g}" for x in np.atleast_1d(v))
+
+
+def object_xml(i: int, obj: ObjectInstance) -> str:
+    """The MJCF body of object ``i`` (parked; a free joint; mass spread over its parts by
+    volume)."""
+    vols = [np.prod(p.size) * 8 if p.kind == "box" else np.pi * p.size[0] ** 2 * 2 * p.size[1]
+            for p in obj.parts]
+    dens = obj.mass / float(sum(vols))
+    rgba = _f(tuple(obj.colour) + (1.0,))
+    geoms = []
+    for k, p in enumerate(obj.parts):
+        geoms.append(
+            f'<geom name="obj{i}_g{k}" type="{p.kind}" size="{_f(p.size)}" pos="{_f(p.pos)}" '
+            f'quat="{_f(p.quat)}" density="{dens:.6g}" rgba="{rgba}" friction="0.9 0.01 0.001" '
+            f'condim="4" solref="0.004 1"/>')
+    park = (PARK_XY[0] + 0.35 * i, PARK_XY[1], FLOOR_Z + 0.1)
+    return (f'<body name="obj{i}" pos="{_f(park)}"><freejoint name="obj{i}_free"/>'
+            + "".join(geoms) + "</body>")
+
+
+def gripper_xml() -> str:
+    """The MJCF of the free-floating parallel-jaw gripper: a mocap target body, and the gripper
+    (a free body without gravity, welded to the target, so that it moves with real velocities
+    and its contacts get friction), with two sliding fingers, each driven by a position actuator
+    (target = half the opening, m)."""
+    fz = -PALM_HALF[2] - FINGER_HALF[2]
+    fing = (f'size="{_f(FINGER_HALF)}" rgba="0.2 0.2 0.22 1" friction="1.5 0.02 0.002" '
+            'condim="4" mass="0.05" solref="0.004 1"')
+    return f"""
+    <body name="gripper_target" mocap="true" pos="{_f(GRIPPER_PARK)}"/>
+    <body name="gripper" pos="{_f(GRIPPER_PARK)}" gravcomp="1">
+      <freejoint name="gripper_free"/>
+      <geom name="palm" type="box" size="{_f(PALM_HALF)}" rgba="0.3 0.3 0.32 1" contype="2"
+            conaffinity="1" mass="0.4"/>
+      <body name="finger_r" gravcomp="1">
+        <joint name="finger_r" type="slide" axis="1 0 0" range="0 {MAX_OPENING / 2:.4f}"
+               damping="8" armature="0.01"/>
+        <geom name="finger_r" type="box" pos="{FINGER_HALF[0]:.4f} 0 {fz:.4f}" {fing}
+              contype="2" conaffinity="1"/>
+      </body>
+      <body name="finger_l" gravcomp="1">
+        <joint name="finger_l" type="slide" axis="-1 0 0" range="0 {MAX_OPENING / 2:.4f}"
+               damping="8" armature="0.01"/>
+        <geom name="finger_l" type="box" pos="{-FINGER_HALF[0]:.4f} 0 {fz:.4f}" {fing}
+              contype="2" conaffinity="1"/>
+      </body>
+    </body>"""
+
+
+def scene_xml(objects, shadows: bool = False) -> str:
+    """The MJCF of a world with ``objects`` (a sequence of ObjectInstance), all parked."""
+    rot = look_at(CAMERA_POS, CAMERA_TARGET)
+    xyaxes = _f(np.concatenate([rot[:, 0], rot[:, 1]]))
+    h, w = IMAGE_SIZE
+    bodies = "\n    ".join(object_xml(i, o) for i, o in enumerate(objects))
+    fr = FINGER_FORCE
+    return f"""<mujoco model="mtgrasp_sim">
+  <compiler angle="radian"/>
+  <option timestep="{TIMESTEP}" integrator="implicitfast" cone="elliptic" impratio="5"/>
+  <visual>
+    <global offwidth="{max(w, 640)}" offheight="{max(h, 480)}"/>
+    <quality shadowsize="{2048 if shadows else 0}"/>
+    <map znear="0.01" zfar="20"/>
+    <headlight ambient="0.35 0.35 0.35" diffuse="0.45 0.45 0.45" specular="0.05 0.05 0.05"/>
+  </visual>
+  <asset>
+    <texture name="wood" type="2d" builtin="flat" width="256" height="256" rgb1="0.62 0.5 0.36"
+             rgb2="0.55 0.44 0.31" mark="random" markrgb="0.5 0.4 0.28" random="0.08"/>
+    <material name="table" texture="wood" texrepeat="4 3" specular="0.1"/>
+  </asset>
+  <worldbody>
+    <light name="top" pos="0.3 -0.3 1.6" dir="-0.2 0.2 -1" diffuse="0.5 0.5 0.5"
+           castshadow="{'true' if shadows else 'false'}"/>
+    <camera name="rgbd" pos="{_f(CAMERA_POS)}" xyaxes="{xyaxes}" fovy="{CAMERA_FOVY}"/>
+    <geom name="floor" type="plane" size="0 0 1" pos="0 0 {FLOOR_Z}" rgba="0.3 0.3 0.3 1"/>
+    <geom name="table" type="box" size="{TABLE_HALF[0]} {TABLE_HALF[1]} {TABLE_THICK / 2}"
+          pos="0 0 {-TABLE_THICK / 2}" material="table" friction="0.8 0.01 0.001"/>
+    {gripper_xml()}
+    {bodies}
+  </worldbody>
+  <contact>
+    <exclude body1="finger_l" body2="finger_r"/>
+  </contact>
+  <equality>
+    <weld body1="gripper_target" body2="gripper" solref="0.01 1"/>
+  </equality>
+  <actuator>
+    <position name="finger_r" joint="finger_r" kp="600" ctrlrange="0 {MAX_OPENING / 2:.4f}"
+              forcerange="-{fr} {fr}"/>
+    <position name="finger_l" joint="finger_l" kp="600" ctrlrange="0 {MAX_OPENING / 2:.4f}"
+              forcerange="-{fr} {fr}"/>
+  </actuator>
+</mujoco>
+"""
+
+
+@dataclass
+class Pose:
+    """A rigid pose in the world frame: ``pos`` (3,) metres, ``quat`` (4,) w x y z."""
+
+    pos: np.ndarray
+    quat: np.ndarray
+
+    def rotation(self) -> np.ndarray:
+        mj = mujoco()
+        m = np.zeros(9)
+        mj.mju_quat2Mat(m, np.asarray(self.quat, float))
+        return m.reshape(3, 3)
+
+
+class World:
+    """One scene's MuJoCo model and state, with the objects' and the gripper's handles.
+
+    ``objects``: the scene's ObjectInstance list; object ``i`` is body ``obj{i}``.
+    """
+
+    def __init__(self, objects, shadows: bool = False):
+        mj = mujoco()
+        self.mj = mj
+        self.objects = list(objects)
+        self.model = mj.MjModel.from_xml_string(scene_xml(self.objects, shadows))
+        self.data = mj.MjData(self.model)
+        m = self.model
+        name2id = lambda t, n: mj.mj_name2id(m, t, n)
+        self.body_ids = [name2id(mj.mjtObj.mjOBJ_BODY, f"obj{i}") for i in range(len(objects))]
+        self.qpos_adr = [int(m.jnt_qposadr[m.body_jntadr[b]]) for b in self.body_ids]
+        self.qvel_adr = [int(m.jnt_dofadr[m.body_jntadr[b]]) for b in self.body_ids]
+        # geom id -> object index (-1: table/floor/gripper)
+        self.geom_object = np.full(m.ngeom, -1, np.int64)
+        for i, b in enumerate(self.body_ids):
+            self.geom_object[m.geom_bodyid == b] = i
+        self.table_geom = name2id(mj.mjtObj.mjOBJ_GEOM, "table")
+        self.floor_geom = name2id(mj.mjtObj.mjOBJ_GEOM, "floor")
+        self.finger_geoms = (name2id(mj.mjtObj.mjOBJ_GEOM, "finger_l"),
+                             name2id(mj.mjtObj.mjOBJ_GEOM, "finger_r"))
+        self.gripper_geoms = set(self.finger_geoms) | {name2id(mj.mjtObj.mjOBJ_GEOM, "palm")}
+        self.finger_qpos = [int(m.jnt_qposadr[name2id(mj.mjtObj.mjOBJ_JOINT, n)])
+                            for n in ("finger_l", "finger_r")]
+        self.mocap = int(m.body_mocapid[name2id(mj.mjtObj.mjOBJ_BODY, "gripper_target")])
+        gb = name2id(mj.mjtObj.mjOBJ_BODY, "gripper")
+        self.gripper_qpos = int(m.jnt_qposadr[m.body_jntadr[gb]])
+        self.gripper_qvel = int(m.jnt_dofadr[m.body_jntadr[gb]])
+        self.on_table = np.zeros(len(objects), bool)    # placed in the scene (not parked)
+        self.park_gripper()
+        mj.mj_forward(m, self.data)
+
+    # -- objects -----------------------------------------------------------------------------
+
+    def pose(self, i: int) -> Pose:
+        a = self.qpos_adr[i]
+        q = self.data.qpos[a:a + 7]
+        return Pose(q[:3].copy(), q[3:7].copy())
+
+    def positions(self) -> np.ndarray:
+        """(N, 3) object origins (bounding-box centres), world frame."""
+        return np.array([self.data.qpos[a:a + 3] for a in self.qpos_adr]).reshape(-1, 3)
+
+    def rotations(self) -> np.ndarray:
+        """(N, 3, 3) object rotations (body -> world)."""
+        return np.array([self.data.xmat[b].reshape(3, 3) for b in self.body_ids]).reshape(-1, 3,
+                                                                                          3)
+
+    def set_pose(self, i: int, pos, quat=(1.0, 0.0, 0.0, 0.0)) -> None:
+        a, v = self.qpos_adr[i], self.qvel_adr[i]
+        self.data.qpos[a:a + 3] = pos
+        self.data.qpos[a + 3:a + 7] = np.asarray(quat, float) / np.linalg.norm(quat)
+        self.data.qvel[v:v + 6] = 0.0
+
+    def place(self, i: int, pos, quat=(1.0, 0.0, 0.0, 0.0)) -> None:
+        """Put object ``i`` at a pose in the scene (it becomes one of the scene's objects)."""
+        self.set_pose(i, pos, quat)
+        self.on_table[i] = True
+
+    def park(self, i: int) -> None:
+        """Take object ``i`` out of the scene (to its place on the floor, out of view)."""
+        self.set_pose(i, (PARK_XY[0] + 0.35 * i, PARK_XY[1], FLOOR_Z + 0.1))
+        self.on_table[i] = False
+
+    def active(self) -> list[int]:
+        """The objects in the scene (placed and not parked)."""
+        return [int(i) for i in np.flatnonzero(self.on_table)]
+
+    def fallen(self, i: int) -> bool:
+        """Whether object ``i`` (in the scene) has fallen below the table top."""
+        return bool(self.positions()[i, 2] < -0.05)
+
+    # -- time --------------------------------------------------------------------------------
+
+    def step(self, n: int = 1) -> None:
+        self.mj.mj_step(self.model, self.data, nstep=n)
+
+    def settle(self, max_time: float = 2.0, min_time: float = 0.2, tol: float = 0.02) -> float:
+        """Simulate until every object is nearly still (max speed < ``tol`` m/s and rad/s) or
+        ``max_time`` simulated seconds passed; returns the simulated time."""
+        chunk = max(1, int(0.05 / TIMESTEP))
+        t = 0.0
+        while t < max_time:
+            self.step(chunk)
+            t += chunk * TIMESTEP
+            if t >= min_time and self.max_speed() < tol:
+                break
+        return t
+
+    def max_speed(self) -> float:
+        act = self.active()
+        if not act:
+            return 0.0
+        return float(max(np.abs(self.data.qvel[self.qvel_adr[i]:self.qvel_adr[i] + 6]).max()
+                         for i in act))
+
+    # -- gripper -----------------------------------------------------------------------------
+
+    def set_gripper(self, pos, rot, teleport: bool = False) -> None:
+        """Move the gripper's target (the mocap body it is welded to) to ``pos`` (3,) with
+        rotation ``rot`` (3, 3); ``teleport`` puts the gripper itself there too, at rest."""
+        q = np.zeros(4)
+        self.mj.mju_mat2Quat(q, np.asarray(rot, float).reshape(-1))
+        self.data.mocap_pos[self.mocap] = pos
+        self.data.mocap_quat[self.mocap] = q
+        if teleport:
+            a, v = self.gripper_qpos, self.gripper_qvel
+            self.data.qpos[a:a + 3] = pos
+            self.data.qpos[a + 3:a + 7] = q
+            self.data.qvel[v:v + 6] = 0.0
+
+    def gripper_pose(self) -> Pose:
+        """The gripper's own pose (not its target's)."""
+        a = self.gripper_qpos
+        return Pose(self.data.qpos[a:a + 3].copy(), self.data.qpos[a + 3:a + 7].copy())
+
+    def set_opening(self, width: float) -> None:
+        """Command the inner finger distance (m), clipped to [0, MAX_OPENING]."""
+        half = float(np.clip(width, 0.0, MAX_OPENING)) / 2
+        self.data.ctrl[:] = half
+
+    def opening(self) -> float:
+        return float(sum(self.data.qpos[a] for a in self.finger_qpos))
+
+    def park_gripper(self) -> None:
+        """The gripper to its rest pose outside the camera's view, fully open."""
+        self.set_gripper(GRIPPER_PARK, np.eye(3), teleport=True)
+        self.set_opening(MAX_OPENING)
+        for a in self.finger_qpos:
+            self.data.qpos[a] = MAX_OPENING / 2
+
+    # -- state -------------------------------------------------------------------------------
+
+    def snapshot(self) -> dict:
+        """The simulation state (copy) and the scene membership, for :meth:`restore`."""
+        d = self.data
+        return dict(qpos=d.qpos.copy(), qvel=d.qvel.copy(), ctrl=d.ctrl.copy(),
+                    act=d.act.copy(), mocap_pos=d.mocap_pos.copy(),
+                    mocap_quat=d.mocap_quat.copy(), on_table=self.on_table.copy(), time=d.time)
+
+    def restore(self, s: dict) -> None:
+        d = self.data
+        d.qpos[:], d.qvel[:], d.ctrl[:] = s["qpos"], s["qvel"], s["ctrl"]
+        d.act[:], d.mocap_pos[:], d.mocap_quat[:] = s["act"], s["mocap_pos"], s["mocap_quat"]
+        d.time = s["time"]
+        self.on_table = s["on_table"].copy()
+        d.qacc_warmstart[:] = 0
+        self.mj.mj_forward(self.model, d)
