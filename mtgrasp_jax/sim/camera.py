@@ -22,7 +22,7 @@ import numpy as np
 
 from mtgrasp_jax.runtime.depth import CameraIntrinsics
 from mtgrasp_jax.sim import world as W
-from mtgrasp_jax.sim.gl import open_renderer
+from mtgrasp_jax.sim.gl import CONTEXT_SIZE, gl_context
 
 MJ_TO_CV = np.diag([1.0, -1.0, -1.0])    # MuJoCo camera axes -> OpenCV camera axes
 
@@ -69,46 +69,80 @@ class SimCamera:
 
 
 class SimRenderer:
-    """Offscreen renderer of a :class:`~mtgrasp_jax.sim.world.World` through the fixed camera.
+    """Offscreen renderer of a :class:`~mtgrasp_jax.sim.world.World` through the fixed camera,
+    on the process's shared GL context (:func:`~mtgrasp_jax.sim.gl.gl_context`).
 
     Call :meth:`close` (or use it as a context manager) when done."""
 
     def __init__(self, world: W.World, camera: SimCamera | None = None):
         self.world = world
         self.camera = camera or SimCamera.default()
+        mj = world.mj
+        self.mj = mj
         h, w = self.camera.size
-        self._r = open_renderer(world.model, h, w)
+        if h > CONTEXT_SIZE[0] or w > CONTEXT_SIZE[1]:
+            raise ValueError(f"image {w}x{h} larger than the GL context {CONTEXT_SIZE[::-1]}")
+        gl_context()
+        self._ctx = mj.MjrContext(world.model, mj.mjtFontScale.mjFONTSCALE_100.value)
+        mj.mjr_setBuffer(mj.mjtFramebuffer.mjFB_OFFSCREEN.value, self._ctx)
+        self._ctx.readDepthMap = mj.mjtDepthMap.mjDEPTH_ZEROFAR
+        self._scene = mj.MjvScene(world.model, maxgeom=2000)
+        self._cam = mj.MjvCamera()
+        self._cam.type = mj.mjtCamera.mjCAMERA_FIXED
+        self._cam.fixedcamid = mj.mj_name2id(world.model, mj.mjtObj.mjOBJ_CAMERA, "rgbd")
+        self._opt = mj.MjvOption()
+        self._rect = mj.MjrRect(0, 0, w, h)
+
+    def _render(self, segment: bool) -> None:
+        mj = self.mj
+        gl_context()
+        mj.mjr_setBuffer(mj.mjtFramebuffer.mjFB_OFFSCREEN.value, self._ctx)
+        mj.mjv_updateScene(self.world.model, self.world.data, self._opt, None, self._cam,
+                           mj.mjtCatBit.mjCAT_ALL.value, self._scene)
+        self._scene.flags[mj.mjtRndFlag.mjRND_SEGMENT] = segment
+        self._scene.flags[mj.mjtRndFlag.mjRND_IDCOLOR] = segment
+        mj.mjr_render(self._rect, self._scene, self._ctx)
 
     def rgbd(self) -> tuple[np.ndarray, np.ndarray]:
         """(H, W, 3) uint8 RGB and (H, W) float32 depth (camera z, metres; 0 = no hit)."""
-        r = self._r
-        r.update_scene(self.world.data, camera="rgbd")
-        rgb = r.render().copy()
-        r.enable_depth_rendering()
-        r.update_scene(self.world.data, camera="rgbd")
-        depth = r.render().astype(np.float32)
-        r.disable_depth_rendering()
-        depth[~np.isfinite(depth) | (depth > 10.0)] = 0.0
-        return rgb, depth
+        h, w = self.camera.size
+        rgb = np.empty((h, w, 3), np.uint8)
+        raw = np.empty((h, w), np.float32)
+        self._render(False)
+        self.mj.mjr_readPixels(rgb, None, self._rect, self._ctx)
+        self._render(True)      # unlit: the depth buffer of the same geometry
+        self.mj.mjr_readPixels(None, raw, self._rect, self._ctx)
+        m = self.world.model
+        near = m.vis.map.znear * m.stat.extent
+        far = m.vis.map.zfar * m.stat.extent
+        # reversed z (mjDEPTH_ZEROFAR): buffer 1 at the near plane, 0 at the far one
+        z = far * near / (near + raw.astype(np.float64) * (far - near))
+        depth = np.flipud(z).astype(np.float32)
+        depth[~np.isfinite(depth) | (depth >= 0.999 * far)] = 0.0
+        return np.flipud(rgb).copy(), depth
 
     def segmentation(self) -> np.ndarray:
         """(H, W) int: the object index seen at each pixel, -1 for anything else."""
-        r = self._r
-        r.enable_segmentation_rendering()
-        r.update_scene(self.world.data, camera="rgbd")
-        seg = r.render()
-        r.disable_segmentation_rendering()
-        geom = seg[..., 0]
-        is_geom = seg[..., 1] == int(self.world.mj.mjtObj.mjOBJ_GEOM)
-        out = np.full(geom.shape, -1, np.int64)
-        ok = is_geom & (geom >= 0)
-        out[ok] = self.world.geom_object[geom[ok]]
-        return out
+        h, w = self.camera.size
+        buf = np.empty((h, w, 3), np.uint8)
+        self._render(True)
+        self.mj.mjr_readPixels(buf, None, self._rect, self._ctx)
+        b = np.flipud(buf).astype(np.int64)
+        segid = b[..., 0] + (b[..., 1] << 8) + (b[..., 2] << 16)     # 0: background
+        sc = self._scene
+        lut = np.full(sc.ngeom + 2, -1, np.int64)
+        geom_type = int(self.mj.mjtObj.mjOBJ_GEOM)
+        for k in range(sc.ngeom):
+            g = sc.geoms[k]
+            if g.segid >= 0 and g.objtype == geom_type and g.objid >= 0:
+                lut[g.segid + 1] = self.world.geom_object[g.objid]
+        return lut[np.clip(segid, 0, len(lut) - 1)]
 
     def close(self) -> None:
-        if self._r is not None:
-            self._r.close()
-            self._r = None
+        if self._ctx is not None:
+            gl_context()
+            self._ctx.free()
+            self._ctx = None
 
     def __enter__(self):
         return self

@@ -8,6 +8,8 @@ is first imported.
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import os
 
 INSTALL_HINT = ("install the simulator with `pip install -e '.[sim]'`, and for headless "
@@ -30,13 +32,35 @@ def mujoco():
     return mj
 
 
-def open_renderer(model, height: int, width: int):
-    """A ``mujoco.Renderer`` of ``model``; :class:`SimUnavailable` when no GL context opens."""
+_CONTEXT = None      # the process's one offscreen GL context, shared by every renderer
+CONTEXT_SIZE = (480, 640)   # (H, W): the largest image a renderer may make
+
+
+def _free_context() -> None:
+    global _CONTEXT
+    if _CONTEXT is not None:
+        with contextlib.suppress(Exception):
+            _CONTEXT.free()
+        _CONTEXT = None
+
+
+def gl_context():
+    """The process's offscreen GL context, made current (opened on first use, freed at exit);
+    :class:`SimUnavailable` when it cannot be opened. One context serves every model: a new
+    scene then only needs its own ``MjrContext`` (about 30 ms instead of 300 ms)."""
+    global _CONTEXT
     mj = mujoco()
-    try:
-        return mj.Renderer(model, height=height, width=width)
-    except Exception as e:   # ImportError, OSError, mujoco.FatalError, RuntimeError ...
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise SimUnavailable(
-            f"cannot open an offscreen OpenGL context (MUJOCO_GL="
-            f"{os.environ.get('MUJOCO_GL', '')!r}: {first}): {INSTALL_HINT}") from None
+    if _CONTEXT is None:
+        try:
+            ctx = mj.GLContext(CONTEXT_SIZE[1], CONTEXT_SIZE[0])
+            ctx.make_current()
+        except Exception as e:   # ImportError, OSError, mujoco.FatalError, RuntimeError ...
+            text = str(e).strip()
+            first = text.splitlines()[0] if text else type(e).__name__
+            raise SimUnavailable(
+                f"cannot open an offscreen OpenGL context (MUJOCO_GL="
+                f"{os.environ.get('MUJOCO_GL', '')!r}: {first}): {INSTALL_HINT}") from None
+        _CONTEXT = ctx
+        atexit.register(_free_context)
+    _CONTEXT.make_current()
+    return _CONTEXT
