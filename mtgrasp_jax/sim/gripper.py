@@ -8,7 +8,8 @@ The robot frame of the grasp is the simulator's world frame (``sim.world``). The
    the grasp point (``PREGRASP`` metres back along the approach) from high above the table,
    then moves along the approach until the finger tips are ``depth_in`` past the grasp point, or
    until a finger or the palm presses on something (a guarded move: it stops at first contact,
-   as a force-sensing arm would);
+   as a force-sensing arm would: a contact deeper than ``GUARD_PENETRATION`` or the gripper
+   pushed ``GUARD_LAG`` behind its target);
 3. closes (the fingers push with at most ``world.FINGER_FORCE`` each), lifts ``LIFT`` metres
    straight up and waits;
 4. reports which object it holds (the one both fingers touch that rose with the gripper), and
@@ -36,6 +37,8 @@ APPROACH_SPEED = 0.08   # m/s for the final (guarded) approach and the lift
 TRAVEL_SPEED = 0.3      # m/s elsewhere
 SAFE_Z = 0.40           # m: the gripper travels at this height above the table
 GUARD_PENETRATION = 0.0015  # m: a gripper contact this deep stops the guarded move
+GUARD_LAG = 0.003       # m: so does the gripper lagging this far behind its target (pushed back)
+WELD_LAG_S = 0.02       # s: in free motion the gripper trails its target by about speed * 0.018 s
 MOVED_DIST = 0.02       # m
 MOVED_ANGLE_DEG = 20.0
 
@@ -86,14 +89,17 @@ class _Mover:
         self.w = world
         self.steps = 0
 
-    def gripper_pressing(self) -> bool:
+    def gripper_pressing(self, speed: float = 0.0) -> bool:
         d = self.w.data
         n = d.ncon
         if n == 0:
             return False
         g1, g2, dist = d.contact.geom1[:n], d.contact.geom2[:n], d.contact.dist[:n]
         grip = np.isin(g1, list(self.w.gripper_geoms)) | np.isin(g2, list(self.w.gripper_geoms))
-        return bool(np.any(grip & (dist < -GUARD_PENETRATION)))
+        if np.any(grip & (dist < -GUARD_PENETRATION)):
+            return True
+        lag = self.w.data.mocap_pos[self.w.mocap] - self.w.gripper_pose().pos
+        return bool(np.linalg.norm(lag) > GUARD_LAG + speed * WELD_LAG_S)
 
     def move(self, start, end, rot, speed, guard=False) -> float:
         """Move the gripper body from ``start`` to ``end``; returns the distance left (> 0 when a
@@ -105,7 +111,7 @@ class _Mover:
             self.w.set_gripper(start + (end - start) * (k / n), rot)
             self.w.step()
             self.steps += 1
-            if guard and k % 2 == 0 and self.gripper_pressing():
+            if guard and k % 2 == 0 and self.gripper_pressing(speed):
                 return dist * (1 - k / n)
         return 0.0
 
@@ -168,6 +174,7 @@ def execute_grasp(world: W.World, grasp, depth_in: float = DEPTH_IN,
         world.data.qpos[adr] = opening / 2
     mv.wait(0.1)
     mv.move(high, pre, rot, TRAVEL_SPEED)
+    mv.wait(0.1)                           # let the gripper catch up with its target
     short = mv.move(pre, goal, rot, APPROACH_SPEED, guard=True)
     here = world.data.mocap_pos[world.mocap].copy()
     world.set_opening(0.0)

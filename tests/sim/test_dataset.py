@@ -1,0 +1,40 @@
+"""Simulator scenes written in the VMRD layout are read by the project's reader and pass
+``python -m mtgrasp_jax.data.vmrd check``; their relations are the contacts'."""
+
+import numpy as np
+
+from mtgrasp_jax.data.vmrd import VMRDReader, default_class_list
+from mtgrasp_jax.data.vmrd_check import main as check_main
+from mtgrasp_jax.labels import PARENT, SIM_CLASSES
+from mtgrasp_jax.sim.annotate import annotate
+from mtgrasp_jax.sim.camera import SimRenderer
+from mtgrasp_jax.sim.dataset import DATA_SEED, generate_dataset
+from mtgrasp_jax.sim.scenes import generate_scene
+
+
+def test_written_scenes_read_back_and_check(tmp_path, capsys):
+    root = tmp_path / "sim"
+    m = generate_dataset(root, num_train=2, num_test=1, seed=0, validate=1, progress=False)
+    assert m["statistics"]["executed"] >= 1
+    assert default_class_list(root) == "sim"
+    assert check_main(["check", str(root)]) == 0
+    assert "problems: 0" in capsys.readouterr().out
+    recs = VMRDReader(root, classes=SIM_CLASSES).read_split("trainval")
+    assert len(recs) == 2
+    # the second trainval scene is a familiar stack: its relations are those of the contacts
+    scene = generate_scene("familiar", DATA_SEED + 0, 0)
+    w = scene.build()
+    with SimRenderer(w) as r:
+        rgb, depth = r.rgbd()
+        labels = annotate(w, r.camera, r.segmentation(), depth)
+    rec = recs[1]
+    assert (rec.height, rec.width) == (240, 320)
+    assert len(rec.classes) == len(scene.objects)
+    assert sorted(rec.classes.tolist()) == sorted(labels.classes.tolist())
+    assert int((rec.relations == PARENT).sum()) == len(labels.pairs) > 0
+    assert len(rec.grasps) > 0
+    # a second call with the same parameters keeps the folder
+    before = (root / "manifest.json").stat().st_mtime_ns
+    generate_dataset(root, num_train=2, num_test=1, seed=0, validate=1, progress=False)
+    assert (root / "manifest.json").stat().st_mtime_ns == before
+    assert np.all(rec.boxes[:, 2] <= 320) and np.all(rec.boxes[:, 3] <= 240)
