@@ -43,12 +43,16 @@ ROWS = ("model", "no-reasoning", "ground-truth")
 
 
 def load_exported(ckpt) -> tuple[object, str]:
-    """(ExportedModel, its folder) for a training workdir or an exported folder."""
+    """(ExportedModel, its folder) for a training workdir (exported into ``DIR/exported_sim``,
+    again when a checkpoint is newer than the export) or an exported folder."""
     from mtgrasp_jax.runtime.exported import ExportedModel
 
     ckpt = Path(ckpt)
     folder = ckpt if (ckpt / "metadata.json").is_file() else ckpt / "exported_sim"
-    if not (folder / "metadata.json").is_file():
+    meta = folder / "metadata.json"
+    newest = max((f.stat().st_mtime for f in (ckpt / "checkpoints").rglob("*") if f.is_file()),
+                 default=0.0) if folder != ckpt and (ckpt / "checkpoints").is_dir() else 0.0
+    if not meta.is_file() or meta.stat().st_mtime < newest:   # none yet, or older than the run
         r = subprocess.run([sys.executable, "-m", "mtgrasp_jax.export", "--ckpt", str(ckpt),
                             "--out", str(folder)], capture_output=True, text=True)
         if r.returncode != 0:
@@ -272,6 +276,7 @@ def main(argv=None) -> int:
         "wall_seconds": round(wall, 1),
         "episodes_detail": {r: [e.to_json() for e in results[r]] for r in rows},
     }
+    print(f"benchmark wall time {wall:.0f} s (scene generation included)")
     write_json_atomic(out, report)
     print(f"wrote {out}")
     if strip is not None:
