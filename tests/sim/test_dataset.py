@@ -38,3 +38,23 @@ def test_written_scenes_read_back_and_check(tmp_path, capsys):
     generate_dataset(root, num_train=2, num_test=1, seed=0, validate=1, progress=False)
     assert (root / "manifest.json").stat().st_mtime_ns == before
     assert np.all(rec.boxes[:, 2] <= 320) and np.all(rec.boxes[:, 3] <= 240)
+
+
+def test_configs_sim_reads_them_through_the_pipeline(tmp_path):
+    from configs_loader import load_config
+
+    from mtgrasp_jax.data.sources import load_records
+    from mtgrasp_jax.training.loop import make_train_iterator
+
+    root = tmp_path / "sim"
+    generate_dataset(root, num_train=2, num_test=1, seed=1, validate=0, progress=False)
+    cfg = load_config("sim")
+    cfg.data.root = str(root)
+    cfg.train.batch_size = 2
+    batch = next(make_train_iterator(cfg, load_records(cfg, "trainval")))
+    assert batch["image"].shape == (2, 240, 320, 3)
+    n = batch["object_valid"].sum(1)
+    assert n.min() >= 2
+    assert np.all(batch["classes"][batch["object_valid"]] >= 1)
+    assert np.all(batch["classes"][batch["object_valid"]] < len(SIM_CLASSES))
+    assert (batch["relations"] == PARENT).any()          # a stack among the two scenes
