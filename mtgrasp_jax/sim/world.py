@@ -69,10 +69,13 @@ def object_xml(i: int, obj: ObjectInstance) -> str:
     rgba = _f(tuple(obj.colour) + (1.0,))
     geoms = []
     for k, p in enumerate(obj.parts):
+        # round parts get rolling friction (condim 6), as real cans and tape rolls have: without
+        # it a can knocked over on a pile rolls off the table
+        fr = ('friction="0.9 0.01 0.004" condim="6"' if p.kind == "cylinder"
+              else 'friction="0.9 0.01 0.001" condim="4"')
         geoms.append(
             f'<geom name="obj{i}_g{k}" type="{p.kind}" size="{_f(p.size)}" pos="{_f(p.pos)}" '
-            f'quat="{_f(p.quat)}" density="{dens:.6g}" rgba="{rgba}" friction="0.9 0.01 0.001" '
-            f'condim="4" solref="0.004 1"/>')
+            f'quat="{_f(p.quat)}" density="{dens:.6g}" rgba="{rgba}" {fr} solref="0.004 1"/>')
     park = (PARK_XY[0] + 0.35 * i, PARK_XY[1], FLOOR_Z + 0.1)
     return (f'<body name="obj{i}" pos="{_f(park)}"><freejoint name="obj{i}_free"/>'
             + "".join(geoms) + "</body>")
