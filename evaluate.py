@@ -5,7 +5,7 @@ Two modes:
     python evaluate.py --ckpt DIR [--split test] [--data-root PATH] [--out FILE]
         [--protocol ours|authors]
     python evaluate.py --predictions preds.json --data-root PATH [--split test]
-        [--classes vmrd|synthetic] [--relation-score-threshold 0.5] [--protocol ours|authors]
+        [--classes vmrd|synthetic|sim] [--relation-score-threshold 0.5] [--protocol ours|authors]
         [--out metrics.json]
 
 ``--ckpt`` runs the trained model of a training workdir over the split (its own data unless
@@ -15,8 +15,9 @@ Two modes:
 ``--predictions`` scores a prediction JSON (format in ``mtgrasp_jax/evaluation/predictions.py``)
 on the split of ``--data-root`` (layout in docs/data.md). The class list is ``--classes``, by
 default the synthetic one for the built-in synthetic scenes (the generator's manifest is at
-their root) and VMRD's otherwise. Prints Tables I and II and writes the metrics JSON (default:
-``metrics.json`` beside the predictions).
+their root), the one a root's manifest names (the simulator's scenes: sim) and VMRD's
+otherwise. Prints Tables I and II and writes the metrics JSON (default: ``metrics.json``
+beside the predictions).
 
 ``--protocol authors`` scores with the rules of the authors' evaluation code instead of ours
 (docs/metrics.md#protocols); the metrics JSON records the protocol.
@@ -76,9 +77,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="VMRD-layout dataset root, docs/data.md (required with --predictions; "
                         "with --ckpt it replaces the data of the training config)")
     p.add_argument("--split", default="test", help="ImageSets/Main/<split>.txt (default test)")
-    p.add_argument("--classes", choices=("vmrd", "synthetic"), default=None,
+    p.add_argument("--classes", choices=("vmrd", "synthetic", "sim"), default=None,
                    help="--predictions: class list (default: synthetic for the built-in "
-                        "synthetic scenes, else vmrd)")
+                        "synthetic scenes, the manifest's class_list where it names one, "
+                        "else vmrd)")
     p.add_argument("--relation-score-threshold", type=finite_float,
                    default=RELATION_SCORE_THRESHOLD,
                    help="relationship metrics use detections with score > this (default "
