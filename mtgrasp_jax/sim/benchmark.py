@@ -48,6 +48,8 @@ def load_exported(ckpt) -> tuple[object, str]:
     from mtgrasp_jax.runtime.exported import ExportedModel
 
     ckpt = Path(ckpt)
+    if not ckpt.is_dir():
+        raise ValueError(f"--ckpt {ckpt}: no such folder")
     folder = ckpt if (ckpt / "metadata.json").is_file() else ckpt / "exported_sim"
     meta = folder / "metadata.json"
     newest = max((f.stat().st_mtime for f in (ckpt / "checkpoints").rglob("*") if f.is_file()),
@@ -57,7 +59,8 @@ def load_exported(ckpt) -> tuple[object, str]:
                             "--out", str(folder)], capture_output=True, text=True)
         if r.returncode != 0:
             line = (r.stderr.strip().splitlines() or ["export failed"])[-1]
-            raise ValueError(f"--ckpt {ckpt}: {line}")
+            line = line.removeprefix("error: ")
+            raise ValueError(line if str(ckpt) in line else f"--ckpt {ckpt}: {line}")
     return ExportedModel.load(folder), str(folder)
 
 

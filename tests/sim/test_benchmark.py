@@ -54,3 +54,9 @@ def test_missing_mujoco_gives_one_sentence(monkeypatch):
     monkeypatch.setitem(sys.modules, "mujoco", None)     # import mujoco -> ImportError
     with pytest.raises(gl.SimUnavailable, match=r"pip install -e '\.\[sim\]'"):
         gl.mujoco()
+
+
+def test_a_bad_checkpoint_gives_one_line(tmp_path, capsys):
+    assert benchmark.main(["--ckpt", str(tmp_path / "none"), "--episodes", "1"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"error: --ckpt {tmp_path / 'none'}: no such folder"]
