@@ -1,7 +1,8 @@
 """Two processes on localhost (CPU, gloo collectives, one device each) train and evaluate as one
 process with two host devices does (issue 32).
 
-The runs are shared by the tests of this module (a few launches of the tiny config):
+One test checks one set of runs (a few launches of the tiny config; one test, so that
+pytest-xdist cannot send its parts to both workers, each of which would launch the runs):
 
 * ``one``: 1 process, 2 host devices, 6 steps uninterrupted (the reference);
 * ``two``: 2 processes, 6 steps planned, checkpoints at 2 and 4, both killed after step 5
@@ -92,9 +93,7 @@ def _assert_same_losses(a: dict, b: dict, steps) -> None:
             np.testing.assert_allclose(a[s][k], b[s][k], rtol=1e-5, err_msg=f"step {s} {k}")
 
 
-@pytest.fixture(scope="module")
-def runs(tiny_root, tmp_path_factory):
-    base = tmp_path_factory.mktemp("distributed")
+def _launch_runs(tiny_root, base: Path) -> dict:
     t0 = time.monotonic()
     one = _start([WORKER, tiny_root, base / "one", 6, base / "one_rows",
                   "--checkpoint-every", 6], None, host_devices=2)
@@ -123,7 +122,7 @@ def runs(tiny_root, tmp_path_factory):
         "    return c\n")
     resumed = _start([REPO / "train.py", f"--config={config}", f"--workdir={base / 'two'}"], 2)
     # meanwhile (the processes wait on each other's compiles): evaluate step 2 on 2 processes
-    # and on this one
+    # and in this one
     evaluated = base / "two_evaluated"
     shutil.copytree(base / "two", evaluated, ignore=shutil.ignore_patterns("4"))
     two_eval = _start([REPO / "evaluate.py", "--ckpt", evaluated, "--step", 2, "--out",
@@ -139,7 +138,17 @@ def runs(tiny_root, tmp_path_factory):
                 two_eval=two_eval, one_metrics=one_metrics)
 
 
-def test_two_processes_train_as_one_process_with_two_devices(runs):
+def test_two_processes_train_and_evaluate_as_one(tiny_root, tmp_path, capsys, monkeypatch):
+    runs = _launch_runs(tiny_root, tmp_path)
+    _check_training(runs)
+    _check_relaunch_past_a_truncated_checkpoint(runs)
+    _check_evaluate_names_the_checkpoint_that_does_not_restore(runs, capsys, monkeypatch)
+    _check_evaluation(runs)
+
+
+def _check_training(runs):
+    """2 processes train as 1 process with 2 devices: the same losses, each process its own
+    rows of the same global batches, one writer of the logs."""
     base = runs["base"]
     one, two = _metrics(base / "one"), _metrics(base / "two")
     _assert_same_losses(one, two, range(1, 7))   # steps 1-5: the first launch, 3-6: resumed
@@ -157,7 +166,10 @@ def test_two_processes_train_as_one_process_with_two_devices(runs):
     assert lines == [1, 2, 3, 4, 5, 3, 4, 5, 6], lines
 
 
-def test_relaunch_after_a_kill_resumes_past_a_truncated_checkpoint(runs):
+def _check_relaunch_past_a_truncated_checkpoint(runs):
+    """Relaunched after the kill, with a file of the latest checkpoint truncated: one line
+    names step 4 and the file, the run resumes from step 2 with the uninterrupted run's losses,
+    and the bad checkpoint is kept."""
     base, bad = runs["base"], runs["bad"]
     for i, (status, _, err) in enumerate(runs["resumed"]):
         assert status == 0, err[-3000:]
@@ -179,7 +191,8 @@ def test_relaunch_after_a_kill_resumes_past_a_truncated_checkpoint(runs):
     _assert_same_losses(_metrics(base / "one"), _metrics(base / "two"), range(3, 7))
 
 
-def test_evaluate_names_the_checkpoint_that_does_not_restore(runs, capsys, monkeypatch):
+def _check_evaluate_names_the_checkpoint_that_does_not_restore(runs, capsys, monkeypatch):
+    """evaluate.py --ckpt on the truncated latest step: one line, the step, the file, --step."""
     import threading
 
     import evaluate
@@ -189,6 +202,7 @@ def test_evaluate_names_the_checkpoint_that_does_not_restore(runs, capsys, monke
     monkeypatch.setattr(threading, "excepthook", threading.excepthook)
     workdir = runs["base"] / "two_truncated"
     bad = workdir / runs["bad"].relative_to(runs["base"] / "two")
+    capsys.readouterr()   # the runs' output so far
     assert evaluate.main(["--ckpt", str(workdir)]) == 2
     err = capsys.readouterr().err
     lines = [x for x in err.splitlines() if x.startswith("error: ")]
@@ -198,7 +212,8 @@ def test_evaluate_names_the_checkpoint_that_does_not_restore(runs, capsys, monke
     assert lines[0].endswith("; evaluate another step with --step 2 (steps: 2)"), lines[0]
 
 
-def test_two_process_evaluation_equals_one_process(runs):
+def _check_evaluation(runs):
+    """evaluate.py --ckpt on 2 processes: the metrics JSON and the predictions of 1 process."""
     base, two = runs["base"], runs["two_eval"]
     for status, _, err in two:
         assert status == 0, err[-3000:]
