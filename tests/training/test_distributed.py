@@ -150,8 +150,11 @@ def _check_training(runs):
     """2 processes train as 1 process with 2 devices: the same losses, each process its own
     rows of the same global batches, one writer of the logs."""
     base = runs["base"]
-    one, two = _metrics(base / "one"), _metrics(base / "two")
-    _assert_same_losses(one, two, range(1, 7))   # steps 1-5: the first launch, 3-6: resumed
+    one = _metrics(base / "one")
+    logged = [json.loads(x) for x in (base / "two" / "metrics.jsonl").read_text().splitlines()]
+    first, resumed = logged[:5], logged[5:]    # steps 1-5 of the first launch, 3-6 resumed
+    _assert_same_losses(one, {d["step"]: d for d in first}, range(1, 6))
+    _assert_same_losses(one, {d["step"]: d for d in resumed}, range(3, 7))
     # every process fed its own rows of the same global batches
     rows_one = json.loads((base / "one_rows.p0.json").read_text())
     p0, p1 = (json.loads((base / f"two_rows.p{i}.json").read_text()) for i in (0, 1))
@@ -160,10 +163,8 @@ def _check_training(runs):
         assert len(a) == len(b) == 1 and a != b, (step, a, b)
         assert a + b == rows_one[step], (step, a, b, rows_one[step])
     assert {r for rows in p0 for r in rows} != {r for rows in p1 for r in rows}
-    # one writer of the shared logs: each step of the first launch logged once
-    lines = [json.loads(x)["step"] for x in (base / "two" / "metrics.jsonl").read_text()
-             .splitlines()]
-    assert lines == [1, 2, 3, 4, 5, 3, 4, 5, 6], lines
+    # one writer of the shared logs: each step of each launch logged once
+    assert [d["step"] for d in logged] == [1, 2, 3, 4, 5, 3, 4, 5, 6], logged
 
 
 def _check_relaunch_past_a_truncated_checkpoint(runs):
