@@ -3,8 +3,8 @@
 The train step is one ``jax.jit`` over a 1-D data-parallel mesh (axis ``"data"``) of all
 devices: the batch is sharded along its first axis, the train state replicated; the state is
 donated. Gradients are averaged across devices by XLA (the loss is a mean over the global
-batch). Multi-host: ``jax.distributed.initialize()`` before anything else, and each process
-feeds its local share (``shard_batch``).
+batch). Several processes (``mtgrasp_jax.distributed``, docs/distributed.md): each feeds its
+rows of the global batch (``shard_batch``).
 """
 
 from __future__ import annotations
