@@ -89,24 +89,23 @@ def gripper_xml() -> str:
     fz = -PALM_HALF[2] - FINGER_HALF[2]
     fing = (f'size="{_f(FINGER_HALF)}" rgba="0.2 0.2 0.22 1" friction="1.5 0.02 0.002" '
             'condim="4" mass="0.05" solref="0.004 1"')
+
+    def finger(name: str, sign: int) -> str:   # slides along +x (right) or -x (left)
+        return f"""
+      <body name="{name}" gravcomp="1">
+        <joint name="{name}" type="slide" axis="{sign} 0 0" range="0 {MAX_OPENING / 2:.4f}"
+               damping="8" armature="0.01"/>
+        <geom name="{name}" type="box" pos="{sign * FINGER_HALF[0]:.4f} 0 {fz:.4f}" {fing}
+              contype="2" conaffinity="1"/>
+      </body>"""
+
     return f"""
     <body name="gripper_target" mocap="true" pos="{_f(GRIPPER_PARK)}"/>
     <body name="gripper" pos="{_f(GRIPPER_PARK)}" gravcomp="1">
       <freejoint name="gripper_free"/>
       <geom name="palm" type="box" size="{_f(PALM_HALF)}" rgba="0.3 0.3 0.32 1" contype="2"
             conaffinity="1" mass="0.4"/>
-      <body name="finger_r" gravcomp="1">
-        <joint name="finger_r" type="slide" axis="1 0 0" range="0 {MAX_OPENING / 2:.4f}"
-               damping="8" armature="0.01"/>
-        <geom name="finger_r" type="box" pos="{FINGER_HALF[0]:.4f} 0 {fz:.4f}" {fing}
-              contype="2" conaffinity="1"/>
-      </body>
-      <body name="finger_l" gravcomp="1">
-        <joint name="finger_l" type="slide" axis="-1 0 0" range="0 {MAX_OPENING / 2:.4f}"
-               damping="8" armature="0.01"/>
-        <geom name="finger_l" type="box" pos="{-FINGER_HALF[0]:.4f} 0 {fz:.4f}" {fing}
-              contype="2" conaffinity="1"/>
-      </body>
+{"".join(finger(name, sign) for name, sign in (("finger_r", 1), ("finger_l", -1)))}
     </body>"""
 
 
