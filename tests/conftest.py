@@ -6,16 +6,11 @@ import tempfile
 
 import pytest
 from tiny_setup import tiny_config
+from xla_test_flags import set_test_xla_flags
 
-# The tests compile far more than they run (a few steps of each model variant), so XLA:CPU's LLVM
-# code is built without optimisation: about a sixth less time for tests/model on the 2-core
-# machine. The arithmetic is the same (no fast-math either way); results may differ in the last
-# bit from an optimised build, which no test's tolerance depends on.
-# Set before JAX starts its backend; inherited by the xdist workers and the tests' subprocesses.
-# An ``xla_backend_optimization_level`` of your own in XLA_FLAGS is kept.
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                               + " --xla_backend_optimization_level=0").strip()
+# Cheap XLA:CPU compiles at the same arithmetic (tests/xla_test_flags.py). Set before JAX starts
+# its backend; inherited by the xdist workers and the tests' subprocesses.
+set_test_xla_flags()
 
 # Many tests build the same tiny train step in fresh jit wrappers; XLA:CPU compiles of the whole
 # network take seconds, so share them through JAX's persistent compilation cache (per run). The

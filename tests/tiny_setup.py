@@ -91,22 +91,6 @@ def assert_steps_train_head(step, state, it, mesh, term: str, head: str, steps: 
     return state
 
 
-def two_train_step_losses(cfg, devices):
-    """Two train steps of the tiny config on a mesh of ``devices`` from the seeded init, on
-    its first batch -> (losses, number of devices the batch is sharded over)."""
-    from mtgrasp_jax.training.step import build_model, init_state, shard_batch
-
-    model = build_model(cfg)
-    state, tx = init_state(cfg, model)
-    state, step, mesh, it = placed_train_step(cfg, model, state, tx, devices)
-    batch = shard_batch(next(it), mesh)      # the step donates the state only
-    losses = []
-    for _ in range(2):
-        state, m = step(state, batch)
-        losses.append(float(m["loss"]))
-    return losses, len(batch["image"].sharding.device_set)
-
-
 def placed_train_step(cfg, model, state, tx, devices=None, online_relations: bool = False):
     """``cfg``'s train step on a mesh of ``devices`` (default: the first device), with ``state``
     (``init_state``) placed on it and an iterator over the trainval batches

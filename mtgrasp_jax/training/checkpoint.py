@@ -22,6 +22,7 @@ back to the step before.
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 import sys
@@ -63,30 +64,46 @@ class CheckpointUnreadable(ValueError):
 
 
 _CLOSED_LOOP = "Event loop is closed"
+_ABANDONED_SOURCES = (f"{os.sep}orbax{os.sep}", f"{os.sep}tensorstore{os.sep}")
+
+
+def _from_abandoned_read(exc, obj=None) -> bool:
+    """A report of a read that a failed restore left behind: asyncio's "Event loop is closed",
+    or an exception raised in orbax's or tensorstore's own code (e.g. "Exception ignored in:
+    <coroutine object _read_array_index_and_device_put>" when the garbage collector closes a
+    read coroutine of the failed restore)."""
+    if isinstance(exc, RuntimeError) and _CLOSED_LOOP in str(exc):
+        return True
+    code = getattr(obj, "cr_code", None)
+    files = [code.co_filename] if code is not None else []
+    tb = getattr(exc, "__traceback__", None)
+    while tb is not None:
+        files.append(tb.tb_frame.f_code.co_filename)
+        tb = tb.tb_next
+    return any(source in f for f in files for source in _ABANDONED_SOURCES)
 
 
 def quiet_abandoned_reads() -> None:
     """After a restore that failed while the process goes on (training resumes from an older
-    step): the reads orbax abandoned finish later on tensorstore's threads and report
-    ``RuntimeError: Event loop is closed`` (their asyncio loop ended with the failed restore);
-    those reports, and only those, are not printed. The hooks pass everything else on."""
-    def closed(exc) -> bool:
-        return isinstance(exc, RuntimeError) and _CLOSED_LOOP in str(exc)
-
+    step): the reads orbax abandoned finish later on tensorstore's threads or when their
+    coroutines are collected, and report their errors (``RuntimeError: Event loop is closed``,
+    orbax's "Encountered error while reading array index", each with a traceback); those
+    reports, and only those (:func:`_from_abandoned_read`), are not printed. The hooks pass
+    everything else on."""
     if getattr(sys.unraisablehook, "_mtgrasp_quiet", False):
         return
     unraisable, thread, main = sys.unraisablehook, threading.excepthook, sys.excepthook
 
     def on_unraisable(report):
-        if not closed(report.exc_value):
+        if not _from_abandoned_read(report.exc_value, report.object):
             unraisable(report)
 
     def on_thread(report):
-        if not closed(report.exc_value):
+        if not _from_abandoned_read(report.exc_value):
             thread(report)
 
     def on_main(kind, value, tb):
-        if not closed(value):
+        if not _from_abandoned_read(value):
             main(kind, value, tb)
 
     for hook in (on_unraisable, on_thread, on_main):
@@ -171,6 +188,8 @@ class Checkpointer:
             items[self.DATA_PROCESSES] = CheckpointRestore(item=iterator)
         elif iterator is not None:
             items["data"] = ocp.args.JsonRestore()
+        hooks = sys.unraisablehook, threading.excepthook, sys.excepthook
+        quiet_abandoned_reads()   # from the start: a failing read may report before it raises
         try:
             out = self.manager.restore(step, args=ocp.args.Composite(**items))
             data_state = None
@@ -182,9 +201,9 @@ class Checkpointer:
         except CheckpointMismatch:
             raise
         except Exception as e:   # noqa: BLE001 (tensorstore, orbax and JSON errors alike)
-            quiet_abandoned_reads()
             file, reason = _unreadable(self.directory / str(step), e)
-            raise CheckpointUnreadable(step, file, reason) from None
+            raise CheckpointUnreadable(step, file, reason) from None   # the quiet hooks stay
+        sys.unraisablehook, threading.excepthook, sys.excepthook = hooks
         return out["state"], data_state
 
     def restore_newest(self, abstract_state, iterator=None, log=None):

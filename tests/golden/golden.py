@@ -58,7 +58,8 @@ def golden_config(name: str, root):
 
 
 def platform_fingerprint() -> str:
-    """What decides XLA:CPU's rounding: the CPU model and flags, and the jax/jaxlib versions."""
+    """What decides XLA:CPU's rounding: the CPU model and flags, the jax/jaxlib versions and
+    the XLA flags (``tests/xla_test_flags.py``)."""
     import jax
     import jaxlib
 
@@ -72,7 +73,8 @@ def platform_fingerprint() -> str:
     except OSError:
         cpu = platform.processor()
     digest = hashlib.sha256(cpu.encode()).hexdigest()[:16]
-    return f"jax {jax.__version__} jaxlib {jaxlib.__version__} cpu {digest}"
+    xla = " ".join(sorted(os.environ.get("XLA_FLAGS", "").split()))
+    return f"jax {jax.__version__} jaxlib {jaxlib.__version__} cpu {digest} xla {xla}"
 
 
 def _flat(tree, prefix):
@@ -162,9 +164,9 @@ def main() -> int:
     import tempfile
 
     sys.path.insert(0, str(HERE.parent))
-    if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                                   + " --xla_backend_optimization_level=0").strip()
+    from xla_test_flags import set_test_xla_flags
+
+    set_test_xla_flags()   # the tests' flags: the files are compared under them
     from tiny_setup import tiny_config
 
     from mtgrasp_jax.data.sources import dataset_root

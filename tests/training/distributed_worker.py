@@ -4,8 +4,9 @@
         [--checkpoint-every C] [--coordinator HOST:PORT --num-processes N --process-id I]
 
 Trains the tiny config (``tests/tiny_setup.py``; a checkpoint every C = 2 steps) for STEPS steps on
-the scenes at ROOT into WORKDIR, and writes RECORD.p<I>.json: the ``index`` rows of every batch
-this process fed (one list per step). ``--crash-after K`` ends the process without any cleanup
+the scenes at ROOT into WORKDIR, and writes RECORD.p<I>.json: ``rows``, the ``index`` rows of
+every batch this process fed (one list per step), and ``devices``, the number of devices each
+global batch was sharded over. ``--crash-after K`` ends the process without any cleanup
 after step K (as a kill would; exit status 75) once the record is written.
 """
 
@@ -43,12 +44,14 @@ def main() -> None:
     config = tiny_config(args.root)
     config.train.num_steps = args.steps
     config.train.checkpoint_every = args.checkpoint_every
-    fed = []
+    fed = dict(rows=[], devices=[])
     real = loop.shard_batch
 
     def recorded(batch, mesh):
-        fed.append(batch["index"].tolist())
-        return real(batch, mesh)
+        fed["rows"].append(batch["index"].tolist())
+        out = real(batch, mesh)
+        fed["devices"].append(len(out["image"].sharding.device_set))
+        return out
 
     loop.shard_batch = recorded
     record = Path(f"{args.record}.p{jax.process_index()}.json")

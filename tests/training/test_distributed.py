@@ -4,7 +4,9 @@ process with two host devices does (issue 32).
 One test checks one set of runs (a few launches of the tiny config; one test, so that
 pytest-xdist cannot send its parts to both workers, each of which would launch the runs):
 
-* ``one``: 1 process, 2 host devices, 6 steps uninterrupted (the reference);
+* ``one``: 1 process, 2 host devices, 6 steps uninterrupted (the reference); its first 4 steps
+  equal the tests' shared 1-device run of the same config (``tiny_workdir``): a 2-device mesh
+  trains as one device does;
 * ``two``: 2 processes, 6 steps planned, checkpoints at 2 and 4, both killed after step 5
   (``distributed_worker.py``, which also records the image rows each process fed);
 * a file of ``two``'s latest checkpoint (step 4) is truncated, and ``train.py`` relaunched on
@@ -14,6 +16,7 @@ pytest-xdist cannot send its parts to both workers, each of which would launch t
   evaluate step 2 of a copy of ``two``.
 """
 
+import gc
 import json
 import os
 import shutil
@@ -24,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from xla_test_flags import subprocess_env
 
 from mtgrasp_jax.distributed import flag_problem, free_port
 
@@ -35,21 +39,8 @@ CRASHED = 75   # distributed_worker.CRASHED
 
 
 def _env(host_devices: int) -> dict:
-    flags = [f for f in os.environ.get("XLA_FLAGS", "").split()
-             if "xla_force_host_platform_device_count" not in f]
-    if host_devices > 1:
-        flags.append(f"--xla_force_host_platform_device_count={host_devices}")
-    env = dict(os.environ, XLA_FLAGS=" ".join(flags), JAX_PLATFORMS="cpu",
-               PYTHONPATH=os.pathsep.join([str(REPO), str(REPO / "tests")]))
-    # the test run's compilation cache (tests/conftest.py), for the command lines too: the
-    # relaunch reads the steps the first launch compiled
-    cache = os.environ.get("MTGRASP_TEST_JAX_CACHE") or os.environ.get(
-        "MTGRASP_TEST_JAX_CACHE_RUN")
-    if cache:
-        env.update(JAX_COMPILATION_CACHE_DIR=cache,
-                   JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5",
-                   JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
-    return env
+    return dict(subprocess_env(host_devices),
+                PYTHONPATH=os.pathsep.join([str(REPO), str(REPO / "tests")]))
 
 
 def _start(argv, n_processes: int | None, host_devices: int = 1) -> list:
@@ -87,10 +78,10 @@ def _metrics(workdir) -> dict:
     return {d["step"]: d for d in map(json.loads, lines)}
 
 
-def _assert_same_losses(a: dict, b: dict, steps) -> None:
+def _assert_same_losses(a: dict, b: dict, steps, rtol=1e-5) -> None:
     for s in steps:
         for k in TERMS:
-            np.testing.assert_allclose(a[s][k], b[s][k], rtol=1e-5, err_msg=f"step {s} {k}")
+            np.testing.assert_allclose(a[s][k], b[s][k], rtol=rtol, err_msg=f"step {s} {k}")
 
 
 def _launch_runs(tiny_root, base: Path) -> dict:
@@ -138,11 +129,12 @@ def _launch_runs(tiny_root, base: Path) -> dict:
                 two_eval=two_eval, one_metrics=one_metrics)
 
 
-def test_two_processes_train_and_evaluate_as_one(tiny_root, tmp_path, capsys, monkeypatch):
+def test_two_processes_train_and_evaluate_as_one(tiny_root, tiny_workdir, tmp_path, capsys):
     runs = _launch_runs(tiny_root, tmp_path)
+    runs["one_device"] = tiny_workdir
     _check_training(runs)
     _check_relaunch_past_a_truncated_checkpoint(runs)
-    _check_evaluate_names_the_checkpoint_that_does_not_restore(runs, capsys, monkeypatch)
+    _check_evaluate_names_the_checkpoint_that_does_not_restore(runs, capsys)
     _check_evaluation(runs)
 
 
@@ -151,14 +143,21 @@ def _check_training(runs):
     rows of the same global batches, one writer of the logs."""
     base = runs["base"]
     one = _metrics(base / "one")
+    # the 2-device mesh trains as 1 device does (the tests' shared 4-step run of the same
+    # config and data; the 2-device sums are reduced in another order)
+    _assert_same_losses(_metrics(runs["one_device"]), one, range(1, 5), rtol=1e-4)
     logged = [json.loads(x) for x in (base / "two" / "metrics.jsonl").read_text().splitlines()]
     first, resumed = logged[:5], logged[5:]    # steps 1-5 of the first launch, 3-6 resumed
     _assert_same_losses(one, {d["step"]: d for d in first}, range(1, 6))
     _assert_same_losses(one, {d["step"]: d for d in resumed}, range(3, 7))
     # every process fed its own rows of the same global batches
-    rows_one = json.loads((base / "one_rows.p0.json").read_text())
-    p0, p1 = (json.loads((base / f"two_rows.p{i}.json").read_text()) for i in (0, 1))
+    fed_one = json.loads((base / "one_rows.p0.json").read_text())
+    rows_one = fed_one["rows"]
+    fed = [json.loads((base / f"two_rows.p{i}.json").read_text()) for i in (0, 1)]
+    p0, p1 = (f["rows"] for f in fed)
     assert len(p0) == len(p1) == 5 and len(rows_one) == 6
+    # each global batch was sharded over 2 devices: one's two, or one per process
+    assert fed_one["devices"] == [2] * 6 and fed[0]["devices"] == fed[1]["devices"] == [2] * 5
     for step, (a, b) in enumerate(zip(p0, p1, strict=True)):
         assert len(a) == len(b) == 1 and a != b, (step, a, b)
         assert a + b == rows_one[step], (step, a, b, rows_one[step])
@@ -192,15 +191,14 @@ def _check_relaunch_past_a_truncated_checkpoint(runs):
     _assert_same_losses(_metrics(base / "one"), _metrics(base / "two"), range(3, 7))
 
 
-def _check_evaluate_names_the_checkpoint_that_does_not_restore(runs, capsys, monkeypatch):
+def _check_evaluate_names_the_checkpoint_that_does_not_restore(runs, capsys):
     """evaluate.py --ckpt on the truncated latest step: one line, the step, the file, --step."""
     import threading
 
     import evaluate
+    from mtgrasp_jax.training.checkpoint import quiet_abandoned_reads
 
-    for hook in ("unraisablehook", "excepthook"):   # the error path quiets them
-        monkeypatch.setattr(sys, hook, getattr(sys, hook))
-    monkeypatch.setattr(threading, "excepthook", threading.excepthook)
+    hooks = sys.unraisablehook, threading.excepthook, sys.excepthook   # the error path quiets
     workdir = runs["base"] / "two_truncated"
     bad = workdir / runs["bad"].relative_to(runs["base"] / "two")
     capsys.readouterr()   # the runs' output so far
@@ -211,6 +209,11 @@ def _check_evaluate_names_the_checkpoint_that_does_not_restore(runs, capsys, mon
     assert lines[0].startswith(f"error: --ckpt {workdir}: checkpoint step 4 does not restore: "
                                f"{bad}: "), lines[0]
     assert lines[0].endswith("; evaluate another step with --step 2 (steps: 2)"), lines[0]
+    # this test process goes on: its hooks back, but the failed restore's abandoned reads
+    # (they report later, on tensorstore's threads) stay quiet, as in train.py
+    gc.collect()
+    sys.unraisablehook, threading.excepthook, sys.excepthook = hooks
+    quiet_abandoned_reads()
 
 
 def _check_evaluation(runs):

@@ -88,16 +88,31 @@ def test_init_state_matches_an_optimised_compile_of_the_initialisers(tiny):
     # init_state compiles the initialisers without LLVM optimisation on XLA:CPU; the values are
     # those of an optimised compile of model.init (level 3, XLA's default, which the tests'
     # XLA_FLAGS would otherwise lower to 0) up to the last bit, and the same on every call.
+    # The optimised reference is compiled for one leaf of each kind (leaf name, rank, top-level
+    # module: 25 of the tiny config's 85), a third of the whole init's compile time; flax draws
+    # each module's values from its own key, so they are the values of the whole init.
     model = build_model(tiny)
     state, _ = init_state(tiny, model)
     k_init, k_fwd, _ = jax.random.split(jax.random.PRNGKey(tiny.seed), 3)
     args = (k_init, dummy_batch(tiny, 1), k_fwd)
-    ref = jax.jit(functools.partial(model.init, method=MultiTaskNet.train_outputs)).lower(
-        *args).compile(compiler_options={"xla_backend_optimization_level": 3})(*args)["params"]
-    leaves, ref_leaves = jax.tree.leaves(state.params), jax.tree.leaves(ref)
-    assert len(leaves) == len(ref_leaves) > 20
-    for a, b in zip(leaves, ref_leaves, strict=True):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+    init = functools.partial(model.init, method=MultiTaskNet.train_outputs)
+    paths = jax.tree_util.tree_flatten_with_path(state.params)[0]
+    first_of_kind = {}
+    for i, (path, leaf) in enumerate(paths):
+        first_of_kind.setdefault((str(path[0]), str(path[-1]), leaf.ndim), i)
+    picked = sorted(first_of_kind.values())
+    assert len(paths) > 20 and len(picked) >= 10
+
+    def picked_params(*a):
+        leaves = jax.tree.leaves(init(*a)["params"])
+        return [leaves[i] for i in picked]
+
+    ref_leaves = jax.jit(picked_params).lower(*args).compile(
+        compiler_options={"xla_backend_optimization_level": 3})(*args)
+    leaves = jax.tree.leaves(state.params)
+    for i, b in zip(picked, ref_leaves, strict=True):
+        np.testing.assert_allclose(np.asarray(leaves[i]), np.asarray(b), rtol=1e-6, atol=1e-7,
+                                   err_msg=jax.tree_util.keystr(paths[i][0]))
     assert any(float(np.std(np.asarray(a))) > 0 for a in leaves)      # random, not all zeros
     again, _ = init_state(tiny, model)
     for a, b in zip(leaves, jax.tree.leaves(again.params), strict=True):
