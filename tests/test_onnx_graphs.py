@@ -82,6 +82,9 @@ VARIANTS = {
         dict(MLP_HEADS, box_masks=True, **dict(PIXELS, pixel_widths=()))),
     "conv5-caffe-pixels": ("frozen_bn", "caffe", "tiny", (64, 96), dict(PIXELS)),
     "conv5-region": ("group", "torchvision", "tiny", (80, 80), dict(REGION)),
+    # the paper configs' head BatchNorms, which the export folds into the layer before them
+    "conv5-caffe-head_batch_norms": ("frozen_bn", "caffe", "tiny", (80, 80),
+                                     dict(trunk_norm="eval_bn", mlp_norm="batch_norm")),
 }
 
 
@@ -105,11 +108,17 @@ def variant(request, tmp_path_factory):
         setattr(rel, k, heads.get(k, getattr(rel, k)))
     dd.enabled = heads.get("dedup", False)
     dd.obj_dim, dd.dims = 12, (7, 5)
+    c.model.grasp.trunk_norm = heads.get("trunk_norm", "none")
+    rel.mlp_norm = heads.get("mlp_norm", "none")
     model = build_model(c)
     variables = _random_variables(c, model, seed=len(request.param))
     assert ("rel_pixels" in variables["params"]) == (rel.pixel_size > 0)
     assert ("rel_region" in variables["params"]) == rel.region_stats
     assert ("dedup_head" in variables["params"]) == dd.enabled
+    # the head BatchNorms' running statistics are there to fold (random, as every leaf)
+    for head, on in (("grasp_head", c.model.grasp.trunk_norm != "none"),
+                     ("relation_head", rel.mlp_norm != "none")):
+        assert bool(jax.tree_util.tree_leaves(variables["frozen"].get(head, {}))) == on, head
     if norm == "frozen_bn":
         assert jax.tree_util.tree_leaves(variables["frozen"])
     protos = ox.build_models(model, variables)  # onnx.checker(full_check=True) inside

@@ -22,6 +22,7 @@ import subprocess
 import sys
 
 FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
+_LONG_KNOWN = FLAGS[:1]   # XLA has had it for years: no probe
 _PROBED = "MTGRASP_TEST_XLA_FLAGS_PROBED"   # set once decided: subprocesses inherit the answer
 
 
@@ -42,7 +43,7 @@ def set_test_xla_flags(environ=os.environ) -> str:
         name = flag.split("=")[0]
         if any(f.split("=")[0] == name for f in flags):
             continue
-        if flag == FLAGS[0] or _known(" ".join([*flags, flag])):
+        if flag in _LONG_KNOWN or _known(" ".join([*flags, flag])):
             flags.append(flag)
     environ["XLA_FLAGS"] = " ".join(flags)
     environ[_PROBED] = "1"

@@ -26,7 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-BN_EPS = 1e-5        # PyTorch's BatchNorm default, the authors' everywhere
+from mtgrasp_jax.model.resnet import BN_EPS  # PyTorch's BatchNorm default, the authors' everywhere
+
 MOMENTUM = 0.1       # PyTorch's: running = (1 - m) running + m batch
 
 

@@ -55,10 +55,6 @@ class SceneLabels:
     visible: np.ndarray
     image_size: tuple[int, int]
 
-    def row(self, obj: int) -> int:
-        """The row of world object ``obj``."""
-        return int(np.flatnonzero(self.objects == obj)[0])
-
 
 def amodal_boxes(world: W.World, camera: SimCamera, objects, clip: bool = True) -> np.ndarray:
     """(N, 4) boxes of the projected outlines of ``objects`` (world indices), label pixels."""
@@ -152,7 +148,7 @@ def object_grasps(world: W.World, camera: SimCamera, i: int, seg, depth) -> np.n
         ok = True
         for (u, v) in uv:
             dz = depth[int(v), int(u)]
-            if dz <= 0 or dz < camera.world_to_camera(centre)[2] + JAW_CLEARANCE:
+            if dz <= 0 or dz < zc + JAW_CLEARANCE:
                 ok = False
                 break
         du = uv[1] - uv[0]

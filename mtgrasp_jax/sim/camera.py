@@ -56,9 +56,6 @@ class SimCamera:
         """(..., 3) world points -> camera frame (OpenCV axes, metres)."""
         return (np.asarray(points, float) - self.position) @ self.rotation
 
-    def camera_to_world(self, points) -> np.ndarray:
-        return np.asarray(points, float) @ self.rotation.T + self.position
-
     def project(self, points) -> tuple[np.ndarray, np.ndarray]:
         """(..., 3) world points -> ((..., 2) continuous label pixels (u, v), (...,) depth z)."""
         p = self.world_to_camera(points)
@@ -103,15 +100,34 @@ class SimRenderer:
         self._scene.flags[mj.mjtRndFlag.mjRND_IDCOLOR] = segment
         mj.mjr_render(self._rect, self._scene, self._ctx)
 
-    def rgbd(self) -> tuple[np.ndarray, np.ndarray]:
-        """(H, W, 3) uint8 RGB and (H, W) float32 depth (camera z, metres; 0 = no hit)."""
+    def observe(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(H, W, 3) uint8 RGB, (H, W) float32 depth (camera z, metres; 0 = no hit) and (H, W)
+        int segmentation (the object index seen at each pixel, -1 for anything else): a lit
+        pass for the RGB, one unlit segment pass for both the depth and the object ids."""
         h, w = self.camera.size
         rgb = np.empty((h, w, 3), np.uint8)
-        raw = np.empty((h, w), np.float32)
         self._render(False)
         self.mj.mjr_readPixels(rgb, None, self._rect, self._ctx)
-        self._render(True)      # unlit: the depth buffer of the same geometry
-        self.mj.mjr_readPixels(None, raw, self._rect, self._ctx)
+        depth, seg = self.depth_segmentation()
+        return np.flipud(rgb).copy(), depth, seg
+
+    def rgbd(self) -> tuple[np.ndarray, np.ndarray]:
+        """(H, W, 3) uint8 RGB and (H, W) float32 depth, as :meth:`observe`."""
+        rgb, depth, _ = self.observe()
+        return rgb, depth
+
+    def segmentation(self) -> np.ndarray:
+        """(H, W) int: the object index seen at each pixel, -1 for anything else."""
+        return self.depth_segmentation()[1]
+
+    def depth_segmentation(self) -> tuple[np.ndarray, np.ndarray]:
+        """(depth, segmentation) of one unlit segment render: the depth buffer of the same
+        geometry, and the object of each pixel's ID colour."""
+        h, w = self.camera.size
+        buf = np.empty((h, w, 3), np.uint8)
+        raw = np.empty((h, w), np.float32)
+        self._render(True)
+        self.mj.mjr_readPixels(buf, raw, self._rect, self._ctx)
         m = self.world.model
         near = m.vis.map.znear * m.stat.extent
         far = m.vis.map.zfar * m.stat.extent
@@ -119,14 +135,6 @@ class SimRenderer:
         z = far * near / (near + raw.astype(np.float64) * (far - near))
         depth = np.flipud(z).astype(np.float32)
         depth[~np.isfinite(depth) | (depth >= 0.999 * far)] = 0.0
-        return np.flipud(rgb).copy(), depth
-
-    def segmentation(self) -> np.ndarray:
-        """(H, W) int: the object index seen at each pixel, -1 for anything else."""
-        h, w = self.camera.size
-        buf = np.empty((h, w, 3), np.uint8)
-        self._render(True)
-        self.mj.mjr_readPixels(buf, None, self._rect, self._ctx)
         b = np.flipud(buf).astype(np.int64)
         segid = b[..., 0] + (b[..., 1] << 8) + (b[..., 2] << 16)     # 0: background
         sc = self._scene
@@ -136,7 +144,7 @@ class SimRenderer:
             g = sc.geoms[k]
             if g.segid >= 0 and g.objtype == geom_type and g.objid >= 0:
                 lut[g.segid + 1] = self.world.geom_object[g.objid]
-        return lut[np.clip(segid, 0, len(lut) - 1)]
+        return depth, lut[np.clip(segid, 0, len(lut) - 1)]
 
     def close(self) -> None:
         if self._ctx is not None:

@@ -134,8 +134,7 @@ def write_scene(root: Path, image_id: str, scene, validate: int, rng) -> dict:
 
     world = scene.build()
     with SimRenderer(world) as r:
-        rgb, depth = r.rgbd()
-        seg = r.segmentation()
+        rgb, depth, seg = r.observe()
     labels = annotate(world, r.camera, seg, depth)
     executed, failed = validate_grasps(world, r.camera, labels, depth, rng, validate)
     n = len(labels.objects)

@@ -110,8 +110,7 @@ def run_episode(scene: Scene, perceive, max_steps: int | None = None,
     try:
         for _ in range(limit):
             t0 = time.perf_counter()
-            rgb, depth = renderer.rgbd()
-            seg = renderer.segmentation()
+            rgb, depth, seg = renderer.observe()
             labels = annotate(world, camera, seg, depth)
             t1 = time.perf_counter()
             det = perceive(rgb, depth, labels)
@@ -163,9 +162,6 @@ def run_episode(scene: Scene, perceive, max_steps: int | None = None,
             elif not rec.target_detected:
                 cause = "missed detection"
             else:
-                cause = "step limit"
-        else:
-            if cause not in ("grasp failed", "missed detection"):
                 cause = "step limit"
     finally:
         renderer.close()

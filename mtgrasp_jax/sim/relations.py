@@ -73,8 +73,3 @@ def has_cycle(pairs) -> bool:
         return False
 
     return any(v not in state and visit(v) for v in list(graph))
-
-
-def lying_on(pairs, i: int) -> list[int]:
-    """The objects that lie directly on object ``i``."""
-    return sorted(up for lo, up in pairs if lo == i)

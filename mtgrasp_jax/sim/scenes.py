@@ -173,11 +173,10 @@ def _acceptable(world: World, kind: str, camera, renderer) -> tuple[bool, np.nda
         return False, None
     if kind != "cluttered" and on_other < math.ceil(len(act) / 3):
         return False, None
-    seg = renderer.segmentation()
+    depth, seg = renderer.depth_segmentation()
     vis = np.array([(seg == i).sum() for i in act])
     if vis.min() < MIN_VISIBLE_PIXELS:
         return False, vis
-    _, depth = renderer.rgbd()
     lower = {lo for lo, _ in pairs}
     for i in act:          # an object nothing lies on must have a grasp (none overhangs it)
         if i not in lower and not len(object_grasps(world, camera, i, seg, depth)):

@@ -163,12 +163,6 @@ class Pose:
     pos: np.ndarray
     quat: np.ndarray
 
-    def rotation(self) -> np.ndarray:
-        mj = mujoco()
-        m = np.zeros(9)
-        mj.mju_quat2Mat(m, np.asarray(self.quat, float))
-        return m.reshape(3, 3)
-
 
 class World:
     """One scene's MuJoCo model and state, with the objects' and the gripper's handles.
@@ -207,11 +201,6 @@ class World:
         mj.mj_forward(m, self.data)
 
     # -- objects -----------------------------------------------------------------------------
-
-    def pose(self, i: int) -> Pose:
-        a = self.qpos_adr[i]
-        q = self.data.qpos[a:a + 7]
-        return Pose(q[:3].copy(), q[3:7].copy())
 
     def positions(self) -> np.ndarray:
         """(N, 3) object origins (bounding-box centres), world frame."""
@@ -294,9 +283,6 @@ class World:
         """Command the inner finger distance (m), clipped to [0, MAX_OPENING]."""
         half = float(np.clip(width, 0.0, MAX_OPENING)) / 2
         self.data.ctrl[:] = half
-
-    def opening(self) -> float:
-        return float(sum(self.data.qpos[a] for a in self.finger_qpos))
 
     def park_gripper(self) -> None:
         """The gripper to its rest pose outside the camera's view, fully open."""

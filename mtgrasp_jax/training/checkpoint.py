@@ -175,9 +175,10 @@ class Checkpointer:
         step = self.latest_step() if step is None else step
         if step is None:
             raise FileNotFoundError(f"{self.directory}: no checkpoint")
-        if step not in self.all_steps():
+        steps = self.all_steps()
+        if step not in steps:
             raise FileNotFoundError(f"{self.directory}: no checkpoint of step {step} (steps: "
-                                    f"{', '.join(map(str, self.all_steps())) or 'none'})")
+                                    f"{', '.join(map(str, steps)) or 'none'})")
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, abstract_state)
         self._check_shapes(step, abstract)
         items = dict(state=ocp.args.StandardRestore(abstract))

@@ -22,11 +22,12 @@ def _raised_in(filename: str, exc: BaseException) -> BaseException:
 
 def test_only_abandoned_read_reports_are_silenced(monkeypatch):
     seen = []
-    monkeypatch.setattr(sys, "unraisablehook", lambda report: seen.append(("u", report)))
+    recorder = lambda report: seen.append(("u", report))   # noqa: E731
+    monkeypatch.setattr(sys, "unraisablehook", recorder)
     monkeypatch.setattr(threading, "excepthook", lambda report: seen.append(("t", report)))
     monkeypatch.setattr(sys, "excepthook", lambda *a: seen.append(("m", a)))
     checkpoint.quiet_abandoned_reads()
-    assert sys.unraisablehook is not seen.append   # installed
+    assert sys.unraisablehook is not recorder   # installed
 
     orbax_file = os.path.join(os.sep, "venv", "site-packages", "orbax", "serialization.py")
     ours = _raised_in(os.path.join(os.sep, "work", "mine.py"), ValueError("a real bug"))
