@@ -40,6 +40,7 @@ import cv2
 import numpy as np
 
 from mtgrasp_jax.atomic import atomic_path, write_json_atomic
+from mtgrasp_jax.data.synthetic import read_manifest
 from mtgrasp_jax.geometry.grasps import rect_to_corners
 from mtgrasp_jax.labels import CHILD, PARENT, SIM_CLASSES
 from mtgrasp_jax.sim.gl import SimUnavailable
@@ -152,16 +153,6 @@ def write_scene(root: Path, image_id: str, scene, validate: int, rng) -> dict:
         "\n".join(grasp_lines(labels, node_ids, order)) + "\n")
     return dict(objects=n, pairs=len(labels.pairs), grasps=sum(len(g) for g in labels.grasps),
                 executed=executed, failed=failed, attempts=scene.attempts)
-
-
-def read_manifest(root) -> dict | None:
-    import json
-
-    p = Path(root) / "manifest.json"
-    try:
-        return json.loads(p.read_text()) if p.is_file() else None
-    except (OSError, ValueError):
-        return None
 
 
 def _progress(done: int, total: int, t0: float, what: str) -> None:
