@@ -437,9 +437,28 @@ class MultiTaskNet(nn.Module):
         rel_labels, _ = relation.relation_targets(batch["relations"][:, :d, :d],
                                                   batch["object_valid"][:, :d])
         pi, pj = ordered_pairs(d)
-        rel_logits, rel_valid = self.relation_outputs(
-            feats, batch["boxes"][:, :d], batch["object_valid"][:, :d], batch["image"],
-            train=True)
+        gt_boxes, gt_valid = batch["boxes"][:, :d], batch["object_valid"][:, :d]
+        if online_relations:
+            det_boxes, det_classes, _, det_valid, _ = self.detections(
+                rois, roi_t["roi_valid"], cls_logits, box_deltas, batch["image_size"],
+                max_output=d, score_threshold=c.relation.score_threshold)
+            det_boxes = jax.lax.stop_gradient(det_boxes)
+            labels, valid = relation.relation_targets_for_detections(
+                det_boxes, det_classes, det_valid, batch["boxes"], batch["classes"],
+                batch["object_valid"], batch["relations"])
+        if online_relations and c.relation.mlp_norm == "batch_norm":
+            # One batch of both pair sets, as the authors' code has it: the relation MLP's
+            # BatchNorm normalises with the valid pairs of both and moves its running
+            # statistics once per step.
+            (rel_logits, logits2), (rel_valid, valid2) = self._relation_outputs_joint(
+                feats, (gt_boxes, det_boxes), (gt_valid, det_valid), batch["image"])
+        else:
+            rel_logits, rel_valid = self.relation_outputs(feats, gt_boxes, gt_valid,
+                                                          batch["image"], train=True)
+            if online_relations:
+                # Without statistics in the head, one call per pair set computes the same.
+                logits2, valid2 = self.relation_outputs(feats, det_boxes, det_valid,
+                                                        batch["image"], train=True)
         out = dict(
             rpn_logits=rpn_logits, rpn_deltas=rpn_deltas, rpn_targets=rpn_t,
             cls_logits=cls_logits, box_deltas=box_deltas, roi_targets=roi_t,
@@ -449,15 +468,6 @@ class MultiTaskNet(nn.Module):
             num_proposals=jnp.sum(prop_valid, axis=1),
         )
         if online_relations:
-            det_boxes, det_classes, _, det_valid, _ = self.detections(
-                rois, roi_t["roi_valid"], cls_logits, box_deltas, batch["image_size"],
-                max_output=d, score_threshold=c.relation.score_threshold)
-            det_boxes = jax.lax.stop_gradient(det_boxes)
-            labels, valid = relation.relation_targets_for_detections(
-                det_boxes, det_classes, det_valid, batch["boxes"], batch["classes"],
-                batch["object_valid"], batch["relations"])
-            logits2, valid2 = self.relation_outputs(feats, det_boxes, det_valid,
-                                                    batch["image"], train=True)
             out["rel_logits_online"] = logits2
             out["rel_labels_online"] = labels[:, pi, pj]
             out["rel_valid_online"] = valid2 & valid[:, pi, pj]
@@ -465,6 +475,21 @@ class MultiTaskNet(nn.Module):
         if c.dedup.enabled and (online_relations or self.is_initializing()):
             out.update(self._dedup_train_outputs(feats, props, prop_valid, batch))
         return out
+
+    def _relation_outputs_joint(self, features, boxes, valid, images):
+        """:meth:`relation_outputs` (train) on two sets of D boxes of each image in one batch.
+
+        features (B, h, w, C4), images (B, Hc, Wc, 3); boxes: a pair of (B, D, 4), valid: a
+        pair of (B, D) -> ((logits_a, logits_b), (pair_valid_a, pair_valid_b)), each (B, P, 3)
+        / (B, P). The sets are interleaved per image ((2B, ...), image i's sets at rows 2i and
+        2i + 1), so that under data parallelism each device keeps its own images' rows.
+        """
+        both = lambda a, b: jnp.stack([a, b], axis=1).reshape((-1,) + a.shape[1:])
+        logits, pair_valid = self.relation_outputs(
+            jnp.repeat(features, 2, axis=0), both(*boxes), both(*valid),
+            jnp.repeat(images, 2, axis=0), train=True)
+        split = lambda x: tuple(jnp.moveaxis(x.reshape((-1, 2) + x.shape[1:]), 1, 0))
+        return split(logits), split(pair_valid)
 
     def _dedup_train_outputs(self, feats, props, prop_valid, batch):
         """``model.dedup`` on this step's test-time detections: the first

@@ -70,6 +70,19 @@ def test_check_depth_size_and_accepted_floats():
         check_depth(np.ones((10, 10)), image_size=(240, 320))
 
 
+def test_transposed_depth_is_refused():
+    """A (W, H) depth for an (H, W) image has the same pixel count but other pixels: refused,
+    not read (a check of the pixel count alone would let it through)."""
+    with pytest.raises(ValueError, match=r"depth is 4x5 pixels \(W x H\) but the image it must "
+                                         r"be registered to is 5x4"):
+        check_depth(np.ones((5, 4)), image_size=(4, 5))
+    det, depth = scene()
+    assert depth.shape == (H, W) and H != W
+    with pytest.raises(ValueError, match=rf"{H}x{W} pixels \(W x H\) but the image it must be "
+                                         rf"registered to is {W}x{H}"):
+        plan_robot_grasp(det, np.ascontiguousarray(depth.T), K, transform(), "book")
+
+
 def test_depth_of_another_size_gives_no_grasp():
     """The issue's case: a 10x10 depth for a larger image. The nearest-pixel fallback used to
     read the wrong pixels and plan a grasp elsewhere; now nothing is returned."""
