@@ -19,6 +19,7 @@ Drawing conventions:
 from __future__ import annotations
 
 import os
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -58,8 +59,15 @@ def _pt(p):
 
 
 def draw_grasp(img, grasp, colour, thickness=1):
-    """Draw one grasp ``(cx, cy, w, h, theta)`` in place: opening edges in ``colour``, jaws red."""
-    c = rect_to_corners(np.asarray(grasp, np.float64))
+    """Draw one grasp ``(cx, cy, w, h, theta)`` in place: opening edges in ``colour``, jaws red.
+
+    ``ValueError`` unless the grasp is five finite numbers (an object without a grasp has no
+    row to draw: ``runtime.select_detection_grasps`` leaves it out)."""
+    g = np.asarray(grasp, np.float64).reshape(-1)
+    if g.shape != (5,) or not np.all(np.isfinite(g)):
+        raise ValueError(f"draw_grasp: a grasp is five finite numbers (cx, cy, w, h, theta), "
+                         f"got {g.tolist()} (an object without a grasp has no row to draw)")
+    c = rect_to_corners(g)
     p1, p2, p3, p4 = c
     cv2.line(img, _pt(p1), _pt(p2), colour, thickness, cv2.LINE_AA)
     cv2.line(img, _pt(p3), _pt(p4), colour, thickness, cv2.LINE_AA)
@@ -75,8 +83,9 @@ def draw_scene(image, boxes, classes, class_names, grasps=None, grasp_owner=None
       image: (H, W, 3) uint8 RGB (a float image in [0, 255] is accepted and clipped).
       boxes: (N, 4) x1y1x2y2 pixels. classes: (N,) int class ids. class_names: sequence
         indexed by class id.
-      grasps: optional (G, 5) ``(cx, cy, w, h, theta)``; grasp_owner: optional (G,) object index
-        for each grasp (colour); without it grasps are drawn in white.
+      grasps: optional (G, 5) ``(cx, cy, w, h, theta)``, all finite (``ValueError`` otherwise:
+        an object without a grasp has no row); grasp_owner: optional (G,) object index for each
+        grasp (colour); without it grasps are drawn in white.
       relations: optional (N, N) relation ids (``labels``); ``relations[i, j] == CHILD`` (i lies
         on j) or ``relations[j, i] == PARENT`` draws an arrow from i to j.
       scores: optional (N,) detection scores shown after the class name.
@@ -90,6 +99,12 @@ def draw_scene(image, boxes, classes, class_names, grasps=None, grasp_owner=None
     if grasps is not None:
         grasps = np.asarray(grasps, np.float64).reshape(-1, 5)
         owner = None if grasp_owner is None else np.asarray(grasp_owner).reshape(-1)
+        if owner is not None and len(owner) != len(grasps):
+            raise ValueError(f"draw_scene: {len(grasps)} grasps but {len(owner)} owners")
+        bad = ~np.all(np.isfinite(grasps), axis=1)
+        if bad.any():
+            raise ValueError(f"draw_scene: grasp rows {np.flatnonzero(bad).tolist()} are not "
+                             "finite (an object without a grasp has no row to draw)")
         for g in range(len(grasps)):
             colour = object_colour(owner[g]) if owner is not None else (255, 255, 255)
             draw_grasp(img, grasps[g], colour)
@@ -133,6 +148,150 @@ def relation_levels(relations) -> np.ndarray:
     return level
 
 
+GRAPH_FOOTER = 14   # pixels at the bottom of the tree panel kept for its one-line legend
+_GRAPH_SCALES = (0.4, 0.34, 0.28)   # label font scales tried, largest first
+
+
+class GraphLayout(NamedTuple):
+    """Where :func:`draw_relation_graph` puts things, in pixels of its panel.
+
+    centres: (N, 2) float node centres (x, y). radius: the nodes' radius. texts: the N labels.
+    label_boxes: (N, 4) int x1y1x2y2 of each label's text (ink box). scale: the labels' font
+    scale. overlaps: whether some label could not be placed clear of the others and of the
+    nodes (only in panels too small for their objects).
+    """
+
+    centres: np.ndarray
+    radius: int
+    texts: tuple
+    label_boxes: np.ndarray
+    scale: float
+    overlaps: bool
+
+
+def _lies_on(relations) -> list:
+    """``[(i, j)]``: object i lies on object j (the arrows i -> j), as :func:`draw_scene`."""
+    rel = np.asarray(relations)
+    n = rel.shape[0]
+    return [(i, j) for i in range(n) for j in range(n)
+            if i != j and (rel[i, j] == CHILD or (rel[j, i] == PARENT and rel[i, j] != PARENT))]
+
+
+def _arrow_ends(a, b, radius):
+    """The ends of the arrow from node centre ``a`` to ``b``, outside both nodes."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    d = (b - a) / max(np.linalg.norm(b - a), 1e-6)
+    return a + (radius + 2) * d, b - (radius + 2) * d
+
+
+def _graph_texts(classes, class_names, scores):
+    texts = []
+    for i, c in enumerate(np.asarray(classes).reshape(-1)):
+        c = int(c)
+        name = class_names[c] if 0 <= c < len(class_names) else str(c)
+        texts.append(f"{i}:{name}" + (f" {float(scores[i]):.2f}" if scores is not None else ""))
+    return tuple(texts)
+
+
+def _hits(box, boxes) -> bool:
+    """Whether x1y1x2y2 ``box`` meets any of ``boxes`` (with a 1-pixel gap required)."""
+    for b in boxes:
+        if box[0] <= b[2] + 1 and b[0] <= box[2] + 1 and box[1] <= b[3] + 1 and b[1] <= box[3] + 1:
+            return True
+    return False
+
+
+def _crosses(box, segments) -> bool:
+    """Whether x1y1x2y2 ``box`` meets any ``((xa, ya), (xb, yb))`` segment (sampled every
+    pixel)."""
+    for a, b in segments:
+        k = int(np.ceil(np.hypot(b[0] - a[0], b[1] - a[1]))) + 1
+        t = np.linspace(0.0, 1.0, k)[:, None]
+        q = (1 - t) * np.asarray(a, float) + t * np.asarray(b, float)
+        if np.any((q[:, 0] >= box[0] - 1) & (q[:, 0] <= box[2] + 1)
+                  & (q[:, 1] >= box[1] - 1) & (q[:, 1] <= box[3] + 1)):
+            return True
+    return False
+
+
+def _place_labels(centres, radius, texts, size, scale, segments):
+    """Greedy label placement: per node (top row first, left to right) the first of a fixed
+    list of spots (below, above, right, left, two rows below or above; then the same shifted
+    sideways by a third of the label) inside the panel and clear of every node, placed label
+    and arrow; failing that, the first clear of the nodes and labels (crossing an arrow).
+    Returns ((N, 4) boxes, whether every label is clear of the nodes and of the other
+    labels)."""
+    h, w = size
+    bottom = h - GRAPH_FOOTER
+    nodes = [(x - radius, y - radius, x + radius, y + radius) for x, y in centres]
+    placed: list = []
+    boxes = np.zeros((len(texts), 4), np.int64)
+    clear = True
+    order = sorted(range(len(texts)), key=lambda i: (centres[i][1], centres[i][0]))
+    for i in order:
+        (tw, th), base = cv2.getTextSize(texts[i], cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+        th = th + base
+        x, y = centres[i]
+        r = radius
+        spots = [(x - tw / 2, y + r + 2), (x - tw / 2, y - r - 2 - th),
+                 (x + r + 3, y - th / 2), (x - r - 3 - tw, y - th / 2),
+                 (x - tw / 2, y + r + 4 + th), (x - tw / 2, y - r - 4 - 2 * th)]
+        found = {}
+        for dx in (0.0, -tw / 3, tw / 3):
+            for sx, sy in spots:
+                x1 = int(round(min(max(sx + dx, 0), max(w - 1 - tw, 0))))
+                y1 = int(round(sy))
+                box = (x1, y1, x1 + tw, y1 + th)
+                found.setdefault(2, box)
+                if y1 < 0 or box[3] > bottom - 1 or _hits(box, placed) or _hits(box, nodes):
+                    continue
+                found.setdefault(1, box)
+                if not _crosses(box, segments):
+                    found[0] = box
+                    break
+            if 0 in found:
+                break
+        best = min(found)
+        clear &= best < 2
+        placed.append(found[best])
+        boxes[i] = found[best]
+    return boxes, clear
+
+
+def relation_graph_layout(relations, classes, class_names, size=(240, 320),
+                          scores=None) -> GraphLayout:
+    """The layout of :func:`draw_relation_graph`'s panel: node rows by
+    :func:`relation_levels` (top row: graspable now), nodes spread evenly along their row, and
+    labels ``"i:name"`` (with the score when given) placed clear of each other and of the nodes,
+    at the largest font scale of ``(0.4, 0.34, 0.28)`` where they all fit.
+
+    Args: as :func:`draw_relation_graph`. Returns: :class:`GraphLayout`.
+    """
+    h, w = size
+    classes = np.asarray(classes).reshape(-1)
+    n = len(classes)
+    texts = _graph_texts(classes, class_names, scores)
+    if n == 0:
+        return GraphLayout(np.zeros((0, 2)), 12, texts, np.zeros((0, 4), np.int64),
+                           _GRAPH_SCALES[0], False)
+    level = relation_levels(np.asarray(relations))
+    rows = int(level.max()) + 1
+    row_h = (h - GRAPH_FOOTER) / rows
+    per_row = max(int((level == r).sum()) for r in range(rows))
+    radius = int(max(3, min(12, 0.22 * row_h, 0.3 * w / per_row)))
+    pos = np.zeros((n, 2))
+    for r in range(rows):
+        idx = np.nonzero(level == r)[0]
+        for k, i in enumerate(idx):
+            pos[i] = ((k + 0.5) * w / len(idx), (r + 0.5) * row_h)
+    segments = [tuple(_arrow_ends(pos[i], pos[j], radius)) for i, j in _lies_on(relations)]
+    for scale in _GRAPH_SCALES:
+        boxes, clear = _place_labels(pos, radius, texts, size, scale, segments)
+        if clear:
+            break
+    return GraphLayout(pos, radius, texts, boxes, scale, not clear)
+
+
 def draw_relation_graph(relations, classes, class_names, size=(240, 320),
                         scores=None) -> np.ndarray:
     """The manipulation relationship tree as a small picture.
@@ -143,7 +302,8 @@ def draw_relation_graph(relations, classes, class_names, size=(240, 320),
     Returns:
       (H, W, 3) uint8 RGB: one labelled node per object, in the colour of its slot (the same as
       :func:`draw_scene`), rows by :func:`relation_levels` (top row: graspable now), arrows
-      from each object to the object it lies on.
+      from each object to the object it lies on; the labels do not cover each other or the
+      nodes (:func:`relation_graph_layout`).
     """
     h, w = size
     img = np.full((h, w, 3), 245, np.uint8)
@@ -152,28 +312,18 @@ def draw_relation_graph(relations, classes, class_names, size=(240, 320),
     n = len(classes)
     if n == 0:
         return img
-    level = relation_levels(rel)
-    rows = int(level.max()) + 1
-    pos = np.zeros((n, 2))
-    for r in range(rows):
-        idx = np.nonzero(level == r)[0]
-        for k, i in enumerate(idx):
-            pos[i] = ((k + 0.5) * w / len(idx), (r + 0.5) * h / rows)
+    lay = relation_graph_layout(rel, classes, class_names, size, scores)
+    pos, r = lay.centres, lay.radius
+    for i, j in _lies_on(rel):
+        a, b = _arrow_ends(pos[i], pos[j], r)
+        cv2.arrowedLine(img, _pt(a), _pt(b), (60, 60, 60), 2, cv2.LINE_AA, tipLength=0.15)
     for i in range(n):
-        for j in range(n):
-            if i != j and (rel[i, j] == CHILD or (rel[j, i] == PARENT and rel[i, j] != PARENT)):
-                a, b = pos[i], pos[j]
-                d = (b - a) / max(np.linalg.norm(b - a), 1e-6)
-                cv2.arrowedLine(img, _pt(a + 14 * d), _pt(b - 14 * d), (60, 60, 60), 2,
-                                cv2.LINE_AA, tipLength=0.15)
+        cv2.circle(img, _pt(pos[i]), r, object_colour(i), -1, cv2.LINE_AA)
     for i in range(n):
-        c = int(classes[i])
-        name = class_names[c] if 0 <= c < len(class_names) else str(c)
-        text = f"{i}:{name}" + (f" {float(scores[i]):.2f}" if scores is not None else "")
-        cv2.circle(img, _pt(pos[i]), 12, object_colour(i), -1, cv2.LINE_AA)
-        (tw, _), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)
-        cv2.putText(img, text, (int(pos[i][0] - tw / 2), int(pos[i][1] + 26)),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+        x1, y1, x2, y2 = (int(v) for v in lay.label_boxes[i])
+        _, base = cv2.getTextSize(lay.texts[i], cv2.FONT_HERSHEY_SIMPLEX, lay.scale, 1)
+        cv2.putText(img, lay.texts[i], (x1, y2 - base), cv2.FONT_HERSHEY_SIMPLEX, lay.scale,
+                    (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(img, "arrow: lies on; top row: graspable now", (4, h - 6),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.35, (90, 90, 90), 1, cv2.LINE_AA)
     return img

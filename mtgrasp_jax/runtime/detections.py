@@ -36,7 +36,9 @@ class Detections:
       grasp_scores: (N, K) float scores of the candidates.
       relation_probs: (N, N, 3) float relation probabilities of ordered pairs (module docstring).
       class_names: the class list that ``classes`` indexes (default: VMRD's).
-      grasp_valid: (N, K) bool, False for padding candidates (default: all True).
+      grasp_valid: (N, K) bool, False for padding candidates (default: all True). A
+        detection may have no valid candidate at all (e.g. ground truth of an object without a
+        grasp): :meth:`has_grasp` is False for it, and it has no grasp to draw or execute.
       image_size: ``(H, W)`` of the original image the pixels refer to, when known (None:
         unknown); ``plan_robot_grasp`` checks the depth image against it.
     """
@@ -88,6 +90,14 @@ class Detections:
 
     def __len__(self) -> int:
         return int(self.boxes.shape[0])
+
+    def has_grasp(self) -> np.ndarray:
+        """(N,) bool: whether each detection has a candidate that grasp selection may choose
+        (``grasp_valid``, a finite score and five finite numbers:
+        :func:`~mtgrasp_jax.runtime.grasp_selection.usable_candidates`)."""
+        from mtgrasp_jax.runtime.grasp_selection import usable_candidates
+
+        return usable_candidates(self.grasps, self.grasp_scores, self.grasp_valid).any(axis=1)
 
     def class_name(self, i: int) -> str:
         """The class name of detection ``i``."""

@@ -8,7 +8,28 @@ NumPy only.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
+
+
+def usable_candidates(grasps, grasp_scores, valid=None) -> np.ndarray:
+    """(N, K) bool: the candidates :func:`select_grasps` may choose: a finite score, five finite
+    numbers, and ``valid`` (when given) true.
+
+    Args:
+      grasps: (N, K, 5) ``(cx, cy, w, h, theta_deg)``. grasp_scores: (N, K).
+      valid: optional (N, K) bool mask of real (non-padding) candidates.
+    """
+    grasps = np.asarray(grasps, dtype=np.float64)
+    scores = np.asarray(grasp_scores, dtype=np.float64)
+    if scores.ndim != 2 or grasps.shape != scores.shape + (5,):
+        raise ValueError(f"shapes: grasps {grasps.shape}, scores {scores.shape}; expected "
+                         "(N, K, 5), (N, K)")
+    ok = np.isfinite(scores) & np.all(np.isfinite(grasps), axis=-1)
+    if valid is not None:
+        ok &= np.asarray(valid, dtype=bool)
+    return ok
 
 
 def select_grasps(grasps, grasp_scores, boxes, top_n: int = 3, valid=None):
@@ -27,7 +48,9 @@ def select_grasps(grasps, grasp_scores, boxes, top_n: int = 3, valid=None):
       valid: optional (N, K) bool mask of real (non-padding) candidates.
     Returns:
       ``(index, grasp)``: index (N,) int, the chosen candidate's position in axis K, or -1 for an
-      object with no valid candidate; grasp (N, 5) the chosen candidates (NaN rows where -1).
+      object with no valid candidate (the flag: test ``index >= 0``); grasp (N, 5) the chosen
+      candidates, whose rows where ``index`` is -1 are NaN (no grasp: never draw or execute
+      them). :func:`select_detection_grasps` returns only the objects that have a grasp.
     """
     if top_n < 1:
         raise ValueError(f"top_n must be >= 1, got {top_n}")
@@ -38,9 +61,7 @@ def select_grasps(grasps, grasp_scores, boxes, top_n: int = 3, valid=None):
     if grasps.shape != (n, k, 5) or boxes.shape != (n, 4):
         raise ValueError(f"shapes: grasps {grasps.shape}, scores {scores.shape}, boxes "
                          f"{boxes.shape}; expected (N, K, 5), (N, K), (N, 4)")
-    ok = np.isfinite(scores) & np.all(np.isfinite(grasps), axis=-1)
-    if valid is not None:
-        ok &= np.asarray(valid, dtype=bool)
+    ok = usable_candidates(grasps, scores, valid)
     if k == 0:
         return np.full(n, -1, dtype=np.int64), np.full((n, 5), np.nan)
 
@@ -63,7 +84,25 @@ def select_grasps(grasps, grasp_scores, boxes, top_n: int = 3, valid=None):
     return index, chosen
 
 
-def select_detection_grasps(detections, top_n: int = 3):
-    """:func:`select_grasps` on a :class:`~mtgrasp_jax.runtime.detections.Detections`."""
-    return select_grasps(detections.grasps, detections.grasp_scores, detections.boxes,
-                         top_n=top_n, valid=detections.grasp_valid)
+class DetectionGrasps(NamedTuple):
+    """The chosen grasp of each detection that has one (:func:`select_detection_grasps`).
+
+    owner: (G,) int64, the detections (indices into the ``Detections``) that have a valid
+      candidate, ascending; a detection without one has no row.
+    index: (G,) int64, the chosen candidate's position in the detection's K candidates.
+    grasps: (G, 5) float64, the chosen candidates ``(cx, cy, w, h, theta_deg)``, all finite.
+    """
+
+    owner: np.ndarray
+    index: np.ndarray
+    grasps: np.ndarray
+
+
+def select_detection_grasps(detections, top_n: int = 3) -> DetectionGrasps:
+    """:func:`select_grasps` on a :class:`~mtgrasp_jax.runtime.detections.Detections`, as
+    :class:`DetectionGrasps`: one row per detection that has a valid candidate (finite,
+    ``grasp_valid``), none for the others (``detections.has_grasp()`` is the same mask)."""
+    index, chosen = select_grasps(detections.grasps, detections.grasp_scores, detections.boxes,
+                                  top_n=top_n, valid=detections.grasp_valid)
+    owner = np.flatnonzero(index >= 0).astype(np.int64)
+    return DetectionGrasps(owner, index[owner], chosen[owner].reshape(-1, 5))

@@ -17,14 +17,24 @@ with the same seed), each with a random target object, and runs one episode per 
 Without ``--ckpt`` only the ground-truth row runs. It prints the table beside the paper's numbers
 (cluttered 90.6 / familiar 71.9 / complex 59.4 % of 32 trials for the paper's network, 43.8 /
 28.1 / 6.3 % for its cascaded baseline), the failures by cause and the mean time per step; it
-writes the JSON (``--out``, default ``<ckpt>/sim_benchmark.json`` or
+writes the JSON (``--out``, default ``<workdir>/sim_benchmark.json``,
+``<exported folder>_sim_benchmark.json`` beside an exported folder, or
 ``runs/sim_benchmark.json``) and a picture strip of one episode (``--strip``, default beside the
-JSON): at each step the RGB image with the detections, the chosen grasp and the tree.
+JSON): at each step the RGB image with the detections, each one's selected grasp (none for a
+detection without a grasp candidate), the executed grasp and the tree.
+
+Every argument is checked before any scene is generated or anything exported (exit status 2,
+one line): counts within their bounds (``--episodes`` at most ``MAX_EPISODES``, ``--max-steps``
+1 to ``MAX_STEPS``, ``--seed`` 0 to 2**31 - 1, ``--score`` in [0, 1)); ``--out`` and
+``--strip`` files that can be written, and that replace only a file this command wrote before
+(a JSON of this benchmark, the strip it names); ``--ckpt`` a model of the simulator's classes.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import subprocess
 import sys
 import time
@@ -33,6 +43,13 @@ from pathlib import Path
 import numpy as np
 
 from mtgrasp_jax.atomic import write_json_atomic
+from mtgrasp_jax.sim.cli import (
+    MAX_SEED,
+    bounded_int,
+    fail,
+    output_file_problem,
+    unit_fraction,
+)
 from mtgrasp_jax.sim.gl import SimUnavailable
 
 PAPER = {"cluttered": 90.6, "familiar": 71.9, "complex": 59.4}
@@ -40,6 +57,101 @@ PAPER_CASCADED = {"cluttered": 43.8, "familiar": 28.1, "complex": 6.3}
 TITLES = {"cluttered": "cluttered scenes", "familiar": "familiar stacking (2-5)",
           "complex": "complex stacking (6-9)"}
 ROWS = ("model", "no-reasoning", "ground-truth")
+BENCHMARK = "mtgrasp_jax.sim.benchmark"    # the report's marker ("benchmark" key)
+MAX_EPISODES = 1000       # per scene type (the paper: 32)
+MAX_STEPS = 100           # per episode (the default: the scene's objects + 3, at most 12)
+
+
+def model_classes(ckpt) -> tuple[str, ...] | None:
+    """The class list of ``--ckpt`` without loading or exporting anything: an exported
+    folder's ``metadata.json`` ``class_names``, else a training workdir's ``config.json``
+    (``data.classes``); None when neither can be read (the export then says why)."""
+    from mtgrasp_jax.defaults import load_saved_config
+    from mtgrasp_jax.labels import class_list_by_name
+
+    ckpt = Path(ckpt)
+    try:
+        if (ckpt / "metadata.json").is_file():
+            names = json.loads((ckpt / "metadata.json").read_text())["class_names"]
+            return tuple(str(n) for n in names)
+        return tuple(class_list_by_name(load_saved_config(ckpt).data.classes))
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+
+
+def checkpoint_problem(ckpt, model_rows: bool = True) -> str | None:
+    """Why ``--ckpt`` cannot be used, found before anything is exported or loaded: an empty
+    path, not a folder, neither a training workdir nor an exported folder, an unreadable
+    export's metadata, or (``model_rows``) a model of other classes than the simulator's;
+    None otherwise."""
+    from mtgrasp_jax.labels import SIM_CLASSES
+    from mtgrasp_jax.runtime.exported import FORMAT
+
+    if not str(ckpt):
+        return "--ckpt: empty path"
+    if any(ord(c) < 32 or ord(c) == 127 for c in str(ckpt)):
+        return f"--ckpt {str(ckpt)!r}: the name holds a control character"
+    path = Path(ckpt)
+    try:
+        path.is_dir()
+    except (OSError, ValueError) as e:        # a name too long, ...
+        return f"--ckpt {ckpt}: not a usable path ({getattr(e, 'strerror', None) or e})"
+    if not path.is_dir():
+        return f"--ckpt {ckpt}: " + ("is not a folder" if path.exists() else "no such folder")
+    if not model_rows:
+        return None
+    meta = path / "metadata.json"
+    if meta.is_file():
+        try:
+            m = json.loads(meta.read_text())
+            ok = (isinstance(m, dict) and m.get("format") == FORMAT
+                  and isinstance(m.get("class_names"), list))
+        except (OSError, ValueError):
+            ok = False
+        if not ok:
+            return (f"--ckpt {ckpt}: {meta} is not the metadata of a model exported by "
+                    "python -m mtgrasp_jax.export")
+    elif not (path / "config.json").is_file():
+        return (f"--ckpt {ckpt}: neither a training workdir (no config.json) nor an exported "
+                "model (no metadata.json)")
+    names = model_classes(ckpt)
+    if names is not None and names != SIM_CLASSES:
+        return (f"--ckpt {ckpt}: the model's classes are not the simulator's ({len(names) - 1} "
+                f"classes: {', '.join(names[1:4])}{', ...' if len(names) > 4 else ''}; train "
+                "it with configs/sim.py)")
+    return None
+
+
+def default_out(ckpt) -> str:
+    """The default ``--out``: ``<workdir>/sim_benchmark.json`` for a training workdir,
+    ``<folder>_sim_benchmark.json`` beside an exported folder (whose content the export owns),
+    ``runs/sim_benchmark.json`` without ``--ckpt``."""
+    if not ckpt:
+        return str(Path("runs") / "sim_benchmark.json")
+    path = Path(os.path.abspath(ckpt))
+    if (path / "metadata.json").is_file():
+        return str(path.parent / f"{path.name}_sim_benchmark.json")
+    return str(Path(ckpt) / "sim_benchmark.json")
+
+
+def _is_benchmark_json(path) -> dict | None:
+    """The report at ``path`` when it is one this command wrote, else None."""
+    try:
+        report = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+    return report if isinstance(report, dict) and report.get("benchmark") == BENCHMARK else None
+
+
+def _may_replace_strip(out, strip) -> bool:
+    """An existing strip is replaced only when the benchmark JSON at ``out`` names it (or, for
+    a JSON of an earlier version without the key, when it is the default beside it)."""
+    report = _is_benchmark_json(out)
+    if report is None:
+        return False
+    default = Path(out).with_name(Path(out).stem + "_strip.png")
+    named = report.get("strip", str(default))
+    return isinstance(named, str) and os.path.abspath(named) == os.path.abspath(strip)
 
 
 def load_exported(ckpt) -> tuple[object, str]:
@@ -61,7 +173,12 @@ def load_exported(ckpt) -> tuple[object, str]:
             line = (r.stderr.strip().splitlines() or ["export failed"])[-1]
             line = line.removeprefix("error: ")
             raise ValueError(line if str(ckpt) in line else f"--ckpt {ckpt}: {line}")
-    return ExportedModel.load(folder), str(folder)
+    try:
+        return ExportedModel.load(folder), str(folder)
+    except Exception as e:   # a broken export: JSON, npz, StableHLO errors ...
+        text = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise ValueError(f"--ckpt {ckpt}: cannot load the exported model in {folder} "
+                         f"({text})") from None
 
 
 class Progress:
@@ -147,8 +264,9 @@ def step_timings(episodes) -> dict:
 
 
 def episode_strip(result, class_names) -> np.ndarray:
-    """(H, W, 3) RGB: one panel per step (detections, the chosen grasp, the tree), side by
-    side, with a caption."""
+    """(H, W, 3) RGB: one panel per step (the detections, each one's selected grasp, the
+    executed grasp in white, the tree), side by side, with a caption. A detection without a
+    grasp candidate (``Detections.has_grasp``) gets its box and label only."""
     import cv2
 
     from mtgrasp_jax import viz
@@ -160,11 +278,9 @@ def episode_strip(result, class_names) -> np.ndarray:
         n = len(det)
         rel = (np.argmax(combine_directions(det.relation_probs), -1) if n
                else np.zeros((0, 0), np.int64))
-        _, chosen = select_detection_grasps(det) if n else (None, np.zeros((0, 5)))
-        img = viz.draw_scene(rgb, det.boxes, det.classes, class_names,
-                             grasps=chosen if n else None,
-                             grasp_owner=np.arange(n) if n else None, relations=rel,
-                             scores=det.scores)
+        chosen = select_detection_grasps(det)          # no row for an object without a grasp
+        img = viz.draw_scene(rgb, det.boxes, det.classes, class_names, grasps=chosen.grasps,
+                             grasp_owner=chosen.owner, relations=rel, scores=det.scores)
         if grasp is not None:
             viz.draw_grasp(img, grasp.grasp, (255, 255, 255), thickness=2)
         step = result.steps[k]
@@ -218,40 +334,72 @@ def main(argv=None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--ckpt", default=None,
                    help="training workdir or exported folder (without: ground truth only)")
-    p.add_argument("--episodes", type=int, default=32, help="per scene type (default 32)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--episodes", type=bounded_int(1, MAX_EPISODES), default=32,
+                   help=f"per scene type (default 32, at most {MAX_EPISODES})")
+    p.add_argument("--seed", type=bounded_int(0, MAX_SEED), default=0,
+                   help=f"scene seed, 0 to {MAX_SEED} (default 0)")
     p.add_argument("--scene-types", nargs="+", choices=SCENE_TYPES, default=list(SCENE_TYPES))
     p.add_argument("--rows", nargs="+", choices=ROWS, default=None,
                    help="default: all three with --ckpt, else ground-truth")
-    p.add_argument("--max-steps", type=int, default=None,
-                   help="steps per episode (default: the scene's objects + 3)")
-    p.add_argument("--score", type=float, default=0.5, help="detection score threshold")
-    p.add_argument("--out", default=None, help="JSON file")
-    p.add_argument("--strip", default=None, help="picture strip of one episode (PNG)")
+    p.add_argument("--max-steps", type=bounded_int(1, MAX_STEPS), default=None,
+                   help=f"steps per episode, 1 to {MAX_STEPS} (default: the scene's objects + 3)")
+    p.add_argument("--score", type=unit_fraction, default=0.5,
+                   help="detection score threshold, in [0, 1) (default 0.5)")
+    p.add_argument("--out", default=None,
+                   help="JSON file (default <workdir>/sim_benchmark.json, "
+                        "<exported folder>_sim_benchmark.json or runs/sim_benchmark.json); an "
+                        "existing file is replaced only if this command wrote it")
+    p.add_argument("--strip", default=None,
+                   help="picture strip of one episode (default <out stem>_strip.png beside "
+                        "the JSON)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
-    if a.episodes < 1:
-        p.error("--episodes must be >= 1")
+    for name, values in (("--scene-types", a.scene_types), ("--rows", a.rows or [])):
+        twice = sorted({v for v in values if values.count(v) > 1})
+        if twice:
+            p.error(f"{name}: {', '.join(twice)} given more than once")
     rows = a.rows or (list(ROWS) if a.ckpt else ["ground-truth"])
     if a.ckpt is None and set(rows) - {"ground-truth"}:
         p.error("the model rows need --ckpt")
-    out = Path(a.out or (Path(a.ckpt) / "sim_benchmark.json" if a.ckpt
-                         else "runs/sim_benchmark.json"))
-    strip_path = Path(a.strip or out.with_name(out.stem + "_strip.png"))
+    model_rows = a.ckpt is not None and bool(set(rows) & {"model", "no-reasoning"})
+    problem = None if a.ckpt is None else checkpoint_problem(a.ckpt, model_rows)
+    out_arg = a.out if a.out is not None else default_out(a.ckpt)
+    problem = problem or output_file_problem(out_arg, "--out", _is_benchmark_json)
+    if problem is None:
+        out = Path(out_arg)
+        strip_arg = a.strip if a.strip is not None else str(
+            out.with_name(out.stem + "_strip.png"))
+        strip_path = Path(strip_arg)
+        problem = output_file_problem(strip_arg, "--strip",
+                                      lambda s: _may_replace_strip(out_arg, s),
+                                      "is not the strip of the benchmark JSON at --out")
+    if problem is None and os.path.abspath(strip_path) == os.path.abspath(out):
+        problem = f"--strip {strip_path}: the same file as --out"
+    if problem is None and os.path.splitext(strip_path)[1]:
+        import cv2
+
+        if not cv2.haveImageWriter(str(strip_path)):
+            problem = (f"--strip {strip_path}: not a picture file name (.png, .jpg, ...; "
+                       "without an extension PNG is written)")
+    if problem is not None:
+        return fail(problem)
     from mtgrasp_jax.labels import SIM_CLASSES
     from mtgrasp_jax.sim.perception import GroundTruthPerception, ModelPerception, NoReasoning
 
-    try:
-        perceivers, exported = {}, None
-        if a.ckpt is not None and set(rows) & {"model", "no-reasoning"}:
+    perceivers, exported = {}, None
+    if model_rows:
+        try:
             model, exported = load_exported(a.ckpt)
-            if tuple(model.class_names) != SIM_CLASSES:
-                raise ValueError(f"--ckpt {a.ckpt}: the model's classes are not the "
-                                 "simulator's (train it with configs/sim.py)")
-            mp = ModelPerception(model, a.score)
-            perceivers.update({"model": mp, "no-reasoning": NoReasoning(mp)})
-        perceivers["ground-truth"] = GroundTruthPerception()
-        perceivers = {r: perceivers[r] for r in rows}
+        except (OSError, ValueError) as e:
+            return fail(str(e))
+        if tuple(model.class_names) != SIM_CLASSES:
+            return fail(f"--ckpt {a.ckpt}: the model's classes are not the simulator's (train "
+                        "it with configs/sim.py)")
+        mp = ModelPerception(model, a.score)
+        perceivers.update({"model": mp, "no-reasoning": NoReasoning(mp)})
+    perceivers["ground-truth"] = GroundTruthPerception()
+    perceivers = {r: perceivers[r] for r in rows}
+    try:
         t0 = time.time()
         results, strip, seconds = run_benchmark(perceivers, a.episodes, a.seed,
                                                 list(a.scene_types), a.max_steps,
@@ -272,7 +420,8 @@ def main(argv=None) -> int:
             f"{k} {1000 * t[k]:.0f} ms" for k in ("render", "inference", "runtime", "physics")
             if k in t) + f"; {seconds[r]:.0f} s in all")
     report = {
-        "benchmark": "mtgrasp_jax.sim.benchmark", "seed": a.seed, "episodes": a.episodes,
+        "benchmark": BENCHMARK, "strip": str(strip_path) if strip is not None else None,
+        "seed": a.seed, "episodes": a.episodes,
         "max_steps": a.max_steps, "ckpt": a.ckpt, "exported": exported, "rows": rows,
         "score_threshold": a.score, "table": table, "timings_per_step_s": timings,
         "seconds_per_row": {r: round(s, 1) for r, s in seconds.items()},
@@ -280,13 +429,17 @@ def main(argv=None) -> int:
         "episodes_detail": {r: [e.to_json() for e in results[r]] for r in rows},
     }
     print(f"benchmark wall time {wall:.0f} s (scene generation included)")
-    write_json_atomic(out, report)
-    print(f"wrote {out}")
-    if strip is not None:
-        from mtgrasp_jax.viz import save_image
+    from mtgrasp_jax.viz import save_image
 
-        save_image(strip_path, episode_strip(strip, SIM_CLASSES))
-        print(f"wrote {strip_path} ({strip.kind} scene {strip.index}, row {rows[0]})")
+    try:
+        write_json_atomic(out, report)
+        print(f"wrote {out}")
+        if strip is not None:
+            save_image(strip_path, episode_strip(strip, SIM_CLASSES))
+            print(f"wrote {strip_path} ({strip.kind} scene {strip.index}, row {rows[0]})")
+    except OSError as e:
+        print(f"error: cannot write the results: {e}", file=sys.stderr)
+        return 1
     return 0
 
 

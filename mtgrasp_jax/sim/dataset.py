@@ -26,7 +26,9 @@ of their rectangles executed, the way the benchmark does (the runtime plans a ``
 from it and the depth image, the gripper executes it); a rectangle that did not lift its object
 is left out of the files. The manifest counts the executed and the failed ones.
 
-The folder appears whole or not at all (written beside ``--out``, then renamed).
+The folder appears whole or not at all (written beside ``--out``, then renamed). ``--out`` must be
+new, empty or a dataset of this command (its manifest is the marker); anything else, and counts
+out of their bounds (``MAX_SCENES`` per split), are refused before anything is written.
 """
 
 from __future__ import annotations
@@ -43,12 +45,35 @@ from mtgrasp_jax.atomic import atomic_path, write_json_atomic
 from mtgrasp_jax.data.synthetic import read_manifest
 from mtgrasp_jax.geometry.grasps import rect_to_corners
 from mtgrasp_jax.labels import CHILD, PARENT, SIM_CLASSES
+from mtgrasp_jax.sim.cli import MAX_SEED, bounded_int, fail, output_folder_problem
 from mtgrasp_jax.sim.gl import SimUnavailable
 
 GENERATOR = "mtgrasp_jax.sim.dataset"
 VERSION = 1
 DATA_SEED = 1_000_000
 SPLITS = (("trainval", 0), ("test", 1))
+MAX_SCENES = 99_999       # per split: image ids are the split's digit and five digits
+MAX_VALIDATE = 100        # objects per scene whose grasp is executed (a scene has at most 9)
+
+
+def folder_problem(out) -> str | None:
+    """Why the dataset cannot be written at ``out``: a path that cannot hold a folder, or a
+    folder with content that is not a dataset of this generator (its ``manifest.json`` is the
+    marker: only such a folder is replaced, whole); None otherwise."""
+    problem = output_folder_problem(str(out), "--out")
+    if problem is not None:
+        return problem
+    out = Path(out)
+    try:
+        held = out.is_dir() and any(out.iterdir())
+    except OSError as e:
+        return f"--out {out}: cannot read the folder ({e.strerror or e})"
+    if held:
+        old = read_manifest(out)
+        if old is None or old.get("generator") != GENERATOR:
+            return (f"--out {out}: exists and is not a dataset of {GENERATOR}; choose another "
+                    "--out")
+    return None
 
 
 def annotation_xml(image_id: str, size, labels, node_ids, order) -> str:
@@ -172,12 +197,18 @@ def generate_dataset(out, num_train: int, num_test: int, seed: int = 0, validate
     params = {"generator": GENERATOR, "version": VERSION, "class_list": "sim",
               "classes": list(SIM_CLASSES), "num_train": int(num_train),
               "num_test": int(num_test), "seed": int(seed), "validate": int(validate)}
+    for name, value, lo, hi in (("num_train", num_train, 1, MAX_SCENES),
+                                ("num_test", num_test, 1, MAX_SCENES),
+                                ("seed", seed, 0, MAX_SEED), ("validate", validate, 0,
+                                                              MAX_VALIDATE)):
+        if not lo <= int(value) <= hi:
+            raise ValueError(f"{name} must be from {lo} to {hi}, got {value}")
     old = read_manifest(out)
     if old is not None and {k: old.get(k) for k in params} == params:
         return old
-    if out.exists() and any(out.iterdir()) and (old is None or old.get("generator") != GENERATOR):
-        raise FileExistsError(f"{out}: exists and is not a dataset of {GENERATOR}; "
-                              "choose another --out")
+    problem = folder_problem(out)
+    if problem is not None:
+        raise FileExistsError(problem)
     stats = {"objects": 0, "pairs": 0, "grasps": 0, "executed": 0, "failed": 0, "attempts": 0}
     per_type = {k: 0 for k in SCENE_TYPES}
     total = num_train + num_test
@@ -214,15 +245,22 @@ def generate_dataset(out, num_train: int, num_test: int, seed: int = 0, validate
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m mtgrasp_jax.sim.dataset",
                                 description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", default="cache/sim", help="dataset folder (default cache/sim)")
-    p.add_argument("--num-train", type=int, default=1500)
-    p.add_argument("--num-test", type=int, default=150)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--validate", type=int, default=1,
-                   help="objects per scene whose grasp is executed to check it (default 1)")
+    p.add_argument("--out", default="cache/sim",
+                   help="dataset folder (default cache/sim): new, empty, or a dataset of this "
+                        "command (replaced whole)")
+    p.add_argument("--num-train", type=bounded_int(1, MAX_SCENES), default=1500,
+                   help=f"trainval scenes, 1 to {MAX_SCENES} (default 1500)")
+    p.add_argument("--num-test", type=bounded_int(1, MAX_SCENES), default=150,
+                   help=f"test scenes, 1 to {MAX_SCENES} (default 150)")
+    p.add_argument("--seed", type=bounded_int(0, MAX_SEED), default=0,
+                   help=f"0 to {MAX_SEED} (default 0)")
+    p.add_argument("--validate", type=bounded_int(0, MAX_VALIDATE), default=1,
+                   help=f"objects per scene whose grasp is executed to check it, 0 to "
+                        f"{MAX_VALIDATE} (default 1)")
     a = p.parse_args(argv)
-    if a.num_train < 1 or a.num_test < 1 or a.validate < 0:
-        p.error("--num-train and --num-test must be >= 1, --validate >= 0")
+    problem = folder_problem(a.out)
+    if problem is not None:
+        return fail(problem)
     try:
         m = generate_dataset(a.out, a.num_train, a.num_test, a.seed, a.validate)
     except (SimUnavailable, OSError, RuntimeError) as e:

@@ -59,3 +59,34 @@ def test_matches_a_loop_on_random_data():
         assert idx.tolist() == _brute(grasps, scores, boxes, top_n, valid)
         ok = idx >= 0
         np.testing.assert_array_equal(chosen[ok], grasps[np.flatnonzero(ok), idx[ok]])
+
+
+def test_detection_grasps_have_no_row_for_an_object_without_a_candidate():
+    """select_detection_grasps: one finite row per detection with a usable candidate (valid,
+    finite score and numbers), none for the others; Detections.has_grasp is the same mask."""
+    from mtgrasp_jax.runtime.detections import Detections
+    from mtgrasp_jax.runtime.grasp_selection import select_detection_grasps
+
+    rng = np.random.default_rng(1)
+    n, k = 12, 4
+    xy = rng.uniform(0, 100, (n, 2))
+    boxes = np.concatenate([xy, xy + 20], axis=1)
+    grasps = np.concatenate([xy[:, None] + rng.uniform(0, 20, (n, k, 2)),
+                             np.full((n, k, 2), 8.0), np.zeros((n, k, 1))], axis=-1)
+    scores = rng.uniform(size=(n, k))
+    valid = np.ones((n, k), bool)
+    valid[2] = False                       # padding only
+    scores[5] = np.nan                     # no finite score
+    grasps[7, :, 0] = np.nan               # no finite rectangle
+    valid[9, 1:] = False                   # one real candidate
+    det = Detections(boxes=boxes, classes=np.ones(n, int), scores=np.ones(n), grasps=grasps,
+                     grasp_scores=scores, relation_probs=np.zeros((n, n, 3)), grasp_valid=valid)
+    expected = [i for i in range(n) if i not in (2, 5, 7)]
+    assert np.flatnonzero(det.has_grasp()).tolist() == expected
+    sel = select_detection_grasps(det)
+    assert sel.owner.tolist() == expected and np.all(np.isfinite(sel.grasps))
+    ok = valid & np.isfinite(scores) & np.isfinite(grasps).all(-1)
+    brute = _brute(grasps, np.where(ok, scores, -np.inf), boxes, 3, ok)
+    assert sel.index.tolist() == [brute[i] for i in expected]
+    np.testing.assert_array_equal(sel.grasps, grasps[sel.owner, sel.index])
+    assert sel.index[expected.index(9)] == 0

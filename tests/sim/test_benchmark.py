@@ -9,6 +9,7 @@ import mtgrasp_jax.sim.gl as gl
 from mtgrasp_jax.sim import benchmark
 
 
+@pytest.mark.gl
 def test_ground_truth_benchmark_json_has_one_row_per_scene_type(tmp_path, capsys):
     out = tmp_path / "b.json"
     rc = benchmark.main(["--episodes", "1", "--max-steps", "2", "--out", str(out),
@@ -39,6 +40,7 @@ def test_missing_gl_library_gives_one_line(monkeypatch, tmp_path, capsys):
         raise ImportError("libOSMesa.so.8: cannot open shared object file")
 
     monkeypatch.setattr(gl, "_CONTEXT", None)
+    monkeypatch.setattr(gl, "_FAILURE", None)
     monkeypatch.setattr(gl.mujoco(), "GLContext", no_gl)
     rc = benchmark.main(["--episodes", "1", "--scene-types", "familiar", "--no-progress",
                          "--out", str(tmp_path / "x.json")])
@@ -57,6 +59,6 @@ def test_missing_mujoco_gives_one_sentence(monkeypatch):
 
 
 def test_a_bad_checkpoint_gives_one_line(tmp_path, capsys):
-    assert benchmark.main(["--ckpt", str(tmp_path / "none"), "--episodes", "1"]) == 1
+    assert benchmark.main(["--ckpt", str(tmp_path / "none"), "--episodes", "1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"error: --ckpt {tmp_path / 'none'}: no such folder"]

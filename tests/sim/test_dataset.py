@@ -2,6 +2,7 @@
 ``python -m mtgrasp_jax.data.vmrd check``; their relations are the contacts'."""
 
 import numpy as np
+import pytest
 
 from mtgrasp_jax.data.vmrd import VMRDReader, default_class_list
 from mtgrasp_jax.data.vmrd_check import main as check_main
@@ -10,6 +11,8 @@ from mtgrasp_jax.sim.annotate import annotate
 from mtgrasp_jax.sim.camera import SimRenderer
 from mtgrasp_jax.sim.dataset import DATA_SEED, generate_dataset
 from mtgrasp_jax.sim.scenes import generate_scene
+
+pytestmark = pytest.mark.gl  # every test here renders (tests/sim/conftest.py)
 
 
 def test_written_scenes_read_back_and_check(tmp_path, capsys):

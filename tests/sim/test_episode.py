@@ -1,10 +1,13 @@
 """Whole episodes on a simple stack: ground-truth perception takes the cube off the bar first;
 without reasoning it pulls the bar from under the cube."""
 
+import pytest
 from stacks import cube_on_bar_scene
 
 from mtgrasp_jax.sim.episode import run_episode
 from mtgrasp_jax.sim.perception import GroundTruthPerception, NoReasoning
+
+pytestmark = pytest.mark.gl  # every test here renders (tests/sim/conftest.py)
 
 
 def test_ground_truth_episode_succeeds_in_the_right_order():

@@ -41,3 +41,27 @@ def test_cycles_are_found():
     assert has_cycle({(0, 1), (1, 0)})
     assert has_cycle({(0, 1), (1, 2), (2, 0)})
     assert not has_cycle({(0, 1), (0, 2), (1, 2)})
+
+
+# The same stacks listed upper object first: MuJoCo's contact normal then points down (from the
+# upper geom to the lower one), so the rule must read |normal z| and the sign for the order.
+
+def test_box_on_box_listed_upper_first():
+    w = settled_world([instance("box"), instance("box")], [(0.01, 0, 0.08), (0, 0, 0.026)])
+    assert w.positions()[0, 2] > w.positions()[1, 2] + 0.03
+    assert support_pairs(w) == {(1, 0)}
+    rel = relation_matrix(support_pairs(w), [0, 1])
+    assert rel[1, 0] == PARENT and rel[0, 1] == CHILD
+
+
+def test_tower_listed_top_first():
+    w = settled_world([instance("cube"), instance("box"), instance("box")],
+                      [(0, 0, 0.128), (0, 0, 0.078), (0, 0, 0.026)])
+    assert support_pairs(w) == {(2, 1), (1, 0)}
+
+
+def test_bar_across_two_blocks_listed_bar_first():
+    w = settled_world([instance("bar"), instance("cube"), instance("cube")],
+                      [(0, 0, 0.065), (-0.06, 0, 0.023), (0.06, 0, 0.023)])
+    assert w.positions()[0, 2] > 0.05
+    assert support_pairs(w) == {(1, 0), (2, 0)}

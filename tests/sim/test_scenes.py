@@ -1,9 +1,12 @@
 """The seeded scene generator: deterministic per seed, and the scene types' constraints."""
 
 import numpy as np
+import pytest
 
 from mtgrasp_jax.sim.relations import support_pairs
 from mtgrasp_jax.sim.scenes import NUM_OBJECTS, generate_scene
+
+pytestmark = pytest.mark.gl  # every test here renders (tests/sim/conftest.py)
 
 
 def test_same_seed_same_scene_other_seed_other_scene():
