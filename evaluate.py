@@ -2,22 +2,30 @@
 
 Two modes:
 
-    python evaluate.py --ckpt DIR [--split test] [--data-root PATH] [--out FILE]
+    python evaluate.py --ckpt DIR [--split test] [--data-root PATH] [--out FOLDER]
         [--protocol ours|authors]
     python evaluate.py --predictions preds.json --data-root PATH [--split test]
         [--classes vmrd|synthetic|sim] [--relation-score-threshold 0.5] [--protocol ours|authors]
         [--out metrics.json]
 
 ``--ckpt`` runs the trained model of a training workdir over the split (its own data unless
-``--data-root`` is given), prints Tables I and II, and writes ``DIR/eval/metrics.json`` (or
-``--out``), ``DIR/eval/predictions.json`` and pictures of a few images under ``DIR/eval/``.
+``--data-root`` is given), prints Tables I and II, and writes a folder with ``metrics.json``,
+``predictions.json`` and pictures of a few images: ``DIR/eval`` for the default settings,
+``DIR/eval_<settings>`` otherwise (``DIR/eval_authors`` for ``--protocol authors``,
+``DIR/eval_step2`` for ``--step 2``, ...), or the folder ``--out``.
 
 ``--predictions`` scores a prediction JSON (format in ``mtgrasp_jax/evaluation/predictions.py``)
 on the split of ``--data-root`` (layout in docs/data.md). The class list is ``--classes``, by
 default the synthetic one for the built-in synthetic scenes (the generator's manifest is at
 their root), the one a root's manifest names (the simulator's scenes: sim) and VMRD's
-otherwise. Prints Tables I and II and writes the metrics JSON (default: ``metrics.json``
-beside the predictions).
+otherwise. Prints Tables I and II and writes the metrics JSON: ``--out``, by default
+``<stem>_metrics.json`` beside the predictions (``<stem>_metrics_authors.json`` for
+``--protocol authors``, ...).
+
+No evaluation replaces another's results (``mtgrasp_jax/evaluation/outputs.py``): an output
+that exists is replaced only when the same evaluation (source, step, split, data root,
+protocol, threshold) wrote it, as its metrics record; anything else is refused. Both modes
+print where they wrote.
 
 ``--protocol authors`` scores with the rules of the authors' evaluation code instead of ours
 (docs/metrics.md#protocols); the metrics JSON records the protocol.
@@ -101,7 +109,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="--ckpt: also run the relation head on the ground-truth boxes "
                         "(a diagnostic of the relation head alone; metrics key gt_box_relations)")
     p.add_argument("--out", default=None,
-                   help="metrics JSON path (default: metrics.json beside --predictions)")
+                   help="--ckpt: the output folder (default DIR/eval, DIR/eval_<settings> for "
+                        "other settings); --predictions: the metrics JSON (default "
+                        "<stem>_metrics[_<settings>].json beside the predictions). Never "
+                        "another evaluation's output")
     d = p.add_argument_group("several processes (--ckpt; docs/distributed.md)")
     d.add_argument("--distributed", action="store_true",
                    help="start jax.distributed, the process layout detected from the cluster "
@@ -122,20 +133,6 @@ def error(message: str) -> int:
     return 2
 
 
-def output_path_problem(path: str, what: str) -> str | None:
-    """Why ``path`` cannot be written as a file (a directory, or under a file), or None."""
-    if path.endswith(("/", os.sep)) or os.path.isdir(path):
-        return f"{what} {path}: is a directory (name a file to write)"
-    parent = os.path.dirname(os.path.abspath(path))
-    while not os.path.exists(parent):  # the nearest folder above that exists
-        if os.path.dirname(parent) == parent:
-            return None
-        parent = os.path.dirname(parent)
-    if not os.path.isdir(parent):
-        return f"{what} {path}: {parent} is a file, so nothing can be written under it"
-    return None
-
-
 def write_metrics(out: str, metrics: dict) -> str | None:
     """Write the metrics JSON; the error line on failure, else None."""
     from mtgrasp_jax.atomic import write_json_atomic
@@ -150,19 +147,31 @@ def write_metrics(out: str, metrics: dict) -> str | None:
 def score_predictions(args) -> int:
     from mtgrasp_jax.data.vmrd import VMRDReader
     from mtgrasp_jax.evaluation.annotated_relations import AnnotationMismatch
+    from mtgrasp_jax.evaluation.outputs import (
+        MARKER_KEY,
+        metrics_file_problem,
+        metrics_path,
+        predictions_identity,
+    )
     from mtgrasp_jax.evaluation.predictions import PredictionFormatError
     from mtgrasp_jax.evaluation.report import format_report
     from mtgrasp_jax.evaluation.scoring import class_list_for_root, evaluate_prediction_file
 
     if not os.path.isfile(args.predictions):
-        kind = "is a directory" if os.path.isdir(args.predictions) else "no such file"
+        kind = ("is a directory" if os.path.isdir(args.predictions) else "not a regular file"
+                if os.path.exists(args.predictions) else "no such file")
         return error(f"--predictions {args.predictions}: {kind}")
-    out = args.out or os.path.join(os.path.dirname(os.path.abspath(args.predictions)),
-                                   "metrics.json")
-    problem = output_path_problem(out, "--out" if args.out else "metrics file")
+    flag = "--out" if args.out is not None else None
+    out = args.out if args.out is not None else str(metrics_path(
+        args.predictions, args.protocol, args.split, args.relation_score_threshold))
+    if not out or "\0" in out:
+        return error(metrics_file_problem(out, {}, flag))
+    classes_name, classes = class_list_for_root(args.data_root, args.classes)
+    identity = predictions_identity(args.predictions, out, args.data_root, args.split,
+                                    classes_name, args.protocol, args.relation_score_threshold)
+    problem = metrics_file_problem(out, identity, flag)
     if problem:
         return error(problem)
-    classes_name, classes = class_list_for_root(args.data_root, args.classes)
     try:
         records = VMRDReader(args.data_root, classes=classes).read_split(args.split)
     except (OSError, ValueError) as e:
@@ -176,8 +185,10 @@ def score_predictions(args) -> int:
     metrics["data_root"] = os.path.abspath(args.data_root)
     metrics["split"] = args.split
     metrics["classes"] = classes_name
+    metrics[MARKER_KEY] = identity
     print(format_report(metrics, setting=os.path.basename(args.predictions)))
-    problem = write_metrics(out, metrics)
+    # asked again: a file put there while the predictions were scored is not replaced
+    problem = metrics_file_problem(out, identity, flag) or write_metrics(out, metrics)
     if problem:
         return error(problem)
     print(f"\nwrote {out}")
@@ -202,16 +213,28 @@ def evaluate_model(args) -> int:
     from mtgrasp_jax import distributed
     from mtgrasp_jax.data.sources import DataRootError
     from mtgrasp_jax.evaluation.model_eval import evaluate_checkpoint
+    from mtgrasp_jax.evaluation.outputs import (
+        checkpoint_folder,
+        checkpoint_folder_problem,
+        checkpoint_identity,
+    )
     from mtgrasp_jax.evaluation.report import format_report
     from mtgrasp_jax.training.checkpoint import CheckpointUnreadable, quiet_third_party_errors
 
     if not os.path.isdir(args.ckpt):
         return error(f"--ckpt {args.ckpt}: no such directory")
-    eval_dir = os.path.join(args.ckpt, "eval")
-    if os.path.exists(eval_dir) and not os.path.isdir(eval_dir):
-        return error(f"--ckpt {args.ckpt}: {eval_dir} is a file, but the predictions and "
-                     "pictures are written into a folder of that name")
-    if args.out and (problem := output_path_problem(args.out, "--out")):
+    if args.out is not None and args.out.lower().endswith(".json"):
+        return error(f"--out {args.out}: with --ckpt, --out names the folder of the "
+                     "evaluation's files (metrics.json, predictions.json, pictures), not a "
+                     ".json file")
+    folder = args.out if args.out is not None else str(checkpoint_folder(
+        args.ckpt, args.protocol, args.split, args.step, args.data_root,
+        args.relation_score_threshold))
+    identity = checkpoint_identity(args.ckpt, folder, args.step, args.split, args.data_root,
+                                   args.protocol, args.relation_score_threshold)
+    problem = checkpoint_folder_problem(folder, identity,
+                                        "--out" if args.out is not None else None)
+    if problem:
         return error(problem)
     try:
         distributed.start(args.distributed, args.coordinator, args.num_processes,
@@ -220,23 +243,24 @@ def evaluate_model(args) -> int:
         return error(str(e))
     try:
         metrics = evaluate_checkpoint(
-            args.ckpt, split=args.split, data_root=args.data_root,
+            args.ckpt, split=args.split, data_root=args.data_root, out_dir=folder,
             relation_score_threshold=args.relation_score_threshold, protocol=args.protocol,
             num_pictures=args.pictures, step=args.step, gt_box_relations=args.gt_box_relations)
     except CheckpointUnreadable as e:
         quiet_third_party_errors()   # what orbax's abandoned reads report as the process ends
         return error(unreadable_message(e, args.ckpt))
-    except (DataRootError, FileNotFoundError, ValueError) as e:
+    except (DataRootError, FileNotFoundError, FileExistsError, ValueError) as e:
         return error(str(e))
+    except OSError as e:   # a file that cannot be read or written, named by the error
+        return error(f"{e.filename or folder}: {e.strerror or e}")
     if metrics is None:   # a process other than 0: its predictions went to process 0
         print(f"process {distributed.process_index()}: predicted its share of the images; "
               "process 0 scored them")
         return 0
-    out = args.out or os.path.join(args.ckpt, "eval", "metrics.json")
-    if args.out and (problem := write_metrics(out, metrics)):
-        return error(problem)
     print(format_report(metrics, setting=os.path.basename(os.path.normpath(args.ckpt))))
-    print(f"\nwrote {out} (predictions and pictures in {os.path.join(args.ckpt, 'eval')})")
+    n = len(metrics["evaluation"]["pictures"])
+    print(f"\nwrote {folder}: metrics.json, predictions.json and {n} picture"
+          f"{'' if n == 1 else 's'}")
     return 0
 
 

@@ -2,8 +2,7 @@
 
     python -m mtgrasp_jax.export --ckpt DIR --out PATH
 
-writes the folder PATH (atomically: an existing PATH is replaced whole, and a failed export
-leaves it as it was) with:
+writes the folder PATH with:
 
 * ``predict.jaxexport``: the serialized ``jax.export.Exported`` of
   ``predict(weights, images, image_size)`` for the config's fixed canvas at batch 1 (StableHLO,
@@ -12,6 +11,12 @@ leaves it as it was) with:
   exported function takes them);
 * ``metadata.json``: what a caller needs: class names, canvas, resize rule (short side, max
   size), input format, thresholds, relation ids and the output layout (names, shapes, dtypes).
+
+PATH is new, or a folder this command wrote before (its ``metadata.json`` of this format is the
+marker, and it holds nothing else than these three files), which is then replaced whole by an
+atomic swap; a failed export leaves it as it was. Anything else, a training workdir, a dataset
+root or a folder with other files (an ONNX export among them), is refused before the export
+starts.
 
 The parameters are PASSED IN, not embedded: the artifact stays small and independent of the
 weights (re-export is not needed after more training, only a new ``weights.npz``), and large
@@ -36,16 +41,60 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from mtgrasp_jax.atomic import atomic_path
+from mtgrasp_jax.atomic import (
+    OutputFolderChanged,
+    atomic_output_folder,
+    foreign_entries,
+    output_folder_problem,
+)
 from mtgrasp_jax.runtime.exported import FORMAT
+
+#: What the export writes into its folder; ``metadata.json`` (of ``FORMAT``) is its marker.
+EXPORT_FILES = ("metadata.json", "predict.jaxexport", "weights.npz")
+
+
+def metadata_marker_problem(folder, format_ok, own_name, command: str) -> str | None:
+    """Why ``folder`` is not one that ``command`` wrote (its ``metadata.json``, whose
+    ``"format"`` passes ``format_ok``, is the marker, and every entry passes ``own_name``), or
+    None. For :func:`mtgrasp_jax.atomic.output_folder_problem`."""
+    meta = Path(folder) / "metadata.json"
+    if not meta.is_file():
+        return "no metadata.json"
+    try:
+        if meta.stat().st_size > 2**20:
+            raise ValueError("too large")
+        fmt = json.loads(meta.read_text(encoding="utf-8")).get("format")
+    except (OSError, ValueError, AttributeError):
+        return f"its metadata.json is not one the {command} writes"
+    if not format_ok(fmt):
+        return f"its metadata.json is of format {str(fmt)[:60]!r}"
+    held = foreign_entries(Path(folder), own_name)
+    return None if held is None else f"{held}, which the {command} does not write"
+
+
+def export_folder_problem(out, flag: str | None = "--out") -> str | None:
+    """Why ``python -m mtgrasp_jax.export`` may not write the folder ``out`` (one line naming
+    ``flag``), or None: the rule of ``atomic.output_folder_problem``, an earlier export being a
+    folder with this format's ``metadata.json`` and only ``EXPORT_FILES``."""
+    return output_folder_problem(
+        out, lambda p: metadata_marker_problem(p, lambda f: f == FORMAT,
+                                               lambda n: n in EXPORT_FILES, "export"),
+        "export", flag)
 
 
 def export_workdir(workdir, out, step: int | None = None, platforms=None) -> dict:
-    """Export the checkpoint of ``workdir`` to the folder ``out``; returns the metadata."""
+    """Export the checkpoint of ``workdir`` to the folder ``out``; returns the metadata.
+
+    ``out`` must be new or an earlier export (:func:`export_folder_problem`; ``ValueError``
+    with its line before anything is loaded); it is replaced whole at the end, or not at all.
+    """
     from mtgrasp_jax.inference import Predictor
     from mtgrasp_jax.labels import RELATION_NAMES
     from mtgrasp_jax.model.network import MultiTaskNet
 
+    problem = export_folder_problem(out, flag=None)
+    if problem is not None:
+        raise ValueError(problem)
     t0 = time.perf_counter()
     predictor = Predictor.from_workdir(workdir, step=step)
     cfg = predictor.config
@@ -83,7 +132,8 @@ def export_workdir(workdir, out, step: int | None = None, platforms=None) -> dic
         "platforms": list(exported.platforms),
         "checkpoint": str(Path(workdir).absolute()),
     }
-    with atomic_path(out, directory=True) as tmp:  # the folder is replaced whole, or not at all
+    # the folder is replaced whole, or not at all; asked again before the swap
+    with atomic_output_folder(out, lambda: export_folder_problem(out, flag=None)) as tmp:
         (tmp / "predict.jaxexport").write_bytes(blob)
         np.savez(tmp / "weights.npz",
                  **{f"w{i:05d}": np.asarray(x) for i, x in enumerate(leaves)})
@@ -105,7 +155,15 @@ def checkpoint_steps(workdir) -> list[int]:
 
 def workdir_problem(workdir, step: int | None = None, flag: str = "--ckpt") -> str | None:
     """Why ``workdir`` (and ``step``) cannot be exported (one line naming the flag), or None."""
-    p = Path(workdir)
+    if "\0" in str(workdir):
+        return f"{flag} {str(workdir)!r}: not a usable path (it holds a NUL character)"
+    try:
+        return _workdir_problem(Path(workdir), workdir, step, flag)
+    except (OSError, ValueError) as e:   # an embedded NUL, a name too long, ...
+        return f"{flag} {workdir}: not a usable path ({getattr(e, 'strerror', None) or e})"
+
+
+def _workdir_problem(p: Path, workdir, step: int | None, flag: str) -> str | None:
     if not p.exists():
         return f"{flag} {workdir}: no such folder"
     if not p.is_dir():
@@ -118,25 +176,6 @@ def workdir_problem(workdir, step: int | None = None, flag: str = "--ckpt") -> s
     if step is not None and step not in steps:
         return (f"--step {step}: no such checkpoint in {p / 'checkpoints'} (steps: "
                 f"{', '.join(str(s) for s in steps)})")
-    return None
-
-
-def out_folder_problem(out, replaced_whole: bool = False, flag: str = "--out") -> str | None:
-    """Why the folder ``out`` cannot be written (one line), or None. ``replaced_whole``: the
-    writer replaces ``out`` whole, so an existing folder must be empty or an earlier export
-    (it holds ``metadata.json``)."""
-    p = Path(out)
-    if p.exists() and not p.is_dir():
-        return f"{flag} {out}: is a file, not a folder"
-    for parent in p.absolute().parents:
-        if parent.exists():
-            if not parent.is_dir():
-                return f"{flag} {out}: {parent} is a file, not a folder"
-            break
-    if (replaced_whole and p.is_dir() and any(p.iterdir())
-            and not (p / "metadata.json").is_file()):
-        return (f"{flag} {out}: a folder that is not an earlier export (no metadata.json); the "
-                "export replaces it whole, so name a new folder")
     return None
 
 
@@ -160,6 +199,8 @@ def run_or_error_line(fn, workdir):
     hook = sys.unraisablehook
     try:
         return fn(), None
+    except OutputFolderChanged as e:  # its own line, which names the folder
+        return None, str(e)
     except (OSError, ValueError) as e:
         # The command exits after this error line; orbax's threads that still run the abandoned
         # reads may raise at any moment until then.
@@ -181,12 +222,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m mtgrasp_jax.export",
                                  description=__doc__.split("\n\n")[0])
     ap.add_argument("--ckpt", required=True, help="training workdir")
-    ap.add_argument("--out", required=True, help="output folder")
+    ap.add_argument("--out", required=True,
+                    help="output folder: a new one, or an earlier export, replaced whole")
     ap.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
     ap.add_argument("--platforms", nargs="+", default=None, choices=("cpu", "cuda", "rocm", "tpu"),
                     help="e.g. cpu cuda (default: the current backend)")
     a = ap.parse_args(argv)
-    problem = workdir_problem(a.ckpt, a.step) or out_folder_problem(a.out, replaced_whole=True)
+    problem = workdir_problem(a.ckpt, a.step) or export_folder_problem(a.out)
     if problem is not None:
         print(f"error: {problem}", file=sys.stderr)
         return 2

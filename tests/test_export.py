@@ -57,11 +57,13 @@ def test_exported_artifact_matches_in_process_outputs(tiny, tiny_workdir, tmp_pa
 
 
 def test_export_replaces_the_folder_whole(tiny_workdir, tmp_path, monkeypatch):
-    """A failed export leaves the existing folder as it was (and nothing else behind); a
-    successful one replaces it whole (a file of the old folder is gone)."""
+    """An earlier export is replaced whole: a failed export leaves it as it was (and nothing
+    else behind), a successful one rewrites it; a folder with a file of the user's is refused
+    before anything is loaded, and keeps the file."""
     out = tmp_path / "exported"
-    out.mkdir()
-    (out / "stale.txt").write_text("old")
+    export_workdir(tiny_workdir, out)
+    meta_path = out / "metadata.json"
+    meta_path.write_text(json.dumps({**json.loads(meta_path.read_text()), "checkpoint": "old"}))
 
     def fail(*args, **kwargs):
         raise OSError("disk full")
@@ -69,11 +71,17 @@ def test_export_replaces_the_folder_whole(tiny_workdir, tmp_path, monkeypatch):
     monkeypatch.setattr(np, "savez", fail)
     with pytest.raises(OSError, match="disk full"):
         export_workdir(tiny_workdir, out)
-    assert [p.name for p in out.iterdir()] == ["stale.txt"]
+    assert json.loads(meta_path.read_text())["checkpoint"] == "old"
     assert [p.name for p in tmp_path.iterdir()] == ["exported"]
     monkeypatch.undo()
     meta = export_workdir(tiny_workdir, out)
     assert sorted(p.name for p in out.iterdir()) == ["metadata.json", "predict.jaxexport",
                                                      "weights.npz"]
     assert [p.name for p in tmp_path.iterdir()] == ["exported"]
-    assert json.loads((out / "metadata.json").read_text())["num_weights"] == meta["num_weights"]
+    written = json.loads(meta_path.read_text())
+    assert written["num_weights"] == meta["num_weights"]
+    assert written["checkpoint"] == str(tiny_workdir.absolute())
+    (out / "stale.txt").write_text("mine")
+    with pytest.raises(ValueError, match="it holds stale.txt, which the export does not write"):
+        export_workdir(tiny_workdir, out)
+    assert (out / "stale.txt").read_text() == "mine"

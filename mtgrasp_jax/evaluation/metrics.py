@@ -33,9 +33,11 @@ docs/conventions.md; ``protocol="authors"`` below):
   take the first detection, in score order, not yet assigned, with IoU > 0.5 and a correct
   grasp (instead of each detection taking a GT);
 * mAP with grasp, counting: a class's GT objects count only in images holding at least one
-  detection of that class; a class whose counted GT is zero has recall 0 / 0 = NaN there, so
-  its AP with grasp is ``None`` here and it is left out of the mean (their code stops with an
-  error on a class without any detection; it is left out the same way).
+  detection of that class; a class with detections whose counted GT is zero has recall
+  0 / 0 = NaN there, so its AP with grasp is ``None`` here and it is left out of the mean. A
+  class with GT and no detection in any image has AP 0 and enters the mean, as in their fixed
+  code (their ``pytorch1.0`` branch, commit 498ee2e: an empty (0, 6) array of detections, whose
+  PR curve has no point, gives AP 0; at a2f7b43 their code stops with an error there).
 
 Ties in score keep the image order, then the detection order, in both protocols (their code
 leaves them to NumPy's unstable sort).
@@ -184,7 +186,8 @@ def detection_metrics(records: Sequence[SceneRecord],
     ``"per_class"``: ``{name: {"num_gt", "num_det", "num_gt_counted", "ap_voc07",
     "ap_all_points", "ap_with_grasp"}}`` for classes 1..C (percent; ``None`` for a class left
     out of the mean: without GT, or under ``"authors"`` without counted GT;
-    ``num_gt_counted`` is the denominator of the recall of mAP with grasp).
+    ``num_gt_counted`` is the denominator of the recall of mAP with grasp). A class with GT
+    and no detection has AP 0 in all three, under both protocols.
     """
     authors = check_protocol(protocol) == AUTHORS
     per_class = {}
@@ -205,11 +208,11 @@ def detection_metrics(records: Sequence[SceneRecord],
             entry["ap_all_points"] = 100.0 * ap_all_points(rec, prec) if len(dets) else 0.0
             sums["ap_voc07"].append(entry["ap_voc07"])
             sums["ap_all_points"].append(entry["ap_all_points"])
-        if counted > 0 and len(dets):
+        if not dets:  # GT but no detection anywhere: AP 0 in both protocols
+            entry["ap_with_grasp"] = 0.0 if num_gt > 0 else None
+        elif counted > 0:
             rec, prec = pr_curve(tp_grasp, counted)
             entry["ap_with_grasp"] = 100.0 * ap_all_points(rec, prec)
-        elif counted > 0:  # ours: GT but no detection
-            entry["ap_with_grasp"] = 0.0
         if entry["ap_with_grasp"] is not None:
             sums["ap_with_grasp"].append(entry["ap_with_grasp"])
         per_class[class_names[cls]] = entry

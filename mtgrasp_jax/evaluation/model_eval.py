@@ -3,9 +3,14 @@
 ``evaluate_checkpoint(workdir, ...)`` restores the workdir's checkpoint, predicts every image of
 the split at batch 1 without augmentation (progress on stderr), scores the predictions with
 ``evaluation.metrics.evaluate_predictions``, measures the whole inference's frames per second
-(image in, NumPy detections + grasps + relations out; after one warm-up image), and writes into
-``out_dir`` (default ``workdir/eval``): ``metrics.json``, ``predictions.json`` (the same JSON
-format ``evaluate.py --predictions`` scores) and pictures of the first few images.
+(image in, NumPy detections + grasps + relations out; after one warm-up image), and writes the
+folder ``out_dir`` (default ``outputs.checkpoint_folder``: ``workdir/eval`` for the default
+settings, ``workdir/eval_<settings>`` otherwise): ``metrics.json``, ``predictions.json`` (the
+same JSON format ``evaluate.py --predictions`` scores) and pictures ``<image id>.png`` of the
+first few images. The folder must be new or one the same evaluation wrote before
+(``outputs.checkpoint_folder_problem``; ``ValueError`` with its line before the first image is
+predicted); it is written at the end, replacing the earlier one whole by an atomic swap.
+``metrics.json`` records under ``"evaluation"`` which evaluation wrote it (``outputs``).
 
 The top-1 grasp of a detection (for mAP with grasp) is its highest-scoring candidate; the
 pictures show the robot's choice (``runtime.grasp_selection``: of the top 3, the one closest to
@@ -18,9 +23,9 @@ first image is predicted, so bad data stops the run at once.
 
 Several processes (``jax.distributed``, ``evaluate.py --distributed``): process ``p`` of N
 predicts images ``p, p+N, p+2N, ...`` of the split (and draws the pictures among them), the
-predictions are gathered to process 0, which scores them and writes ``metrics.json`` and
-``predictions.json``; the metrics are those of one process (``fps`` is the images over the
-processes' summed inference seconds, the rate of one process). The other processes return None.
+predictions and pictures are gathered to process 0, which scores them and writes the folder;
+the metrics are those of one process (``fps`` is the images over the processes' summed inference
+seconds, the rate of one process). The other processes write nothing and return None.
 """
 
 from __future__ import annotations
@@ -33,9 +38,15 @@ from pathlib import Path
 import numpy as np
 
 from mtgrasp_jax import distributed
-from mtgrasp_jax.atomic import write_json_atomic
+from mtgrasp_jax.atomic import atomic_output_folder, write_bytes_atomic, write_json_atomic
 from mtgrasp_jax.evaluation.annotated_relations import read_one_sided
 from mtgrasp_jax.evaluation.metrics import evaluate_predictions
+from mtgrasp_jax.evaluation.outputs import (
+    MARKER_KEY,
+    checkpoint_folder,
+    checkpoint_folder_problem,
+    checkpoint_identity,
+)
 from mtgrasp_jax.evaluation.predictions import ImagePrediction, save_predictions
 from mtgrasp_jax.evaluation.protocol import AUTHORS, OURS, check_protocol
 from mtgrasp_jax.evaluation.relations import RELATION_SCORE_THRESHOLD, gt_box_relation_scores
@@ -94,29 +105,41 @@ def evaluate_checkpoint(workdir, split: str | None = None, data_root: str | None
                         protocol: str = OURS, num_pictures: int = 6,
                         step: int | None = None, gt_box_relations: bool = False,
                         log=None) -> dict | None:
+    """Evaluate ``workdir``'s checkpoint (``step``, default the latest) on ``split`` (default
+    the config's test split) of its data or of ``data_root``, and write the folder ``out_dir``
+    (module docstring). Returns the metrics (percent, ``metrics.evaluate_predictions``, plus
+    ``fps``, ``checkpoint``, ``split``, ``evaluation`` and, with ``gt_box_relations``, the
+    relation head on the ground-truth boxes) on process 0, None on the others."""
+    import cv2
+
     from mtgrasp_jax.data.sources import class_list, dataset_root
     from mtgrasp_jax.data.vmrd import VMRDReader
     from mtgrasp_jax.inference import Predictor
-    from mtgrasp_jax.viz import save_image
 
     check_protocol(protocol)
     log = log or sys.stderr
     predictor = Predictor.from_workdir(workdir, step=step)
     config = predictor.config
     split = split or config.data.test_split
+    out_dir = Path(out_dir) if out_dir else checkpoint_folder(
+        workdir, protocol, split, step, data_root, relation_score_threshold)
+    identity = checkpoint_identity(workdir, out_dir, step, split, data_root, protocol,
+                                   relation_score_threshold)
+    problem = checkpoint_folder_problem(out_dir, identity, flag=None)
+    if problem is not None:
+        raise ValueError(problem)
     if data_root:
         records = VMRDReader(data_root, classes=predictor.class_names).read_split(split)
     else:
         records = VMRDReader(dataset_root(config), classes=class_list(config),
                              strict=config.data.strict).read_split(split)
     one_sided = read_one_sided(records) if protocol == AUTHORS else None
-    out_dir = Path(out_dir) if out_dir else Path(workdir) / "eval"
-    out_dir.mkdir(parents=True, exist_ok=True)
 
     rank, count = distributed.process_index(), distributed.process_count()
     mine = list(range(rank, len(records), count))
     who = f" (process {rank}/{count})" if count > 1 else ""
     local: dict[str, ImagePrediction] = {}
+    pictures: dict[str, bytes] = {}   # image id -> PNG
     seconds = 0.0
     t_start = time.time()
     for k, n in enumerate(mine):
@@ -129,21 +152,25 @@ def evaluate_checkpoint(workdir, split: str | None = None, data_root: str | None
         seconds += time.perf_counter() - t
         local[rec.image_id] = to_image_prediction(pred)
         if n < num_pictures:
-            save_image(out_dir / f"{rec.image_id}.png",
-                       draw_prediction(image, pred, predictor.class_names,
-                                       relation_score_threshold))
+            drawn = draw_prediction(image, pred, predictor.class_names, relation_score_threshold)
+            ok, png = cv2.imencode(".png", np.ascontiguousarray(drawn[:, :, ::-1]))
+            if not ok:
+                raise OSError(f"{rec.image_id}: could not encode its picture as PNG")
+            pictures[rec.image_id.replace("/", "_").replace("\\", "_") + ".png"] = png.tobytes()
         if (k + 1) % 25 == 0 or k + 1 == len(mine):
             rate = (k + 1) / max(time.time() - t_start, 1e-9)
             print(f"\reval{who} {k + 1}/{len(mine)} images | {rate:.1f} img/s | ETA "
                   f"{(len(mine) - k - 1) / max(rate, 1e-9):.0f}s", end="", file=log,
                   flush=True)
     print(file=log)
-    shares = [pickle.loads(b) for b in distributed.gather_bytes(pickle.dumps((local, seconds)))]
+    shares = [pickle.loads(b) for b in distributed.gather_bytes(
+        pickle.dumps((local, seconds, pictures)))]
     if not distributed.is_primary():
         return None
-    gathered = {k: v for share, _ in shares for k, v in share.items()}
+    gathered = {k: v for share, _, _ in shares for k, v in share.items()}
     preds = {rec.image_id: gathered[rec.image_id] for rec in records}
-    seconds = sum(s for _, s in shares)
+    seconds = sum(s for _, s, _ in shares)
+    pictures = {k: v for _, _, share in shares for k, v in share.items()}
     metrics = evaluate_predictions(records, preds, predictor.class_names,
                                    relation_score_threshold, protocol, one_sided)
     metrics["fps"] = len(records) / max(seconds, 1e-9)
@@ -151,6 +178,11 @@ def evaluate_checkpoint(workdir, split: str | None = None, data_root: str | None
         metrics["gt_box_relations"] = relations_on_gt_boxes(predictor, records, log)
     metrics["checkpoint"] = str(Path(workdir).absolute())
     metrics["split"] = split
-    save_predictions(out_dir / "predictions.json", preds, predictor.class_names)
-    write_json_atomic(out_dir / "metrics.json", metrics)
+    metrics[MARKER_KEY] = {**identity, "pictures": sorted(pictures)}
+    with atomic_output_folder(
+            out_dir, lambda: checkpoint_folder_problem(out_dir, identity, flag=None)) as tmp:
+        for name, png in pictures.items():
+            write_bytes_atomic(tmp / name, png)
+        save_predictions(tmp / "predictions.json", preds, predictor.class_names)
+        write_json_atomic(tmp / "metrics.json", metrics)
     return metrics

@@ -2,19 +2,26 @@
 
     python -m mtgrasp_jax.onnx_export --ckpt DIR --out FOLDER [--step N] [--verify]
 
-(or ``python -m mtgrasp_jax.onnx``) writes ``backbone_rpn.onnx``, ``object_grasp_heads.onnx``,
-``relation_head.onnx`` (and ``dedup_head.onnx`` with ``model.dedup``) into FOLDER, each file
-atomically, then ``metadata.json``: the graphs and the host-side steps between them are in
+(or ``python -m mtgrasp_jax.onnx``) writes the folder FOLDER with ``backbone_rpn.onnx``,
+``object_grasp_heads.onnx``, ``relation_head.onnx`` (and ``dedup_head.onnx`` with
+``model.dedup``) and ``metadata.json``: the graphs and the host-side steps between them are in
 ``docs/onnx.md``.
+
+FOLDER is new, or a folder this command wrote before (its ``metadata.json`` of an ONNX format
+is the marker, and it holds nothing else than ``.onnx`` graphs of these names), which is then
+replaced whole by an atomic swap; a failed export leaves it as it was. Anything else, a
+training workdir, a dataset root or a folder with other files (a ``jax.export`` export among
+them), is refused before the export starts.
 
 Exit status 0, or 2 with one line on stderr for a bad argument (checked before the export
 starts: ``--ckpt`` must be a training workdir with a checkpoint, ``--step`` one of its steps,
-``--out`` a folder or a new path) or an unreadable workdir.
+``--out`` a new folder or an earlier ONNX export) or an unreadable workdir.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -22,6 +29,23 @@ from pathlib import Path
 from mtgrasp_jax.onnx.graph import OPSET
 
 FORMAT = "mtgrasp_jax.onnx/2"
+#: The graphs an ONNX export may hold (``parts.model_names``), as ``NAME.onnx``.
+GRAPH_NAMES = ("backbone_rpn", "object_grasp_heads", "relation_head", "dedup_head")
+
+
+def onnx_folder_problem(out, flag: str | None = "--out") -> str | None:
+    """Why this command may not write the folder ``out`` (one line naming ``flag``), or None:
+    the rule of ``atomic.output_folder_problem``, an earlier ONNX export being a folder with a
+    ``metadata.json`` of a ``mtgrasp_jax.onnx/`` format and only ``GRAPH_NAMES`` graphs."""
+    from mtgrasp_jax.atomic import output_folder_problem
+    from mtgrasp_jax.export import metadata_marker_problem
+
+    own = {"metadata.json", *(f"{n}.onnx" for n in GRAPH_NAMES)}
+    return output_folder_problem(
+        out, lambda p: metadata_marker_problem(
+            p, lambda f: isinstance(f, str) and f.startswith("mtgrasp_jax.onnx/"),
+            lambda n: n in own, "ONNX export"),
+        "ONNX export", flag)
 
 
 def _io_spec(values) -> dict:
@@ -103,28 +127,32 @@ def _dedup_metadata(c) -> dict:
 
 def export_onnx(config, model, variables, out, extra: dict | None = None,
                 class_names=None, verify: bool = False) -> dict:
-    """Build, check and write the graphs (``parts.model_names``) and ``metadata.json`` into
-    folder ``out``.
+    """Build, check and write the graphs (``parts.model_names``) and ``metadata.json`` as the
+    folder ``out``: new or an earlier ONNX export (:func:`onnx_folder_problem`, ``ValueError``
+    with its line before anything is built), replaced whole at the end, or not at all.
 
     ``verify``: first run onnxruntime against JAX on random inputs
     (``verify.compare_with_onnxruntime``) and store the differences in the metadata under
     ``max_relative_difference``. Returns the metadata.
     """
-    from mtgrasp_jax.atomic import write_bytes_atomic, write_json_atomic
+    from mtgrasp_jax.atomic import atomic_output_folder
     from mtgrasp_jax.data.sources import class_list
     from mtgrasp_jax.onnx.parts import build_models
     from mtgrasp_jax.onnx.verify import compare_with_onnxruntime
 
+    problem = onnx_folder_problem(out, flag=None)
+    if problem is not None:
+        raise ValueError(problem)
     protos = build_models(model, variables)
     meta = metadata(config, model, protos, class_names or class_list(config))
     meta.update(extra or {})
     if verify:
         meta["max_relative_difference"] = compare_with_onnxruntime(model, variables, protos)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    for name, proto in protos.items():
-        write_bytes_atomic(out / f"{name}.onnx", proto.SerializeToString())
-    write_json_atomic(out / "metadata.json", meta)
+    text = json.dumps(meta, indent=2, allow_nan=False) + "\n"
+    with atomic_output_folder(out, lambda: onnx_folder_problem(out, flag=None)) as tmp:
+        for name, proto in protos.items():
+            (tmp / f"{name}.onnx").write_bytes(proto.SerializeToString())
+        (tmp / "metadata.json").write_text(text, encoding="utf-8")
     return meta
 
 
@@ -132,6 +160,9 @@ def export_workdir(workdir, out, step: int | None = None, verify: bool = False) 
     """Export the (latest or given) checkpoint of a training workdir to folder ``out``."""
     from mtgrasp_jax.inference import Predictor
 
+    problem = onnx_folder_problem(out, flag=None)
+    if problem is not None:
+        raise ValueError(problem)
     t0 = time.perf_counter()
     p = Predictor.from_workdir(workdir, step=step)
     meta = export_onnx(p.config, p.model, p.variables, out,
@@ -146,15 +177,16 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m mtgrasp_jax.onnx_export",
                                  description=__doc__.split("\n\n")[0])
     ap.add_argument("--ckpt", required=True, help="training workdir")
-    ap.add_argument("--out", required=True, help="output folder")
+    ap.add_argument("--out", required=True,
+                    help="output folder: a new one, or an earlier ONNX export, replaced whole")
     ap.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
     ap.add_argument("--verify", action="store_true",
                     help="also run onnxruntime against JAX on random inputs; the max relative "
                          "differences are printed and stored in metadata.json")
     a = ap.parse_args(argv)
-    from mtgrasp_jax.export import out_folder_problem, run_or_error_line, workdir_problem
+    from mtgrasp_jax.export import run_or_error_line, workdir_problem
 
-    problem = workdir_problem(a.ckpt, a.step) or out_folder_problem(a.out)
+    problem = workdir_problem(a.ckpt, a.step) or onnx_folder_problem(a.out)
     if problem is not None:
         print(f"error: {problem}", file=sys.stderr)
         return 2

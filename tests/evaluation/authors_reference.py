@@ -6,7 +6,10 @@ a2f7b43, as plain loops over scalars, sharing no code with ``mtgrasp_jax.evaluat
 box IoU, ground-truth relations from the first object's own lists over pairs in the network's
 emission order, mAP with grasp by GT in annotation order with GT counted only in images with
 a detection of the class, 11-point thresholds ``np.arange(0, 1.1, 0.1)``. Where their code
-divides by zero or stops (no detection of a class at all), this returns NaN.
+divides by zero, this returns NaN. A class with ground truth and no detection in any image
+stops their mAP with grasp at a2f7b43 (``np.concatenate`` of an empty list); this follows their
+own fix of that crash instead (their ``pytorch1.0`` branch, commit 498ee2e,
+``datasets/vmrd.py``: an empty ``(0, 6)`` array in place of the concatenation, which gives AP 0).
 
 Inputs: ``images``, a list of dicts with the GT (``boxes`` (N, 4), ``classes`` (N,), ``nodes``
 (N,), ``fathers`` / ``children`` (lists of node-id lists), ``grasps`` (G, 5) ``(cx, cy, w, h,
@@ -99,7 +102,8 @@ def voc_eval(images, cls):
 
 
 def ap_with_grasp(images, cls):
-    """AP with grasp of one class (fraction); NaN where their recall is 0 / 0 or they stop."""
+    """AP with grasp of one class (fraction): 0 without any detection (their fix), NaN where
+    their recall is 0 / 0 (detections, but no ground truth in the images holding them)."""
     flags = {}
     gt_count = 0
     for n, im in enumerate(images):
@@ -124,7 +128,14 @@ def ap_with_grasp(images, cls):
                         flags[(n, d)] = 1
                         break
     ranked = _pooled(images, cls)
-    if not ranked or gt_count == 0:
+    if not ranked:
+        # Their fix (pytorch1.0, 498ee2e): cls_dets = np.zeros((0, 6)) when no image holds a
+        # detection; the empty PR curve gives mrec [0, 1], mpre [0, 0], so AP 0. (That fixed
+        # code gives 0 to a class without any ground truth too; such a class is NaN here, as in
+        # voc_eval above, and the package leaves it out of the mean.)
+        has_gt = any(c == cls for im in images for c in im["classes"])
+        return 0.0 if has_gt else math.nan
+    if gt_count == 0:
         return math.nan
     tp = np.array([flags[(n, d)] for _, n, d in ranked], float)
     ctp, cfp = np.cumsum(tp), np.cumsum(1 - tp)

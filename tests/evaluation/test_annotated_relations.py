@@ -127,10 +127,14 @@ def test_ckpt_protocol_authors_matches_its_saved_predictions(tiny, tiny_workdir,
     shutil.copytree(tiny_workdir, tmp_path / "w")
     assert evaluate.main(["--ckpt", str(tmp_path / "w"), "--pictures", "0", "--protocol",
                           "authors"]) == 0
-    assert "protocol: authors" in capsys.readouterr().out
-    m = json.loads((tmp_path / "w" / "eval" / "metrics.json").read_text())
+    printed = capsys.readouterr().out
+    assert "protocol: authors" in printed
+    folder = tmp_path / "w" / "eval_authors"   # its own folder: DIR/eval is ours' default
+    assert f"wrote {folder}: metrics.json, predictions.json and 0 pictures" in printed
+    assert not (tmp_path / "w" / "eval").exists()
+    m = json.loads((folder / "metrics.json").read_text())
     assert m["protocol"] == "authors"
-    preds = tmp_path / "w" / "eval" / "predictions.json"
+    preds = folder / "predictions.json"
     for protocol in ("authors", "ours"):
         out = tmp_path / f"{protocol}.json"
         assert evaluate.main(["--predictions", str(preds), "--data-root", tiny.data.root,

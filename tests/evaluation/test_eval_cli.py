@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -53,7 +54,8 @@ def test_cli_scores_and_writes_metrics(tree, tmp_path, capsys):
     rc = evaluate.main(["--predictions", str(pred), "--data-root", str(tree)])
     out = capsys.readouterr().out
     assert rc == 0
-    m = json.loads((tmp_path / "metrics.json").read_text())
+    m = json.loads((tmp_path / "preds_metrics.json").read_text())  # beside the predictions
+    assert f"wrote {tmp_path / 'preds_metrics.json'}" in out
     # classes with GT in the test split: box, mobile phone (both perfect: AP 100), apple (image
     # 000002 absent from the file = no detections: AP 0) -> means 200 / 3.
     assert m["num_images"] == 2
@@ -89,7 +91,7 @@ def test_cli_malformed_input_exit_code(tree, tmp_path):
     assert proc.returncode == 2, proc.stderr
     assert ("predictions.json: image 000001, detections[0].grasp: expected 8 numbers, got 6"
             in proc.stderr)
-    assert not (tmp_path / "metrics.json").exists()
+    assert sorted(tmp_path.iterdir()) == [pred]   # no metrics file written
 
 
 def test_cli_rejects_image_of_other_split(tree, tmp_path, capsys):
@@ -133,7 +135,7 @@ def test_cli_synthetic_scenes_perfect_predictions(tmp_path, capsys):
     save_predictions(path, preds, classes)
     # no --classes: the built-in scenes (their manifest at the root) get the synthetic list
     assert evaluate.main(["--predictions", str(path), "--data-root", str(root)]) == 0
-    m = json.loads((tmp_path / "metrics.json").read_text())
+    m = json.loads((tmp_path / "preds_metrics.json").read_text())
     for key in ("det_map_voc07", "det_map_all_points", "map_with_grasp", "obj_recall",
                 "obj_precision", "image_acc"):
         assert m[key] == pytest.approx(100.0), key
@@ -161,3 +163,42 @@ def test_class_list_for_root(tree, tmp_path):
     (tmp_path / MANIFEST).write_text(json.dumps({"generator": GENERATOR, "seed": 0}))
     assert class_list_for_root(tmp_path)[0] == "synthetic"
     assert class_list_for_root(tmp_path, "vmrd")[0] == "vmrd"
+
+
+def test_scored_predictions_never_replace_another_evaluations_metrics(tree, tmp_path, capsys):
+    """Default names per protocol and split beside the predictions; the same evaluation again
+    replaces its own file; another data root, an explicit --out onto another evaluation's
+    metrics, onto the predictions or onto a file of the user's is refused and changes nothing."""
+    pred = tmp_path / "preds.json"
+    pred.write_text(json.dumps(perfect_predictions()))
+    base = ["--predictions", str(pred), "--data-root", str(tree)]
+    assert evaluate.main(base) == 0
+    assert evaluate.main([*base, "--protocol", "authors"]) == 0
+    assert evaluate.main([*base, "--relation-score-threshold", "0.3"]) == 0
+    ours, authors = tmp_path / "preds_metrics.json", tmp_path / "preds_metrics_authors.json"
+    low = tmp_path / "preds_metrics_rel0.3.json"
+    assert json.loads(ours.read_text())["protocol"] == "ours"
+    assert json.loads(authors.read_text())["protocol"] == "authors"
+    assert json.loads(low.read_text())["settings"]["relation_score_threshold"] == 0.3
+    capsys.readouterr()
+    ours.write_text(ours.read_text().replace('"protocol": "ours"', '"protocol": "ours" '))
+    assert evaluate.main(base) == 0   # the same evaluation: its own file is replaced
+    assert f"wrote {ours}" in capsys.readouterr().out
+    assert '"protocol": "ours" ' not in ours.read_text()
+
+    other_root = tmp_path / "copy" / tree.name
+    shutil.copytree(tree, other_root)
+    (tmp_path / "mine.json").write_text('{"notes": 1}')
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()}
+    for args, message in [
+            (["--predictions", str(pred), "--data-root", str(other_root)],
+             f"metrics file {ours}: holds another evaluation's metrics (its data root is {tree}, "
+             f"this one's {other_root}); name a file for this one with --out"),
+            ([*base, "--out", str(authors)],
+             "holds another evaluation's metrics (its protocol is authors, this one's ours)"),
+            ([*base, "--out", str(pred)], "a file that evaluate.py --predictions did not write"),
+            ([*base, "--out", str(tmp_path / "mine.json")], "did not write")]:
+        assert evaluate.main(args) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and message in err, err
+        assert {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()} == before

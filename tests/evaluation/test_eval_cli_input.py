@@ -51,7 +51,7 @@ def assert_rejected(capsys, tmp_path, args, message):
     assert message in err, err
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert lines[-1].startswith(("error: ", "evaluate.py: error: ")), err
-    assert not (tmp_path / "metrics.json").exists()
+    assert not list(tmp_path.glob("*metrics*.json"))
 
 
 @pytest.mark.parametrize("where, value, message", [
@@ -103,7 +103,7 @@ def test_too_many_detections_in_one_image(tree, tmp_path, capsys):
     path.write_text(json.dumps({"000001": {"detections": [det()] * (n - 1)}}))
     rc, err = cli(capsys, ["--predictions", path, "--data-root", tree])
     assert rc == 0, err
-    m = json.loads((tmp_path / "metrics.json").read_text())
+    m = json.loads((tmp_path / "preds_metrics.json").read_text())
     assert m["rel_fp"] == (n - 1) * (n - 2) // 2
 
 
@@ -137,18 +137,21 @@ def test_out_is_a_directory_or_under_a_file(tree, tmp_path, capsys):
                     f"--out {under}: {tmp_path / 'afile'} is a file, so nothing can be written "
                     "under it")
     # the default metrics path beside the predictions, when a directory holds that name
-    (tmp_path / "metrics.json").mkdir()
+    (tmp_path / "preds_metrics.json").mkdir()
     rc, err = cli(capsys, ["--predictions", path, "--data-root", tree])
-    assert rc == 2 and f"metrics file {tmp_path / 'metrics.json'}: is a directory" in err
-    (tmp_path / "metrics.json").rmdir()
-    # --ckpt: the same checks on --out, and on DIR/eval, before any checkpoint is looked for
+    assert rc == 2 and f"{tmp_path / 'preds_metrics.json'}: is a directory" in err
+    (tmp_path / "preds_metrics.json").rmdir()
+    # --ckpt: --out is a folder, DIR/eval too: checked before any checkpoint is looked for
     ckpt = tmp_path / "run"
     ckpt.mkdir()
-    rc, err = cli(capsys, ["--ckpt", ckpt, "--out", tmp_path / "adir"])
-    assert rc == 2 and "is a directory" in err
+    rc, err = cli(capsys, ["--ckpt", ckpt, "--out", tmp_path / "afile"])
+    assert rc == 2 and f"--out {tmp_path / 'afile'}: is a file, not a folder" in err
+    rc, err = cli(capsys, ["--ckpt", ckpt, "--out", tmp_path / "m.json"])
+    assert rc == 2 and "with --ckpt, --out names the folder" in err
     (ckpt / "eval").write_text("x")
     rc, err = cli(capsys, ["--ckpt", ckpt])
-    assert rc == 2 and f"{ckpt / 'eval'} is a file" in err
+    assert rc == 2 and f"{ckpt / 'eval'}: is a file, not a folder" in err
+    assert not (tmp_path / "m.json").exists()
 
 
 def test_missing_or_directory_predictions(tree, tmp_path, capsys):
@@ -166,7 +169,7 @@ def test_node_id_beyond_int32(tmp_path, capsys):
     rc, err = cli(capsys, ["--predictions", path, "--data-root", root])
     assert rc == 2, err
     assert "000001.xml" in err and str(big) in err
-    assert not (tmp_path / "metrics.json").exists()
+    assert not list(tmp_path.glob("*metrics*.json"))
 
 
 def test_split_listing_an_id_twice(tmp_path, capsys):

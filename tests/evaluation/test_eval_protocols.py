@@ -482,3 +482,98 @@ def test_authors_protocol_matches_an_independent_restatement_on_random_sets():
         differs["det"] += abs(o["det_map_voc07"] - m["det_map_voc07"]) > 1e-9
     # the random sets do exercise the rules where the protocols differ
     assert min(differs.values()) >= 3, differs
+
+
+# ---------------------------------------------------------------------------------------------
+# Removing detections
+
+
+def kept(p, keep):
+    """``p`` with only the detections where ``keep`` is true (their pairs' labels kept)."""
+    keep = np.asarray(keep, bool)
+    rel = np.asarray(p.relations)[np.ix_(keep, keep)]
+    return ImagePrediction(p.boxes[keep], p.classes[keep], p.scores[keep], p.grasps[keep], rel)
+
+
+MAPS = ("map_with_grasp", "det_map_voc07", "det_map_all_points")
+
+
+def test_every_detection_of_a_class_removed_gives_that_class_ap_0():
+    # Image 0: a class-a object, detected with a right grasp. Image 1: a class-b object, detected
+    # with a right grasp. Both classes AP 100 in every figure; then every b detection removed:
+    # b has ground truth and no detection anywhere -> AP 0 in all three, in the mean (50), in
+    # both protocols. (Before the authors' fix, their code stopped there; this package left b
+    # out of the authors' mean, so removing b's detections kept mAP with grasp at 100.)
+    box_a, box_b = [0, 0, 50, 50], [100, 100, 160, 150]
+    scenes = [scene("0", [box_a], [1]), scene("1", [box_b], [2])]
+    full = {"0": pred([box_a], [1], [0.9]), "1": pred([box_b], [2], [0.8])}
+    without_b = {"0": full["0"], "1": kept(full["1"], [False])}
+    images = [{"boxes": np.asarray([b], float), "classes": [c], "nodes": [1], "fathers": [[]],
+               "children": [[]], "grasps": [[(b[0] + b[2]) / 2, (b[1] + b[3]) / 2, 20.0, 10.0,
+                                              0.0]], "grasp_nodes": [1],
+               "det_boxes": p.boxes, "det_classes": p.classes, "det_scores": p.scores,
+               "det_grasps": p.grasps, "det_rel": np.asarray(p.relations)}
+              for b, c, p in ((box_a, 1, without_b["0"]), (box_b, 2, without_b["1"]))]
+    assert ref.ap_with_grasp(images, 2) == 0.0  # their fixed code
+    assert math.isnan(ref.ap_with_grasp(images, 3))  # class c: no ground truth, no detection
+    for q in BOTH:
+        m_full, m = run(scenes, full, q), run(scenes, without_b, q)
+        for key in MAPS:
+            assert m_full[key] == pytest.approx(100.0), (q, key)
+            assert m[key] == pytest.approx(50.0), (q, key)
+        b = m["per_class"]["b"]
+        assert (b["ap_with_grasp"], b["ap_voc07"], b["ap_all_points"]) == (0.0, 0.0, 0.0), q
+        assert b["num_det"] == 0 and b["num_gt"] == 1
+        assert m["num_classes_map_with_grasp"] == m["num_classes_with_gt"] == 2, q
+        assert m["per_class"]["c"]["ap_with_grasp"] is None  # no ground truth: left out
+
+
+def test_removing_every_detection_of_some_classes_never_raises_a_map():
+    """Random sets (30% of the detections dropped at random, as a weaker model would miss
+    them), then every detection of a random set of classes removed: no mAP of either protocol
+    rises, and each removed class with ground truth has AP 0 in all three. (Removing single
+    detections is another matter: dropping a false positive raises precision, in both
+    protocols, and see the next test for the authors' counting.)"""
+    rng = np.random.default_rng(38)
+    lowered = {q: 0 for q in BOTH}
+    for trial in range(40):
+        scenes, preds, _ = random_split(rng, 5, situations=True)
+        base = {k: kept(p, rng.random(p.num_detections) >= 0.3) for k, p in preds.items()}
+        gone = [c for c in (1, 2, 3) if rng.random() < 0.4] or [int(rng.integers(1, 4))]
+        fewer = {k: kept(p, ~np.isin(p.classes, gone)) for k, p in base.items()}
+        for q in BOTH:
+            before, after = run(scenes, base, q), run(scenes, fewer, q)
+            for key in MAPS:
+                assert after[key] <= before[key] + 1e-9, (trial, q, key, gone)
+            lowered[q] += after["map_with_grasp"] < before["map_with_grasp"] - 1e-9
+            for c in gone:
+                e = after["per_class"][CLASSES[c]]
+                if e["num_gt"]:
+                    assert (e["ap_with_grasp"], e["ap_voc07"], e["ap_all_points"]) == (
+                        0.0, 0.0, 0.0), (trial, q, c)
+    assert min(lowered.values()) >= 10, lowered   # not degenerate: the removals do cost
+
+
+def test_lower_scores_removed_never_raise_ours_maps_nor_the_authors_detection_map():
+    """Every detection below a score threshold removed (a stricter detector): the ranked list
+    of each class is cut after a rank, so no AP rises, except the authors' mAP with grasp,
+    whose ground truth counts only in images still holding a detection of the class (hand
+    case: image 1's only detection of class a is wrong; removing it takes image 1's object out
+    of their count, and class a goes from AP 50 to 100, as their code computes it)."""
+    rng = np.random.default_rng(40)
+    for trial in range(20):
+        scenes, preds, _ = random_split(rng, 5, situations=True)
+        t = rng.uniform(0.2, 0.8)
+        cut = {k: kept(p, p.scores >= t) for k, p in preds.items()}
+        for q, keys in (("ours", MAPS), ("authors", MAPS[1:])):
+            before, after = run(scenes, preds, q), run(scenes, cut, q)
+            for key in keys:
+                assert after[key] <= before[key] + 1e-9, (trial, q, key)
+    box = [0, 0, 50, 50]
+    scenes = [scene("0", [box], [1]), scene("1", [box], [1])]
+    full = {"0": pred([box], [1], [0.9]), "1": pred([[200, 200, 260, 250]], [1], [0.1])}
+    cut = {"0": full["0"], "1": kept(full["1"], [False])}
+    a_full, a_cut = run(scenes, full, "authors"), run(scenes, cut, "authors")
+    assert a_full["map_with_grasp"] == pytest.approx(50.0)
+    assert a_cut["map_with_grasp"] == pytest.approx(100.0)
+    assert run(scenes, cut, "ours")["map_with_grasp"] == pytest.approx(50.0)

@@ -117,7 +117,7 @@ def _launch_runs(tiny_root, base: Path) -> dict:
     evaluated = base / "two_evaluated"
     shutil.copytree(base / "two", evaluated, ignore=shutil.ignore_patterns("4"))
     two_eval = _start([REPO / "evaluate.py", "--ckpt", evaluated, "--step", 2, "--out",
-                       base / "two_metrics.json", "--pictures", 0], 2)
+                       base / "two_eval", "--pictures", 0], 2)
     from mtgrasp_jax.evaluation.model_eval import evaluate_checkpoint
 
     one_metrics = evaluate_checkpoint(evaluated, step=2, out_dir=base / "one_eval",
@@ -222,9 +222,9 @@ def _check_evaluation(runs):
     for status, _, err in two:
         assert status == 0, err[-3000:]
     assert "process 1: predicted its share" in two[1][1]
-    two_predictions = json.loads((runs["evaluated"] / "eval" / "predictions.json").read_text())
+    two_predictions = json.loads((base / "two_eval" / "predictions.json").read_text())
     one_predictions = json.loads((base / "one_eval" / "predictions.json").read_text())
-    two_metrics = json.loads((base / "two_metrics.json").read_text())
+    two_metrics = json.loads((base / "two_eval" / "metrics.json").read_text())
     one = dict(runs["one_metrics"])
     assert one["num_images"] == 4 and two_metrics.pop("fps") > 0
     one.pop("fps")
