@@ -3,10 +3,19 @@
     python -m mtgrasp_jax.inspect --ckpt WORKDIR --image IMG --boxes BOXES.npy \
         [--pairs PAIRS.npy] --out OUT.npz
 
-``BOXES.npy``: (N, 4) x1y1x2y2, 0-based continuous pixels of IMG. ``PAIRS.npy``: (P, 2) int,
-ordered pairs (i, j) of box indices (default: every ordered pair, i != j, row-major). IMG is
-resized and padded into the canvas as at test time (``data.augment.resize_and_pad``); an
-image that already has the canvas size is not resized, so its pixels are the canvas's.
+``BOXES.npy``: (N, 4) x1y1x2y2, 0-based continuous pixels of IMG, 1 <= N <= 300. ``PAIRS.npy``:
+(P, 2) int, ordered pairs (i, j) of box indices, i != j, P <= 2000 (default: every ordered pair,
+i != j, row-major; one box has none). IMG is resized and padded into the canvas as at test time
+(``data.augment.resize_and_pad``); an image that already has the canvas size is not resized, so
+its pixels are the canvas's. IMG must be at least 16 x 16 pixels (one cell of the stride-16
+features).
+
+Box rule: every box has x1 < x2 and y1 < y2 and overlaps the image (x1 < W, x2 > 0, y1 < H,
+y2 > 0 for a W x H image), and no coordinate lies more than one image size beyond the image
+(-W <= x1, x2 <= 2 W, and likewise in y); other boxes are refused. A box that extends past the
+image's edge is used as given, not clipped (another implementation given the same boxes pools
+the same region): the RoI pooling then reads the canvas's zero padding beyond the image and,
+beyond the canvas, what its op gives outside the feature map.
 
 ``OUT.npz`` holds, in the project's conventions (``docs/conventions.md``), float32:
 
@@ -21,13 +30,19 @@ image that already has the canvas size is not resized, so its pixels are the can
   each box: cell (iy, ix), oriented anchor a at angle ``-90 + 180 (a + 0.5) / k`` degrees
   (clockwise on screen, the project's sign), deltas (dx, dy, dw, dh, dtheta) of Eq. 1 divided by
   ``grasp.std``, logits (not graspable, graspable);
-* ``relation_logits`` (P, 3) of the ordered pairs: 0 parent (j lies on i), 1 child, 2 none;
+* ``relation_logits`` (P, 3) of the ordered pairs: 0 parent (j lies on i), 1 child, 2 none
+  ((0, 3) when there is no pair);
 * ``boxes_canvas`` (N, 4), ``scale``: the boxes as the network saw them.
+
+Exit status 0, or 2 with one line on stderr. Every argument is checked (the workdir and step,
+the image, the boxes and pairs against the rules above, ``--out``) before the checkpoint is
+read, and nothing is written until the outputs are computed (``--out`` atomically). A
+checkpoint whose BatchNorm statistics are negative or not finite is refused
+(``workdir.restore_workdir``).
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 import numpy as np
@@ -36,7 +51,8 @@ import numpy as np
 def inspect_outputs(predictor, image: np.ndarray, boxes: np.ndarray,
                     pairs: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """The outputs of the module docstring for an ``inference.Predictor``, an (H, W, 3) uint8
-    RGB image, boxes (N, 4) image pixels and pairs (P, 2) (None: all ordered pairs)."""
+    RGB image, boxes (N, 4) image pixels and pairs (P, 2), P >= 0 (None: all ordered pairs).
+    The inputs are not checked here (``main`` checks them: :func:`check_arguments`)."""
     import jax
     import jax.numpy as jnp
 
@@ -57,7 +73,10 @@ def inspect_outputs(predictor, image: np.ndarray, boxes: np.ndarray,
         rpn_logits, rpn_deltas = m.rpn(feats)
         pooled, cls_logits, box_deltas = m.object_outputs(feats, bx)
         g_deltas, g_logits = m.grasp_outputs(pooled)
-        rel = m.pair_logits(feats, bx, first, second, images)
+        if len(first):
+            rel = m.pair_logits(feats, bx, first, second, images)
+        else:   # one box, or an empty --pairs: no relation to compute
+            rel = jnp.zeros((1, 0, 3), jnp.float32)
         return dict(c4=feats.astype(jnp.float32), rpn_objectness=jax.nn.sigmoid(rpn_logits)[0],
                     rpn_deltas=rpn_deltas[0], cls_logits=cls_logits[0],
                     box_deltas=box_deltas[0].reshape(n, -1), grasp_deltas=g_deltas[0],
@@ -74,50 +93,156 @@ def inspect_outputs(predictor, image: np.ndarray, boxes: np.ndarray,
     return out
 
 
-def _load_array(path, what, shape_tail, kind):
+MAX_BOXES = 300          # the RoIs of one test image in configs/vmrd.py
+MAX_PAIRS = 2000
+MIN_IMAGE_SIDE = 16      # one cell of the stride-16 C4 features
+
+
+class InputError(ValueError):
+    """A bad argument (one line naming the flag)."""
+
+
+def _load_array(path, flag: str, what: str, width: int, kinds: str) -> np.ndarray:
+    """The (rows, ``width``) array of the .npy ``path`` with a dtype kind in ``kinds``;
+    InputError (one line naming ``flag``, the file and what it really is) otherwise."""
+    import os
+
+    from mtgrasp_jax.weights.convert import file_kind
+
+    where = f"{flag} {path}"
+    if os.path.isdir(path):
+        raise InputError(f"{where}: is a folder, not a .npy file")
+    if not os.path.isfile(path):
+        raise InputError(f"{where}: no such file")
+    kind = file_kind(path)
+    if kind != "a .npy array":
+        raise InputError(f"{where}: {kind}, not a .npy array (numpy.save writes one)")
     try:
         a = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as e:
-        raise ValueError(f"{path}: not a .npy array ({e})") from None
-    if a.ndim != 2 or a.shape[1] != shape_tail or a.dtype.kind not in kind:
-        raise ValueError(f"{path}: {what} must be an ({'N' if shape_tail == 4 else 'P'}, "
-                         f"{shape_tail}) array, got shape {a.shape} dtype {a.dtype}")
+    except ValueError as e:
+        if "pickle" in str(e):
+            raise InputError(f"{where}: a .npy of Python objects (dtype object), not of "
+                             "numbers") from None
+        raise InputError(f"{where}: a damaged .npy ({str(e).splitlines()[0]})") from None
+    except (OSError, EOFError) as e:
+        raise InputError(f"{where}: a truncated or damaged .npy ({e})") from None
+    rows = "N" if width == 4 else "P"
+    numbers = "integers" if kinds == "iu" else "numbers"
+    if a.ndim != 2 or a.shape[1] != width or a.dtype.kind not in kinds:
+        raise InputError(f"{where}: {what} must be an ({rows}, {width}) array of {numbers}, got "
+                         f"shape {a.shape} dtype {a.dtype}")
     if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
-        raise ValueError(f"{path}: {what} holds non-finite values")
+        raise InputError(f"{where}: {what} holds non-finite values")
     return a
 
 
+def box_problem(boxes: np.ndarray, height: int, width: int) -> str | None:
+    """Why ``boxes`` (N, 4) x1y1x2y2 break the box rule of the module docstring for a
+    ``width`` x ``height`` image (naming the first bad box), or None."""
+    b = np.asarray(boxes, np.float64)
+    x1, y1, x2, y2 = b.T
+    checks = (
+        ((x2 <= x1) | (y2 <= y1), "has x2 <= x1 or y2 <= y1 (no area); boxes are x1, y1, x2, "
+                                  "y2 with x1 < x2 and y1 < y2"),
+        ((x1 >= width) | (x2 <= 0) | (y1 >= height) | (y2 <= 0),
+         f"lies outside the {width} x {height} image"),
+        ((x1 < -width) | (x2 > 2 * width) | (y1 < -height) | (y2 > 2 * height),
+         f"reaches more than one image size beyond the {width} x {height} image (x in "
+         f"[{-width}, {2 * width}], y in [{-height}, {2 * height}])"),
+    )
+    for bad, why in checks:
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            more = int(bad.sum()) - 1
+            box = ", ".join(f"{v:g}" for v in b[i])
+            return (f"box {i} ({box}) {why}" + (f"; so do {more} more" if more else ""))
+    return None
+
+
+def check_arguments(a) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Every check of the command line that needs no checkpoint -> (image, boxes, pairs);
+    InputError (one line) for the first bad argument. Reads, writes nothing."""
+    import os
+
+    from mtgrasp_jax.data.jpeg import decode_rgb
+    from mtgrasp_jax.export import workdir_problem
+    from mtgrasp_jax.weights.cli import out_file_problem
+
+    if (problem := workdir_problem(a.ckpt, a.step)) is not None:
+        raise InputError(problem)
+    if os.path.isdir(a.image):
+        raise InputError(f"--image {a.image}: is a folder, not an image file")
+    if not os.path.isfile(a.image):
+        raise InputError(f"--image {a.image}: no such file")
+    try:
+        image = decode_rgb(a.image)
+    except ValueError as e:
+        raise InputError(f"--image {e}") from None
+    h, w = image.shape[:2]
+    if min(h, w) < MIN_IMAGE_SIDE:
+        raise InputError(f"--image {a.image}: a {w} x {h} image; the network needs at least "
+                         f"{MIN_IMAGE_SIDE} x {MIN_IMAGE_SIDE} pixels (one cell of its stride-16 "
+                         "features)")
+    boxes = _load_array(a.boxes, "--boxes", "boxes", 4, "fiu")
+    n = len(boxes)
+    if not 1 <= n <= MAX_BOXES:
+        raise InputError(f"--boxes {a.boxes}: {n} boxes; give 1 to {MAX_BOXES}")
+    if (problem := box_problem(boxes, h, w)) is not None:
+        raise InputError(f"--boxes {a.boxes}: {problem}")
+    pairs = None
+    if a.pairs is not None:
+        pairs = _load_array(a.pairs, "--pairs", "pairs", 2, "iu")
+        if len(pairs) > MAX_PAIRS:
+            raise InputError(f"--pairs {a.pairs}: {len(pairs)} pairs; give at most {MAX_PAIRS}")
+        if len(pairs) and (pairs.min() < 0 or pairs.max() >= n
+                           or np.any(pairs[:, 0] == pairs[:, 1])):
+            raise InputError(f"--pairs {a.pairs}: pairs must be (i, j), i != j, indices of the "
+                             f"{n} boxes")
+    elif n * (n - 1) > MAX_PAIRS:
+        raise InputError(f"--boxes {a.boxes}: {n} boxes make {n * (n - 1)} ordered pairs, more "
+                         f"than {MAX_PAIRS}; choose the pairs with --pairs")
+    if (problem := out_file_problem(a.out)) is not None:
+        raise InputError(problem)
+    inputs = {"--image": a.image, "--boxes": a.boxes, "--pairs": a.pairs}
+    for flag, path in inputs.items():
+        if path is not None and os.path.abspath(path) == os.path.abspath(a.out):
+            raise InputError(f"--out {a.out}: is the {flag} file; name another output")
+    return image, boxes, pairs
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m mtgrasp_jax.inspect",
-                                 description="Raw outputs of a trained network on given boxes "
-                                             "(see the module docstring for the layout).")
+    import argparse
+
+    ap = argparse.ArgumentParser(
+        prog="python -m mtgrasp_jax.inspect", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Raw outputs of a trained network on given boxes.", epilog=__doc__)
     ap.add_argument("--ckpt", required=True, help="a training workdir")
     ap.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
-    ap.add_argument("--image", required=True, help="an RGB image file")
-    ap.add_argument("--boxes", required=True, help="(N, 4) .npy, x1y1x2y2 image pixels")
-    ap.add_argument("--pairs", default=None, help="(P, 2) .npy of ordered box pairs (i, j)")
-    ap.add_argument("--out", required=True, help="output .npz")
+    ap.add_argument("--image", required=True,
+                    help=f"an RGB image file, at least {MIN_IMAGE_SIDE} x {MIN_IMAGE_SIDE}")
+    ap.add_argument("--boxes", required=True,
+                    help=f"(N, 4) .npy, x1y1x2y2 image pixels, 1 <= N <= {MAX_BOXES}; see the "
+                         "box rule below (a box past the image's edge is used as given, not "
+                         "clipped)")
+    ap.add_argument("--pairs", default=None,
+                    help=f"(P, 2) int .npy of ordered box pairs (i, j), P <= {MAX_PAIRS} "
+                         "(default: every ordered pair)")
+    ap.add_argument("--out", required=True, help="output .npz (written atomically)")
     a = ap.parse_args(argv)
     try:
+        image, boxes, pairs = check_arguments(a)
         from mtgrasp_jax.atomic import atomic_path
-        from mtgrasp_jax.inference import Predictor, load_image
+        from mtgrasp_jax.inference import Predictor
 
-        boxes = _load_array(a.boxes, "boxes", 4, "fiu")
-        if len(boxes) < 1:
-            raise ValueError(f"{a.boxes}: no boxes")
-        pairs = None if a.pairs is None else _load_array(a.pairs, "pairs", 2, "iu")
-        if pairs is not None and (pairs.min(initial=0) < 0 or pairs.max(initial=0) >= len(boxes)
-                                  or np.any(pairs[:, 0] == pairs[:, 1])):
-            raise ValueError(f"{a.pairs}: pairs must be (i, j), i != j, indices of the "
-                             f"{len(boxes)} boxes")
-        image = load_image(a.image)
         predictor = Predictor.from_workdir(a.ckpt, a.step)
         out = inspect_outputs(predictor, image, boxes, pairs)
         with atomic_path(a.out) as tmp:
             with open(tmp, "wb") as f:
                 np.savez(f, **out)
-    except (ValueError, FileNotFoundError, OSError) as e:
+    except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
+        if "mtgrasp_jax.training.checkpoint" in sys.modules:   # a restore was under way
+            sys.modules["mtgrasp_jax.training.checkpoint"].quiet_third_party_errors()
         return 2
     print(f"wrote {a.out}: " + ", ".join(f"{k} {v.shape}" for k, v in out.items()))
     return 0

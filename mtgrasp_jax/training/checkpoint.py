@@ -129,17 +129,19 @@ class Checkpointer:
     """Save every N steps, keep K; restore the latest that restores (exact resume).
 
     With several processes every method is called by every process (orbax synchronises them).
+    ``create``: make ``DIR/checkpoints`` now (to save); a reader passes False, so that opening
+    a folder without checkpoints leaves it as it was (then there is no step to restore).
     """
 
     DATA_PROCESSES = "data_processes"
     ASIDE = "checkpoints_unrestorable"
 
-    def __init__(self, workdir, keep: int = 3):
+    def __init__(self, workdir, keep: int = 3, create: bool = True):
         self.workdir = Path(workdir).absolute()
         self.directory = self.workdir / "checkpoints"
         self.manager = ocp.CheckpointManager(
             self.directory,
-            options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
+            options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=create,
                                                  enable_async_checkpointing=False),
         )
 
@@ -319,9 +321,13 @@ def _unreadable(step_dir: Path, error: BaseException) -> tuple[str, str]:
     error of the chain says most (tensorstore's, under orbax's); a data file that is shorter
     than its index says ("value of size N") is named when it is the one file of that size."""
     chain, e = [], error
-    while e is not None and len(chain) < 20:
-        chain.append(e)
+    for _ in range(20):
+        if e is None:
+            break
+        if not isinstance(e, StopIteration):   # e.g. the json scanner's internal "StopIteration(
+            chain.append(e)                    # 100)" under a JSONDecodeError: says nothing
         e = e.__cause__ or e.__context__
+    chain = chain or [error]
     text = ""
     for e in reversed(chain):
         text = _SPEC_DUMP.sub("", str(e).strip()).strip()

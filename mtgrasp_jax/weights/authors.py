@@ -2,11 +2,15 @@
 
 The authors: ZhangHanbo/Visual-Manipulation-Relationship-Network-Pytorch@a2f7b43,
 ``model/AllinOne.py`` class ``resnet`` (ResNet-101, 32 classes); their checkpoints hold
-``Network.state_dict()`` under ``checkpoint['model']``. This module is NumPy only: it is given
-the shapes of the network's variables (``{'params': tree, 'frozen': tree}`` with shape tuples as
-leaves; :mod:`.authors_workdir` takes them from the network itself) and derives from them the
-authors' key set and shapes (:func:`authors_rules`), so a smaller network of the same layout
-(fewer blocks, narrower stages, other class and anchor counts) has the matching smaller key set.
+``Network.state_dict()`` under ``checkpoint['model']``. The ``pytorch0.4.0_oldversion`` branch
+saves the same keys (without ``num_batches_tracked``); the later ``pytorch1.0`` branch other
+names and another network, which :func:`later_format_problem` recognises and names.
+
+This module is NumPy only: it is given the shapes of the network's variables (``{'params': tree,
+'frozen': tree}`` with shape tuples as leaves; :mod:`.authors_workdir` takes them from the network
+itself) and derives from them the authors' key set and shapes (:func:`authors_rules`), so a
+smaller network of the same layout (fewer blocks, narrower stages, other class and anchor counts)
+has the matching smaller key set.
 
 Key map (``j`` a block, ``n`` = 1, 2, 3; PyTorch layouts: conv OIHW, Linear (out, in)):
 
@@ -51,7 +55,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mtgrasp_jax.weights.layout import Tree, WeightsError, flatten_tree, unflatten_tree
+from mtgrasp_jax.weights.layout import (
+    Tree,
+    WeightsError,
+    flatten_tree,
+    key_lists,
+    unflatten_tree,
+    value_problems,
+)
 
 AUTHORS = "ZhangHanbo/Visual-Manipulation-Relationship-Network-Pytorch@a2f7b43"
 
@@ -363,6 +374,51 @@ def _strip_module_prefix(state_dict: Mapping) -> dict:
     return sd
 
 
+# The authors' later code (the pytorch1.0 branch: model/AllinOne.py class All_in_One, built from
+# model/MGN.py, model/FasterRCNN.py, model/Detectors.py, model/basenet/resnet.py) saves the same
+# parts under other module names, and computes another forward pass with them.
+LATER_CODE = "the authors' later code (their pytorch1.0 branch)"
+_LATER_PREFIXES = ("FeatExt.", "RCNN_rpn.", "RCNN_cls_score.", "RCNN_bbox_pred.",
+                   "FCGN_classifier.")
+_PAPER_PREFIXES = ("VMRN_base.", "VMRN_obj_top.", "VMRN_obj_rpn.", "VMRN_obj_cls_score.",
+                   "MGN_classifier.")
+
+
+def later_format_problem(state_dict: Mapping, source: str = "the checkpoint") -> str | None:
+    """One line when ``state_dict`` is a checkpoint of the authors' later code (keys under
+    ``FeatExt.`` / ``RCNN_rpn.`` / ``RCNN_cls_score.`` / ``RCNN_bbox_pred.`` /
+    ``FCGN_classifier.`` and none of the paper-era names), saying which code it comes from
+    and what differs from the paper-era format that this module reads; None otherwise.
+
+    The paper-era format is that of a2f7b43 and of the ``pytorch0.4.0_oldversion`` branch
+    (the same module names; the latter's PyTorch 0.4.0 files have no ``num_batches_tracked``).
+    The later format: ``FeatExt.conv1`` / ``bn1`` / ``layer1``-``layer3`` for ``VMRN_base.*``
+    and ``FeatExt.layer4`` (the object head's conv5) for ``VMRN_obj_top.0.*``; ``RCNN_rpn``,
+    ``RCNN_cls_score``, ``RCNN_bbox_pred``, ``FCGN_classifier`` for ``VMRN_obj_rpn``,
+    ``VMRN_obj_cls_score``, ``VMRN_obj_bbox_pred``, ``MGN_classifier``;
+    ``VMRN_rel_top_*.<block>`` (a copy of layer4) for ``VMRN_rel_top_*.0.<block>``; an unused
+    ``FeatExt.fc`` (ImageNet classifier). Its forward pass differs too: conv5 at stride 1
+    (7 x 7 RoI features stay 7 x 7), maskrcnn-benchmark's RoIAlign 7 x 7 averaged 2 x 2 to 6 x 6
+    (so 6 x 6 x 4 = 144 grasp anchors per RoI, not 196), both directions of each object pair
+    averaged, 600-pixel input."""
+    keys = [str(k) for k in _strip_module_prefix(state_dict)]
+    if any(k.startswith(_PAPER_PREFIXES) for k in keys):
+        return None
+    later = [k for k in keys if k.startswith(_LATER_PREFIXES)]
+    if not later:
+        return None
+    return (f"{source} is a checkpoint of {LATER_CODE}, not of the paper-era code that "
+            "import-authors reads (a2f7b43 and the pytorch0.4.0_oldversion branch): its keys "
+            "are FeatExt.conv1/bn1/layer1-layer4 where the paper-era files have VMRN_base.* and "
+            "VMRN_obj_top.0.*, RCNN_rpn, RCNN_cls_score, RCNN_bbox_pred and FCGN_classifier "
+            "for VMRN_obj_rpn, VMRN_obj_cls_score, VMRN_obj_bbox_pred and MGN_classifier, "
+            "VMRN_rel_top_*.<block> with one Sequential level fewer, and an unused FeatExt.fc; "
+            "and its network computes another forward pass (conv5 at stride 1, maskrcnn "
+            "RoIAlign 7x7 averaged to 6x6 so 144 grasp anchors per RoI, both relation "
+            "directions averaged, 600-pixel input): no config of the project computes it (its "
+            "RoI pooling has no maskrcnn 7x7 averaged to 6x6 mode)")
+
+
 CLASS_KEY = "VMRN_obj_cls_score.weight"
 # The keys whose shapes follow the number of classes.
 CLASS_KEYS = (CLASS_KEY, "VMRN_obj_cls_score.bias", "VMRN_obj_bbox_pred.weight",
@@ -375,11 +431,16 @@ def convert_authors_state_dict(state_dict: Mapping, rules: list[Rule], *,
     """The authors' state dict -> ``{'params': tree, 'frozen': tree}`` (float32 NumPy) for the
     network of ``rules`` (:func:`authors_rules`).
 
-    Raises one WeightsError that says first whether the number of classes (the rows of
-    ``VMRN_obj_cls_score.weight``) differs from the network's (``classes`` names the config's
-    class list in the message; the object head's keys are then not listed again), then names
-    every missing, unexpected and mis-shaped key, and every key with non-finite values.
+    Raises one WeightsError, one line, that says first whether the number of classes (the
+    rows of ``VMRN_obj_cls_score.weight``) differs from the network's (``classes`` names the
+    config's class list in the message; the object head's keys are then not counted again),
+    then counts the missing, unexpected and mis-shaped keys and names the first three of each
+    (:func:`.layout.key_lists`), and the keys with bad values (:func:`.layout.value_problems`:
+    not floating point, non-finite, negative running variances). A checkpoint of the
+    authors' later code is refused first (:func:`later_format_problem`).
     """
+    if (later := later_format_problem(state_dict, source)) is not None:
+        raise WeightsError(later)
     sd = _strip_module_prefix(state_dict)
     expected = expected_authors_keys(rules)
     optional = {k for r in rules for k in r.optional}
@@ -388,7 +449,7 @@ def convert_authors_state_dict(state_dict: Mapping, rules: list[Rule], *,
     classes_differ = want is not None and have is not None and len(have) == 2 and \
         have[0] != want[0]
 
-    missing, shapes, bad = [], [], []
+    missing, shapes, present = [], [], []
     arrays: dict[str, np.ndarray] = {}
     for key, shape in expected.items():
         if key not in sd:
@@ -399,13 +460,10 @@ def convert_authors_state_dict(state_dict: Mapping, rules: list[Rule], *,
             if not (classes_differ and key in CLASS_KEYS):  # said once, below
                 shapes.append(f"{key}: expected {shape}, found {tuple(arr.shape)}")
             continue
-        if arr.dtype.kind not in "fiu":
-            bad.append(f"{key} (dtype {arr.dtype})")
-            continue
-        arr = arr.astype(np.float32)
-        if not np.all(np.isfinite(arr)):
-            bad.append(f"{key} (non-finite values)")
-        arrays[key] = arr
+        present.append((key, arr))
+        if arr.dtype.kind == "f":
+            arrays[key] = arr.astype(np.float32)
+    values = value_problems(present)
     unexpected = sorted(str(k) for k in sd if k not in expected and k not in optional)
     lines = []
     if classes_differ:
@@ -413,20 +471,19 @@ def convert_authors_state_dict(state_dict: Mapping, rules: list[Rule], *,
             f"{source} has {have[0]} classes ({CLASS_KEY} has {have[0]} rows, background "
             f"included); {classes} class list has {want[0]}: give a config whose data.classes "
             f"has {have[0]} (--config FILE)")
-    if missing or unexpected or shapes or bad:
+    if missing or unexpected or shapes:
         counts = [f"{len(v)} {t}" for v, t in ((missing, "missing"), (unexpected, "unexpected"),
-                                              (shapes, "mis-shaped"), (bad, "unreadable"))
-                  if v]
+                                              (shapes, "mis-shaped")) if v]
         lines.append(("also, it" if lines else source)
                      + " does not fit the config's network (the authors' all_in_one state "
-                     f"dict, {len(expected)} keys): " + ", ".join(counts) + " key(s)")
-        for title, items in (("missing", missing), ("unexpected", unexpected),
-                             ("wrong shape", shapes), ("unreadable", bad)):
-            if items:
-                lines.append(f"{title}:")
-                lines.extend(f"  {s}" for s in items)
+                     f"dict, {len(expected)} keys): " + ", ".join(counts) + " key(s); "
+                     + key_lists(("missing", missing), ("unexpected", unexpected),
+                                 ("wrong shape", shapes))
+                     + "".join(f"; {v}" for v in values))
+    elif values:
+        lines.append(("also, it: " if lines else f"{source}: ") + "; ".join(values))
     if lines:
-        raise WeightsError("\n".join(lines))
+        raise WeightsError("; ".join(lines))
 
     flat: dict[Leaf, np.ndarray] = {}
     for r in rules:

@@ -23,6 +23,7 @@ from mtgrasp_jax.weights.authors import (
     authors_rules,
     convert_authors_state_dict,
     expected_authors_keys,
+    later_format_problem,
 )
 from mtgrasp_jax.weights.convert import read_state_dict
 from mtgrasp_jax.weights.layout import WeightsError, flatten_tree
@@ -140,10 +141,11 @@ def network_rules(config):
 def _read(src: str) -> dict[str, np.ndarray]:
     try:
         return read_state_dict(src)
-    except (OSError, ValueError, zipfile.BadZipFile) as e:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
         if isinstance(e, WeightsError):
             raise
-        raise WeightsError(f"{src}: cannot read it ({type(e).__name__}: {e})") from e
+        raise WeightsError(f"{src}: cannot read it ({type(e).__name__}: "
+                           f"{(str(e).strip().splitlines() or [''])[0]})") from e
 
 
 def build_state(config, abstract, converted):
@@ -174,23 +176,76 @@ def build_state(config, abstract, converted):
                       frozen=trees["frozen"], opt_state=opt_state, rng=rng)
 
 
+# What an import leaves in its workdir (and nothing else): --force replaces only such a folder.
+IMPORT_ENTRIES = {"config.json", "checkpoints", "imported.json"}
+
+
+def not_an_earlier_import(folder: Path) -> str | None:
+    """Why ``folder`` is not a workdir that :func:`import_authors` wrote and nothing changed
+    since (a phrase), or None when it is one: ``imported.json`` of this format, no entries
+    but :data:`IMPORT_ENTRIES`, no checkpoint but step 0 (a training run resumed there adds
+    others)."""
+    import json
+
+    from mtgrasp_jax.atomic import foreign_entries
+
+    try:
+        info = json.loads((folder / "imported.json").read_text())
+    except (OSError, ValueError):
+        return "no imported.json"
+    if not isinstance(info, dict) or info.get("format") != IMPORT_FORMAT:
+        return "its imported.json is not this importer's"
+    if (why := foreign_entries(folder, lambda name: name in IMPORT_ENTRIES)) is not None:
+        return why
+    ckpts = folder / "checkpoints"
+    if ckpts.is_dir() and (why := foreign_entries(ckpts, lambda name: name == "0")) is not None:
+        return f"checkpoints/ {why}"
+    return None
+
+
+def earlier_import(folder: Path) -> bool:
+    """Whether ``folder`` is an earlier import, unchanged (:func:`not_an_earlier_import`)."""
+    return Path(folder).is_dir() and not_an_earlier_import(Path(folder)) is None
+
+
+def out_problem(out: str | os.PathLike, force: bool = False) -> str | None:
+    """Why ``out`` cannot become the imported workdir (one line), or None: the rule of every
+    command that writes a folder (``atomic.output_folder_problem``: a new or empty folder, or
+    one this command made before; never a file, a training workdir, a dataset root or a folder
+    of other content), and an earlier import (:func:`not_an_earlier_import`) is replaced only
+    with ``force``."""
+    from mtgrasp_jax.atomic import output_folder_problem
+
+    if (problem := output_folder_problem(out, not_an_earlier_import, "import")):
+        return problem
+    p = Path(out)
+    if p.is_dir() and any(p.iterdir()) and not force:
+        return (f"--out {out}: holds an earlier import (exists and is not an empty folder); "
+                "pass --force to replace it")
+    return None
+
+
 def import_authors(src: str | os.PathLike, out: str | os.PathLike, config=None, *,
                    config_name: str = DEFAULT_CONFIG, force: bool = False) -> dict:
     """Convert the authors' all_in_one checkpoint ``src`` (``.pth``: ``checkpoint['model']``,
     needs torch; or an ``.npz`` of the same keys) into the workdir ``out`` for ``config``
-    (default ``configs/vmrd.py``'s). ``out`` must not exist, or be an empty folder, unless
-    ``force`` (then it is replaced whole). Returns a summary dict (also ``out/imported.json``).
+    (default ``configs/vmrd.py``'s). ``out`` must not exist, or be an empty folder, or, with
+    ``force``, an earlier import, which is then replaced whole (:func:`out_problem`). Returns
+    a summary dict (also ``out/imported.json``).
 
-    Raises WeightsError (the message names every problem) and leaves ``out`` untouched.
+    Raises WeightsError (the message names every problem) and leaves ``out`` untouched; a
+    checkpoint of the authors' later code (their pytorch1.0 branch) is refused in one line
+    (``authors.later_format_problem``) before the network is built.
     """
-    from mtgrasp_jax.atomic import atomic_path, write_json_atomic
+    from mtgrasp_jax.atomic import atomic_output_folder, write_json_atomic
     from mtgrasp_jax.labels import class_list_by_name
     from mtgrasp_jax.training.checkpoint import Checkpointer, save_config
 
     src, out = os.fspath(src), Path(out)
-    if out.exists() and not force and (not out.is_dir() or any(out.iterdir())):
-        raise WeightsError(f"{out} exists and is not an empty folder; pass --force to replace "
-                           "it")
+    if (problem := out_problem(out, force)) is not None:
+        raise WeightsError(problem)
+    if os.path.isdir(src):
+        raise WeightsError(f"{src}: is a folder, not a checkpoint file")
     if not os.path.isfile(src):
         raise WeightsError(f"no such checkpoint file: {src}")
     if config is None:
@@ -199,6 +254,8 @@ def import_authors(src: str | os.PathLike, out: str | os.PathLike, config=None, 
     config.model.backbone_weights = ""  # every weight comes from the checkpoint
     notes = check_config(config)
     state_dict = _read(src)
+    if (later := later_format_problem(state_dict, src)) is not None:
+        raise WeightsError(later)
     _, abstract, rules = network_rules(config)
     classes = config.data.classes
     converted = convert_authors_state_dict(
@@ -219,7 +276,7 @@ def import_authors(src: str | os.PathLike, out: str | os.PathLike, config=None, 
         "step": 0,
         "notes": notes,
     }
-    with atomic_path(out, directory=True) as tmp:
+    with atomic_output_folder(out, lambda: out_problem(out, force=True)) as tmp:
         os.chmod(tmp, 0o755)  # mkdtemp's 0700 -> a workdir's usual mode
         save_config(config, tmp)
         ckpt = Checkpointer(tmp, keep=config.train.keep_checkpoints)

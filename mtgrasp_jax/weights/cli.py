@@ -7,10 +7,11 @@ CLI::
     python -m mtgrasp_jax.weights info backbone.npz
     python -m mtgrasp_jax.weights import-authors CKPT.pth --out WORKDIR [--config FILE] [--force]
 
-Exit status 0; ``convert`` / ``info``: 1 with every problem on stderr, a first line naming the
-file, then, for a state dict that does not fit the arch, the keys (``--out`` is checked before
-the source is read); ``import-authors``: 2 with every problem on stderr (one message, no
-traceback); 2 for bad arguments (argparse's usage line).
+Exit status 0; ``convert`` / ``info``: 1 with one line on stderr naming the file (for a state
+dict that does not fit the arch: the counts of missing, unexpected and mis-shaped keys and the
+first of each; ``--out`` is checked before the source is read); ``import-authors``: 2 with one
+line on stderr (no traceback), its arguments checked before the checkpoint is read; 2 for bad
+arguments (argparse's usage line).
 """
 
 from __future__ import annotations
@@ -42,14 +43,25 @@ def _count(converted: Mapping[str, Tree]) -> str:
 
 
 def out_file_problem(out) -> str | None:
-    """Why ``--out`` cannot take the converted ``.npz`` (one line), or None."""
-    p = Path(out)
+    """Why ``--out`` cannot take an output file (one line), or None: an empty path, a folder,
+    a path below a file, or a folder in which nothing can be created (the folders above it that
+    do not exist yet are created)."""
+    from mtgrasp_jax.atomic import cannot_create_in
+
+    text = os.fspath(out)
+    if not text:
+        return "--out: an empty path; name the output file"
+    if "\0" in text:
+        return f"--out {text!r}: not a usable path (it holds a NUL character)"
+    p = Path(text)
     if p.is_dir():
         return f"--out {out}: is a folder, not a file"
     for parent in p.absolute().parents:
         if parent.exists():
             if not parent.is_dir():
                 return f"--out {out}: {parent} is a file, not a folder"
+            if (why := cannot_create_in(parent)) is not None:
+                return f"--out {out}: cannot create a file in {parent} ({why})"
             break
     return None
 
@@ -88,7 +100,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     a.add_argument("--config", default=None,
                    help="a config .py (get_config()) or a saved config.json (default: "
                    "configs/vmrd.py's, defaults.paper_config())")
-    a.add_argument("--force", action="store_true", help="replace an existing --out")
+    a.add_argument("--force", action="store_true",
+                   help="replace --out when it holds an earlier import (nothing else)")
     args = ap.parse_args(argv)
     if args.cmd == "import-authors":
         return _import_authors(args)
@@ -96,13 +109,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     problem = f"{src}: is a folder, not a weights file" if Path(src).is_dir() else None
     if problem is None and args.cmd == "convert":
         problem = out_file_problem(args.out)
+        if problem is None and os.path.abspath(args.out) == os.path.abspath(src):
+            problem = f"--out {args.out}: is the source file; name another output"
     if problem is not None:
         print(f"error: {problem}", file=sys.stderr)
         return 1
     try:
         if args.cmd == "convert":
             sd = read_state_dict(args.src)
-            conv = convert_state_dict(sd, args.arch, args.style)
+            conv = convert_state_dict(sd, args.arch, args.style, source=args.src)
             out = save_weights(conv, args.out, arch=args.arch, style=args.style, source=args.src)
             print(f"wrote {out} (arch {args.arch}, style {args.style}; {_count(conv)})")
         else:
@@ -127,6 +142,13 @@ def _import_authors(args) -> int:
                            force=args.force)
     except WeightsError as e:
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:   # writing the workdir: --out changed meanwhile, a full disk
+        from mtgrasp_jax.atomic import OutputFolderChanged
+
+        text = str(e) if isinstance(e, OutputFolderChanged) else \
+            f"--out {args.out}: cannot write it ({e.strerror or type(e).__name__})"
+        print(f"error: {text}", file=sys.stderr)
         return 2
     for note in s["notes"]:
         print(f"note: {note}", file=sys.stderr)

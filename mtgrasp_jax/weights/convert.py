@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import os
 import re
+import zipfile
+import zlib
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -35,8 +37,10 @@ from mtgrasp_jax.weights.layout import (
     Tree,
     WeightsError,
     flatten_tree,
+    key_lists,
     model_shapes,
     unflatten_tree,
+    value_problems,
 )
 
 _BN_TORCH = {"scale": "weight", "bias": "bias", "mean": "running_mean", "var": "running_var"}
@@ -98,13 +102,15 @@ def _guess_arch(keys: Sequence[str]) -> str:
     return f"the file has {len(n3)} {kind} blocks in layer3" + (f" (looks like {g})" if g else "")
 
 
-def convert_state_dict(state_dict: Mapping[str, Any], arch: str, style: str) -> dict[str, Tree]:
+def convert_state_dict(state_dict: Mapping[str, Any], arch: str, style: str, *,
+                       source: str = "the state dict") -> dict[str, Tree]:
     """torchvision-named ResNet state dict -> Flax variables of the backbone and conv5 head.
 
     Args:
       state_dict: key -> array-like (numpy arrays; anything ``np.asarray`` accepts).
       arch: 'resnet101' | 'resnet50' | 'resnet18'.
       style: 'caffe' | 'torchvision' (not visible in the weights; must match the config).
+      source: what the messages call the state dict (the file's path).
 
     Returns:
       ``{'backbone': {'params': ..., 'frozen': ...}, 'conv5': {'params': ..., 'frozen': ...}}``,
@@ -112,7 +118,10 @@ def convert_state_dict(state_dict: Mapping[str, Any], arch: str, style: str) -> 
       ``ResNetConv5Head(...).init(...)``.
 
     Raises:
-      WeightsError listing every missing, unexpected and mis-shaped key (and non-finite values).
+      WeightsError, one line naming ``source``: the counts of missing, unexpected and
+      mis-shaped keys with the first three of each (:func:`.layout.key_lists`) and a guess of
+      the file's arch, and the keys with bad values (arrays that are not floating point,
+      non-finite values, negative BatchNorm running variances: :func:`.layout.value_problems`).
     """
     from mtgrasp_jax.model.resnet import BN_EPS, STYLES
 
@@ -122,7 +131,7 @@ def convert_state_dict(state_dict: Mapping[str, Any], arch: str, style: str) -> 
     sd = _strip_prefix(state_dict)
     affine_only = not any(k.endswith((".running_mean", ".running_var")) for k in sd)
 
-    missing, shapes, bad_values = [], [], []
+    missing, shapes, present = [], [], []
     flat: dict[str, dict[tuple[str, ...], np.ndarray]] = {p: {} for p in PARTS}
     for key, (part, coll, path, shape) in expected.items():
         if key not in sd:
@@ -136,45 +145,97 @@ def convert_state_dict(state_dict: Mapping[str, Any], arch: str, style: str) -> 
         if tuple(arr.shape) != shape:
             shapes.append(f"{key}: expected {shape}, found {tuple(arr.shape)}")
             continue
+        present.append((key, arr))
+        if arr.dtype.kind != "f":
+            continue   # named by value_problems below
         arr = arr.astype(np.float32)
-        if not np.all(np.isfinite(arr)):
-            bad_values.append(key)
         if coll == "params":
             arr = np.transpose(arr, (2, 3, 1, 0))  # OIHW -> HWIO
         flat[part][(coll,) + path] = np.ascontiguousarray(arr)
     unexpected = sorted(k for k in sd if k not in expected and not _is_ignored(k))
+    order = {k: i for i, k in enumerate(sd)}   # name the keys in the file's order
+    values = value_problems(sorted(present, key=lambda kv: order[kv[0]]))
 
-    if missing or shapes or unexpected or bad_values:
-        lines = [
-            f"state dict does not fit arch={arch}: {len(missing)} missing, "
+    if missing or shapes or unexpected:
+        raise WeightsError(
+            f"{source} does not fit arch={arch}: {len(missing)} missing, "
             f"{len(unexpected)} unexpected, {len(shapes)} mis-shaped keys"
-            + (f", {len(bad_values)} with non-finite values" if bad_values else "")
-            + f"; {_guess_arch(list(sd))}"
-        ]
-        for title, items in (
-            ("missing", missing),
-            ("unexpected", unexpected),
-            ("wrong shape", shapes),
-            ("non-finite values", bad_values),
-        ):
-            if items:
-                lines.append(f"{title}:")
-                lines.extend(f"  {s}" for s in items)
-        raise WeightsError("\n".join(lines))
+            + "".join(f"; {v}" for v in values) + f"; {_guess_arch(list(sd))}; "
+            + key_lists(("missing", missing), ("unexpected", unexpected),
+                        ("wrong shape", shapes)))
+    if values:
+        raise WeightsError(f"{source}: " + "; ".join(values))
     return {p: unflatten_tree(flat[p]) for p in PARTS}
 
 
+_ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")   # a zip archive (np.savez), an empty one
+_NPY_MAGIC = b"\x93NUMPY"
+
+
+def file_kind(path: str | os.PathLike) -> str:
+    """What a file that NumPy cannot read as expected is, from its first bytes (a phrase:
+    'an empty file (0 bytes)', 'a text file (it begins "1 2 3")', 'a zip archive (an .npz?)',
+    'a pickle', 'a .npy array', or 'not a NumPy file (its first bytes are ...)')."""
+    with open(path, "rb") as f:
+        head = f.read(64)
+    if not head:
+        return "an empty file (0 bytes)"
+    if head.startswith(_NPY_MAGIC):
+        return "a .npy array"
+    if head.startswith(_ZIP_MAGIC):
+        return "a zip archive (an .npz?)"
+    if head[:1] == b"\x80":
+        return "a pickle"
+    try:
+        text = head.decode("utf-8")
+    except UnicodeDecodeError:
+        text = None
+    if text is not None and all(c.isprintable() or c in "\t\r\n" for c in text):
+        first = text.strip().splitlines()[0][:30] if text.strip() else ""
+        return f"a text file (it begins {first!r})"
+    return f"not a NumPy file (its first bytes are {head[:8]!r})"
+
+
+def _read_npz(path: str) -> dict[str, np.ndarray]:
+    """The arrays of an ``.npz`` state dict; WeightsError (one line) for anything else."""
+    kind = file_kind(path)
+    if kind != "a zip archive (an .npz?)":
+        raise WeightsError(f"{path}: {kind}, not an .npz state dict (np.savez of the tensors)")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            out = {k: z[k] for k in z.files}
+    except ValueError as e:
+        if "pickle" in str(e):
+            raise WeightsError(f"{path}: holds object (pickled) arrays, not numeric ones; save "
+                               "the tensors as arrays (v.numpy())") from None
+        raise WeightsError(f"{path}: not a readable .npz ({_first_line(e)})") from None
+    except (OSError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
+        raise WeightsError(f"{path}: not a readable .npz ({_first_line(e)})") from None
+    if not out:
+        raise WeightsError(f"{path}: an .npz without any array (an empty state dict)")
+    return out
+
+
+def _first_line(e: BaseException) -> str:
+    return (str(e).strip().splitlines() or [type(e).__name__])[0]
+
 
 def read_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """Read a ``.npz`` (torch key names) or a PyTorch ``.pth``/``.pt``/``.bin`` state dict."""
+    """Read a ``.npz`` (torch key names) or a PyTorch ``.pth``/``.pt``/``.bin`` state dict.
+
+    WeightsError (one line naming the file) for a missing, empty, unreadable or empty-of-arrays
+    file."""
     path = os.fspath(path)
+    if os.path.isdir(path):
+        raise WeightsError(f"{path}: is a folder, not a weights file")
     if not os.path.isfile(path):
         raise WeightsError(f"no such file: {path}")
     if path.endswith(".npz"):
-        with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
+        return _read_npz(path)
     if not path.endswith((".pth", ".pt", ".bin", ".pkl")):
         raise WeightsError(f"{path}: expected a .pth/.pt (PyTorch) or .npz state dict")
+    if os.path.getsize(path) == 0:
+        raise WeightsError(f"{path}: an empty file (0 bytes), not a PyTorch state dict")
     try:
         import torch
     except ImportError as e:
@@ -186,17 +247,30 @@ def read_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # report any unpickling failure clearly
-        raise WeightsError(f"{path}: torch.load failed ({e}); expected a plain state dict") from e
+        raise WeightsError(f"{path}: torch.load failed ({_first_line(e)}); expected a plain "
+                           "state dict") from None
     for k in ("state_dict", "model", "model_state_dict"):
         if isinstance(obj, Mapping) and isinstance(obj.get(k), Mapping):
             obj = obj[k]
             break
     if not isinstance(obj, Mapping):
         raise WeightsError(f"{path}: expected a state dict (mapping), found {type(obj).__name__}")
+    if not obj:
+        raise WeightsError(f"{path}: an empty state dict (no tensors)")
     out = {}
     for k, v in obj.items():
         if hasattr(v, "detach"):
             v = v.detach().cpu()
             v = v.float().numpy() if v.is_floating_point() else v.numpy()
-        out[str(k)] = np.asarray(v)
+        out[str(k)] = v if isinstance(v, np.ndarray) else _as_array(v)
     return out
+
+
+def _as_array(v) -> np.ndarray:
+    """A state dict's non-tensor entry as an array (0-d object for what NumPy cannot take)."""
+    try:
+        return np.asarray(v)
+    except ValueError:
+        out = np.empty((), dtype=object)
+        out[()] = v
+        return out

@@ -7,8 +7,10 @@ weights to a network (:mod:`.apply`). The shapes come from the models themselves
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from typing import Any
+
+import numpy as np
 
 ARCHS = {"resnet101": 101, "resnet50": 50, "resnet18": 18}
 PARTS = ("backbone", "conv5")
@@ -19,6 +21,49 @@ Tree = dict[str, Any]
 
 class WeightsError(ValueError):
     """A weights file does not fit the model (the message lists every problem)."""
+
+
+def few(names: list[str], n: int = 3) -> str:
+    """The first ``n`` names, then how many more: ``'a, b, c and 5 more'``."""
+    head = ", ".join(names[:n])
+    return head + (f" and {len(names) - n} more" if len(names) > n else "")
+
+
+def key_lists(*groups: tuple[str, list[str]]) -> str:
+    """``'missing: a, b, c and 5 more; unexpected: d'`` for the non-empty ``(title, keys)``
+    groups (:func:`few` of each): the keys of a one-line message."""
+    return "; ".join(f"{title}: {few(items)}" for title, items in groups if items)
+
+
+def value_problems(arrays: Iterable[tuple[str, Any]]) -> list[str]:
+    """One line per kind of bad value among ``(key, array)`` pairs, in key order: arrays that
+    are not floating point (integers, booleans, strings, objects: a weights file holds floats;
+    an integer one is refused rather than cast), non-finite values, and negative values in a
+    BatchNorm ``running_var`` (a variance; ``sqrt(var + eps)`` of a negative one is NaN).
+    Each line counts the keys and names the first few; empty when every array is fine."""
+    dtypes: dict[str, list[str]] = {}
+    nonfinite, negative = [], []
+    for key, value in arrays:
+        arr = np.asarray(value)
+        if arr.dtype.kind != "f":
+            dtypes.setdefault(str(arr.dtype), []).append(key)
+            continue
+        if not np.all(np.isfinite(arr)):
+            nonfinite.append(key)
+        elif key.endswith("running_var") and arr.size and float(arr.min()) < 0:
+            negative.append(key)
+    lines = []
+    if dtypes:
+        n = sum(len(v) for v in dtypes.values())
+        kinds = ", ".join(f"{d}: {few(keys)}" for d, keys in sorted(dtypes.items()))
+        lines.append(f"{n} key(s) hold values that are not floating point ({kinds}); weights "
+                     "are floats and are not cast from other types")
+    if nonfinite:
+        lines.append(f"{len(nonfinite)} key(s) hold non-finite values ({few(nonfinite)})")
+    if negative:
+        lines.append(f"{len(negative)} BatchNorm running_var key(s) hold negative variances "
+                     f"({few(negative)})")
+    return lines
 
 
 def arch_depth(arch: str) -> int:

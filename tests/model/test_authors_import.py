@@ -540,7 +540,7 @@ def test_cli_bad_checkpoints_give_one_error(tiny, tmp_path, capsys, case):
     wd = tmp_path / "out"
     rc, out, err = run_cli(capsys, ckpt, "--out", wd, "--config", conf)
     assert rc == 2 and out == ""
-    assert err.startswith("error: ") and err.count("error:") == 1 and "Traceback" not in err
+    assert err.startswith("error: ") and err.count("\n") == 1 and "Traceback" not in err
     for needle in needles:
         assert needle in err, err
     assert not wd.exists() and sorted(os.listdir(tmp_path)) == ["authors.npz",
@@ -555,6 +555,7 @@ def test_all_problems_are_named_at_once(tiny):
     with pytest.raises(WeightsError) as e:
         A.convert_authors_state_dict(bad, rules, source="x.npz")
     msg = str(e.value)
+    assert "\n" not in msg
     assert msg.splitlines()[0].startswith("x.npz does not fit") and "2 missing, 1 unexpected, " \
         "1 mis-shaped" in msg
     for key in ("VMRN_base.1.running_mean", "VMRN_rel_top_o2.0.0.conv2.weight", "stray.key",

@@ -266,14 +266,15 @@ def test_resnet101_mapping_only():
 def test_missing_key_is_named(sd18):
     sd = dict(sd18)
     del sd["layer2.1.bn2.running_var"]
-    with pytest.raises(W.WeightsError, match=r"missing:\n  layer2\.1\.bn2\.running_var"):
+    with pytest.raises(W.WeightsError, match=r"; missing: layer2\.1\.bn2\.running_var "
+                                             r"\(expected shape \(128,\)\)$"):
         W.convert_state_dict(sd, "resnet18", "torchvision")
 
 
 def test_unexpected_key_is_named(sd18):
     sd = dict(sd18)
     sd["layer2.2.conv1.weight"] = np.zeros((128, 128, 3, 3), np.float32)
-    with pytest.raises(W.WeightsError, match=r"unexpected:\n  layer2\.2\.conv1\.weight"):
+    with pytest.raises(W.WeightsError, match=r"; unexpected: layer2\.2\.conv1\.weight$"):
         W.convert_state_dict(sd, "resnet18", "torchvision")
 
 
@@ -295,9 +296,11 @@ def test_all_problems_in_one_error_and_arch_hint(sd18):
     with pytest.raises(W.WeightsError) as e:
         W.convert_state_dict(sd, "resnet18", "torchvision")
     msg = str(e.value)
-    assert "1 missing, 1 unexpected, 1 mis-shaped" in msg
-    for s in ("conv1.weight", "extra.weight", "bn1.bias: expected (64,), found (65,)"):
-        assert s in msg
+    assert "\n" not in msg
+    assert msg.startswith("the state dict does not fit arch=resnet18: 1 missing, 1 unexpected, "
+                          "1 mis-shaped keys; ")
+    assert msg.endswith("; missing: conv1.weight (expected shape (64, 3, 7, 7)); unexpected: "
+                        "extra.weight; wrong shape: bn1.bias: expected (64,), found (65,)")
     with pytest.raises(W.WeightsError, match="looks like resnet18"):
         W.convert_state_dict(sd18, "resnet50", "torchvision")
 
@@ -306,10 +309,65 @@ def test_non_finite_and_bad_style(sd18):
     sd = dict(sd18)
     sd["layer1.0.conv1.weight"] = sd["layer1.0.conv1.weight"].copy()
     sd["layer1.0.conv1.weight"][0, 0, 0, 0] = np.nan
-    with pytest.raises(W.WeightsError, match=r"non-finite values:\n  layer1\.0\.conv1\.weight"):
-        W.convert_state_dict(sd, "resnet18", "torchvision")
+    with pytest.raises(W.WeightsError) as e:
+        W.convert_state_dict(sd, "resnet18", "torchvision", source="x.npz")
+    assert str(e.value) == "x.npz: 1 key(s) hold non-finite values (layer1.0.conv1.weight)"
     with pytest.raises(W.WeightsError, match="unknown style"):
         W.convert_state_dict(sd18, "resnet18", "pytorch")
+
+
+def test_integer_weights_and_negative_variances_are_refused_in_one_line(sd18):
+    """Integer arrays are not weights (no silent cast); a negative running variance makes the
+    frozen BatchNorm's sqrt(var + eps) NaN. Each is one line naming the file and the keys."""
+    ints = {k: (np.round(v * 100).astype(np.int64) if v.dtype == np.float32 else v)
+            for k, v in sd18.items()}
+    with pytest.raises(W.WeightsError) as e:
+        W.convert_state_dict(ints, "resnet18", "caffe", source="i.npz")
+    n = sum(1 for v in sd18.values() if v.dtype == np.float32) - 2   # fc.* are ignored
+    assert str(e.value) == (f"i.npz: {n} key(s) hold values that are not floating point "
+                            "(int64: conv1.weight, bn1.weight, bn1.bias and "
+                            f"{n - 3} more); weights are floats and are not cast from other "
+                            "types")
+    neg = dict(sd18)
+    neg["layer2.1.bn2.running_var"] = sd18["layer2.1.bn2.running_var"].copy()
+    neg["layer2.1.bn2.running_var"][3] = -0.5
+    with pytest.raises(W.WeightsError) as e:
+        W.convert_state_dict(neg, "resnet18", "caffe", source="n.npz")
+    assert str(e.value) == ("n.npz: 1 BatchNorm running_var key(s) hold negative variances "
+                            "(layer2.1.bn2.running_var)")
+    zero = dict(sd18, **{"bn1.running_var": np.zeros(64, np.float32)})   # var 0 is a variance
+    W.convert_state_dict(zero, "resnet18", "caffe")
+
+
+def test_cli_convert_bad_files_one_line(tmp_path, sd18, capsys):
+    """``convert`` on a 0-byte, an array-less, a text and an integer-valued .npz: one line each
+    naming the file, nothing written."""
+    (tmp_path / "zero.npz").write_bytes(b"")
+    np.savez(tmp_path / "none.npz")
+    (tmp_path / "text.npz").write_text("conv1.weight 1 2 3\n")
+    np.savez(tmp_path / "ints.npz", **{k: v.astype(np.int64) for k, v in sd18.items()})
+    cases = {"zero.npz": "an empty file (0 bytes), not an .npz state dict",
+             "none.npz": "an .npz without any array (an empty state dict)",
+             "text.npz": "a text file (it begins 'conv1.weight 1 2 3'), not an .npz state dict",
+             "ints.npz": "100 key(s) hold values that are not floating point (int64: "
+                         "conv1.weight"}
+    out = tmp_path / "o.npz"
+    for name, message in cases.items():
+        src = tmp_path / name
+        rc = W.main(["convert", str(src), "--arch", "resnet18", "--style", "caffe", "--out",
+                     str(out)])
+        err = capsys.readouterr().err
+        assert rc == 1 and err.startswith(f"error: {src}: {message}"), (name, err)
+        assert err.count("\n") == 1 and not out.exists()
+    good = tmp_path / "good.npz"
+    np.savez(good, **sd18)
+    for target, message in ((good, f"--out {good}: is the source file; name another output"),
+                            ("/proc/w.npz", "--out /proc/w.npz: cannot create a file in /proc "
+                                            "(No such file or directory)")):
+        rc = W.main(["convert", str(good), "--arch", "resnet18", "--style", "caffe", "--out",
+                     str(target)])
+        assert rc == 1 and capsys.readouterr().err == f"error: {message}\n"
+    assert set(np.load(good).files) == set(sd18)
 
 
 def test_affine_only_bn_and_module_prefix(sd18):
