@@ -4,7 +4,9 @@
         --target disc [--depth depth.npy --intrinsics fx,fy,cx,cy] [--out demo.png]
 
 Prints the detections (score > --score), the manipulation relationship tree, what to grasp next
-for the target (and the whole predicted order) and writes an annotated picture: --out PATH, by
+for the target (and the whole predicted order) and writes the picture of the plan
+(``mtgrasp_jax/plan_picture.py``: the detections, the target framed, the object to take now with
+its grasp, the order numbered on the boxes, the tree and the plan in words): --out PATH, by
 default <image stem>_plan.png in the working directory (never beside the image, which may be a
 dataset's JPEGImages/). With --depth
 (an .npy of float metres, or a 16-bit PNG of millimetres, of the RGB image's size) and
@@ -265,9 +267,15 @@ def main(argv=None) -> int:
 
     import cv2
 
-    from mtgrasp_jax.evaluation.model_eval import draw_prediction
     from mtgrasp_jax.inference import Predictor
-    from mtgrasp_jax.runtime import build_relation_tree, grasp_order, next_object, plan_robot_grasp
+    from mtgrasp_jax.plan_picture import chosen_grasp, draw_plan
+    from mtgrasp_jax.runtime import (
+        build_relation_tree,
+        grasp_order,
+        next_object,
+        plan_robot_grasp,
+        resolve_target,
+    )
     from mtgrasp_jax.viz import save_image
 
     try:
@@ -288,14 +296,19 @@ def main(argv=None) -> int:
     tree = build_relation_tree(det.relation_probs, det.scores, det.classes, names)
     print("\nmanipulation relationship tree:")
     print(tree.render())
+    order, target_index, grasp, reason = [], None, None, ""
     if len(det):
         step = next_object(tree, a.target)
         order = grasp_order(tree, a.target)
+        target_index, reason = resolve_target(tree, a.target), step.reason
+        grasp = chosen_grasp(det, step.index)   # the robot grasp's choice too
         print(f"\nnext: [{step.index}] {names[det.classes[step.index]]} -- {step.reason}")
         print("order: " + " -> ".join(f"[{i}] {names[det.classes[i]]}" for i in order))
     out = a.out or default_out(a.image)
+    picture = draw_plan(image, det, tree, order, target_index, grasp, target_name=a.target,
+                        reason=reason)
     try:
-        save_image(out, draw_prediction(image, pred, names, a.score))
+        save_image(out, picture)
     except (OSError, cv2.error) as e:
         return fail(f"--out {out}: could not write the picture ({e})")
     print(f"\nwrote {out}")

@@ -13,8 +13,10 @@ Several processes (docs/distributed.md): every host runs the same command with
 batch, split over all devices of all processes.
 
 Exit status: 0 when training ends; 2 for a bad argument or bad input (one line on stderr naming
-the file, the field or the flag), checked before the slow work where it can be; 3 when the loss
-becomes non-finite.
+the file, the field or the flag), checked before the slow work where it can be: the config's
+values (``training/config_check.py``) and a synthetic ``data.root`` that does not exist outside
+``cache/`` are refused before the data is read or anything is written; 3 when the loss becomes
+non-finite.
 """
 
 import difflib
@@ -159,9 +161,21 @@ def parse_flags(argv):
             raise UsageError(f"unexpected argument {rest[1]!r} (train.py takes --config=FILE, "
                              "--config.FIELD=VALUE, --workdir=DIR and the --distributed "
                              "flags)")
+        if (problem := config_values_problem(_CONFIG.value)) is not None:
+            raise UsageError(problem)
     except UsageError as e:
         fail(str(e))
     return rest
+
+
+def config_values_problem(config) -> str | None:
+    """The first config value that cannot train (``training/config_check.py``), or a
+    ``data.root`` the built-in scenes would be generated into by mistake
+    (``data/sources.synthetic_root_problem``), or None. Nothing is read or written."""
+    from mtgrasp_jax.data.sources import synthetic_root_problem
+    from mtgrasp_jax.training.config_check import config_problem
+
+    return config_problem(config) or synthetic_root_problem(config)
 
 
 def check_workdir(workdir: str) -> None:

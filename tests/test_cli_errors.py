@@ -91,8 +91,8 @@ def test_bad_input_has_no_traceback(command, tmp_path):
 
 def test_vmrd_check_of_a_missing_root(tmp_path):
     status, out, err = run("vmrd", "check", tmp_path / "none", cwd=tmp_path)
-    assert status == 1 and "Traceback" not in err
-    assert f"{tmp_path / 'none' / 'ImageSets' / 'Main'}: missing split files" in out
+    assert status == 2 and out == ""
+    assert one_error_line(err) == f"error: {tmp_path / 'none'}: no such dataset folder"
 
 
 # -- train.py -----------------------------------------------------------------------------------

@@ -14,7 +14,24 @@ import pytest
 import demo
 
 
-def test_demo_prints_plan_and_writes_picture(tiny, tiny_workdir, tmp_path, capsys):
+def test_demo_prints_plan_and_writes_picture(tiny, tiny_workdir, tmp_path, capsys, monkeypatch):
+    """The picture is the plan's (plan_picture.draw_plan of the printed order, with the grasp
+    of the object the robot grasp takes), not the evaluation picture of the detections."""
+    import re
+
+    from mtgrasp_jax import plan_picture
+    from mtgrasp_jax.evaluation.model_eval import draw_prediction
+
+    drawn = []
+
+    def recording(image, det, tree, order, target_index=None, grasp=None, **kw):
+        picture = real(image, det, tree, order, target_index, grasp, **kw)
+        drawn.append(dict(image=image, det=det, order=order, target_index=target_index,
+                          grasp=grasp, picture=picture))
+        return picture
+
+    real = plan_picture.draw_plan
+    monkeypatch.setattr(plan_picture, "draw_plan", recording)
     image = sorted((Path(tiny.data.root) / "JPEGImages").glob("*.jpg"))
     out = tmp_path / "plan.png"
     depth = np.full((96, 96), 0.8)
@@ -28,7 +45,16 @@ def test_demo_prints_plan_and_writes_picture(tiny, tiny_workdir, tmp_path, capsy
     assert "manipulation relationship tree" in printed
     assert "next: [" in printed and "order: " in printed
     assert "robot grasp (camera frame)" in printed
-    assert out.exists() and out.stat().st_size > 0
+    (call,) = drawn
+    written = cv2.imread(str(out))[:, :, ::-1]
+    np.testing.assert_array_equal(written, call["picture"])
+    assert call["order"] == [int(i) for i in re.findall(r"\[(\d+)\]", printed.split("order: ")[1]
+                                                        .splitlines()[0])]
+    det = call["det"]
+    np.testing.assert_array_equal(call["grasp"], plan_picture.chosen_grasp(det, call["order"][0]))
+    assert f"grasp object {call['order'][0]} " in printed    # the robot grasp's object
+    evaluation = draw_prediction(call["image"], det, det.class_names, 0.0)
+    assert written.shape != evaluation.shape or not np.array_equal(written, evaluation)
 
 
 def test_demo_depth_of_another_resolution_with_its_own_intrinsics(tiny, tiny_workdir, tmp_path,

@@ -9,8 +9,9 @@ objects-per-image histogram, the class counts, the relations that only one of th
 lists (the count and the files: the reader derives the other side), then every problem: each
 problem of the reader, and an id that is in two splits (except ``trainval`` with ``train`` or
 ``val``, which VOC's layout makes of them). Exit status 1 when there is a problem, 2 for bad
-arguments. ``show`` draws one image's ground truth; exit status 1, with one line on stderr, when
-it cannot.
+arguments (a ROOT that does not exist or is a file: one line, no tables). ``show`` draws one
+image's ground truth; exit status 1, with one line on stderr, when it cannot (an id that no split
+lists and that has no files: the line names the splits and an id that is listed).
 """
 
 from __future__ import annotations
@@ -143,9 +144,11 @@ def show(root, image_id, out_path, classes=VMRD_CLASSES, split=None, augment_see
     from mtgrasp_jax import viz
 
     reader = VMRDReader(root, classes=classes, strict=True)
-    if split is not None and image_id not in reader.split_ids(split):
+    if split is not None and image_id not in (ids := reader.split_ids(split)):
         raise VMRDFormatError(f"{reader.split_path(split)}: id {image_id!r} not in split "
-                              f"{split!r}")
+                              f"{split!r}{_an_id_there(image_id, ids)}")
+    if split is None and (problem := unlisted_id_problem(reader, image_id)) is not None:
+        raise VMRDFormatError(problem)
     try:
         rec = reader.read_record(image_id)
     except VMRDFormatError as e:
@@ -172,7 +175,47 @@ def show(root, image_id, out_path, classes=VMRD_CLASSES, split=None, augment_see
                            rec.relations)
     graph = viz.draw_relation_graph(rec.relations, rec.classes, classes,
                                     size=(image.shape[0], max(240, image.shape[1] // 2)))
-    viz.save_image(out_path, viz.hstack([scene, graph]))
+    try:
+        viz.save_image(out_path, viz.hstack([scene, graph]))
+    except OSError as e:
+        raise OSError(f"--out {out_path}: could not write the picture "
+                      f"({e.strerror or e})") from None
+
+
+def _an_id_there(image_id: str, ids: list[str]) -> str:
+    """``"; did you mean --id 000001?"`` for the id of ``ids`` of the same number as
+    ``image_id`` (zero-padded otherwise), else ``" (one that is: FIRST)"``; empty when ``ids``
+    is."""
+    if not ids:
+        return ""
+    if image_id.isdigit():
+        same = [i for i in ids if i.isdigit() and int(i) == int(image_id)]
+        if same:
+            return f"; did you mean --id {same[0]}?"
+    return f" (one that is: {ids[0]})"
+
+
+def unlisted_id_problem(reader, image_id: str) -> str | None:
+    """One sentence when ``image_id`` has no files under the root and no split lists it: the
+    splits looked in and one id that is listed (the one of the same number where there is
+    one). None when the id has a file (``show`` draws it, listed or not) or is listed (the
+    reader then names the missing files)."""
+    root = reader.root
+    if any((root / sub / f"{image_id}{ext}").is_file() for sub, ext in
+           (("Annotations", ".xml"), ("JPEGImages", ".jpg"), ("Grasps", ".txt"))):
+        return None
+    splits, listed = reader.splits(), []
+    for split in splits:
+        try:
+            ids = reader.split_ids(split)
+        except VMRDFormatError:
+            continue
+        if image_id in ids:
+            return None
+        listed += [i for i in ids if i not in listed]
+    where = (f"in none of the splits of {root} ({', '.join(splits)})" if splits else
+             f"in no split ({root / 'ImageSets' / 'Main'} has no split files)")
+    return f"id {image_id!r} is {where} and has no files{_an_id_there(image_id, listed)}"
 
 
 def picture_path_problem(path) -> str | None:
@@ -190,6 +233,42 @@ def picture_path_problem(path) -> str | None:
     if p.suffix and not cv2.haveImageWriter(str(p)):
         return f"--out {path}: no image format for {p.suffix!r} (use .png or .jpg)"
     return None
+
+
+def root_problem(root) -> str | None:
+    """Why ``root`` cannot be a dataset folder (empty, does not exist, or is a file), or None."""
+    if not str(root).strip():
+        return "ROOT is empty (give the dataset folder)"
+    p = Path(root)
+    if p.is_dir():
+        return None
+    return f"{root}: is a file, not a dataset folder" if p.exists() else (
+        f"{root}: no such dataset folder")
+
+
+MAX_NAME_BYTES = 250     # an id or a split names files (<id>.xml, <split>.txt); file systems: 255
+
+
+def name_problem(flag: str, name: str, what: str) -> str | None:
+    """Why ``name`` (an image id or a split) cannot name files of a dataset, or None: empty, a
+    path (``/``, ``..``), a control character, or too long for a file name."""
+    bad = (not name.strip() or "/" in name or "\\" in name or name in (".", "..")
+           or any(ord(ch) < 32 for ch in name) or len(name.encode()) > MAX_NAME_BYTES)
+    if bad:
+        return (f"{flag} {name!r}: not {what} (a file name without / or control characters, "
+                f"at most {MAX_NAME_BYTES} bytes)")
+    return None
+
+
+def show_problem(a) -> str | None:
+    """The first problem of ``show``'s arguments (before anything is read or drawn), or None."""
+    return (root_problem(a.root) or name_problem("--id", a.id, "an image id")
+            or (name_problem("--split", a.split, "a split name") if a.split is not None
+                else None)
+            or (f"--augment {a.augment}: a seed is an integer >= 0"
+                if a.augment is not None and a.augment < 0 else None)
+            or ("--out is empty (give the picture file)" if not a.out.strip() else None)
+            or picture_path_problem(a.out))
 
 
 CLASSES_HELP = ("the class list (labels.py): default synthetic where ROOT holds the built-in "
@@ -213,14 +292,16 @@ def main(argv=None) -> int:
     ps.add_argument("--classes", choices=CLASS_LISTS, default=None, help=CLASSES_HELP)
     ps.add_argument("--out", required=True)
     a = p.parse_args(argv)
+    if a.cmd == "check" and (problem := root_problem(a.root)) is not None:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
+    if a.cmd == "show" and (problem := show_problem(a)) is not None:
+        print(f"error: {problem}", file=sys.stderr)
+        return 1
     classes = class_list_by_name(a.classes or default_class_list(a.root))
     if a.cmd == "check":
         return 1 if check(a.root, classes) else 0
     try:
-        problem = (None if Path(a.root).is_dir() else f"{a.root}: no such dataset folder"
-                   ) or picture_path_problem(a.out)
-        if problem is not None:
-            raise ValueError(problem)
         show(a.root, a.id, a.out, classes, a.split, a.augment)
     except (OSError, ValueError) as e:   # VMRDFormatError is a ValueError
         print(f"error: {e}", file=sys.stderr)

@@ -8,7 +8,13 @@ iterator position, so the losses that follow equal those of an uninterrupted run
 Logs: a progress line every ``train.log_every`` steps on stderr (step, losses, steps/s, ETA),
 ``DIR/metrics.jsonl`` (every logged step, all loss terms), and TensorBoard event files under
 ``DIR/tb`` (tensorboardX). A non-finite loss stops training with ``NonFiniteLossError`` naming
-the step and the term; nothing is saved after it, so the last good checkpoint stays intact.
+the step and the term; nothing is saved after it, so the last good checkpoint stays intact (the
+message names it, or says that none was saved yet).
+
+Before anything is read or written the config's values are checked
+(``training/config_check.py``: ``ValueError`` naming the field); a fresh run creates the workdir
+and its ``checkpoints/`` only once the data is read and the model and the data stream are
+built, so a run refused before that leaves nothing behind.
 
 A latest checkpoint that does not restore (a truncated or corrupted file) is reported in one
 line naming the step and why, and the run resumes from the newest one that does
@@ -49,6 +55,7 @@ from mtgrasp_jax.training.checkpoint import (
     quiet_third_party_errors,
     save_config,
 )
+from mtgrasp_jax.training.config_check import check_config
 from mtgrasp_jax.training.optimizer import make_optimizer
 from mtgrasp_jax.training.step import (
     LOSS_TERMS,
@@ -149,10 +156,10 @@ def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
     ``train.max_minutes`` after the first ``train.fit_calibration_steps`` steps; ``config`` is
     updated in place with the fitted step counts.
     """
-    from mtgrasp_jax.data.sources import load_records
+    from mtgrasp_jax.data.sources import configured_root, data_source_name, load_records
 
+    check_config(config)    # before anything is read or written
     workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
     tc = config.train
     mesh = make_mesh()
     if tc.batch_size % len(mesh.devices.reshape(-1)):
@@ -161,20 +168,30 @@ def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
     _check_process_rows(mesh, tc.batch_size)
     records = load_records(config, config.data.train_split)
     _log(f"data: {len(records)} {config.data.train_split} images "
-         f"({config.data.dataset}); devices: {mesh.devices.size} x {jax.devices()[0].platform}")
-    ckpt = Checkpointer(workdir, keep=tc.keep_checkpoints)
+         f"({data_source_name(config)}, {configured_root(config)}); "
+         f"devices: {mesh.devices.size} x {jax.devices()[0].platform}")
+    # A run that stops before training (a network the config cannot build) leaves no
+    # checkpoints/ behind: a fresh run makes the folder once the model and the data are ready.
+    # Process 0 decides whether this is a resume, so that every process opens the checkpoints
+    # at the same point.
+    resume = bool(distributed.from_primary((workdir / "checkpoints").is_dir()))
+    ckpt = Checkpointer(workdir, keep=tc.keep_checkpoints) if resume else None
     try:
-        start = ckpt.latest_step()
+        start = ckpt.latest_step() if ckpt is not None else None
         fit = _BudgetFit.create(config, workdir, resuming=start is not None)
+        model = build_model(config)
+        t0 = _now()
+        state, tx = init_state(config, model)
+        state = place_state(state, mesh)   # the restore reads into the state's sharding
+        it = make_train_iterator(config, records)
+        if ckpt is None:
+            workdir.mkdir(parents=True, exist_ok=True)
+            ckpt = Checkpointer(workdir, keep=tc.keep_checkpoints)
     except BaseException:
-        ckpt.close()
+        if ckpt is not None:
+            ckpt.close()
         raise
 
-    model = build_model(config)
-    t0 = _now()
-    state, tx = init_state(config, model)
-    state = place_state(state, mesh)   # the restore reads into the state's sharding
-    it = make_train_iterator(config, records)
     if start is not None:
         failure, hook = None, sys.unraisablehook
         try:
@@ -230,7 +247,7 @@ def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
             if bad:
                 raise NonFiniteLossError(
                     f"non-finite loss at step {step}: {', '.join(f'{k}={host[k]}' for k in bad)}; "
-                    f"training stopped, the last checkpoint ({ckpt.latest_step()}) is intact")
+                    f"training stopped, {_kept_checkpoint(ckpt, tc)}")
             if fit.pending:
                 fit.record(_now() - t_iter, online, first_call)
                 if fit.ready():
@@ -386,6 +403,15 @@ def _mismatch_message(path, workdir, config, error) -> str:
     return (f"{path}: the checkpoint does not fit this config's network ({detail}); resume it "
             f"with the config it was trained with ({Path(workdir) / 'config.json'}) or use a "
             "new --workdir")
+
+
+def _kept_checkpoint(ckpt, train_cfg) -> str:
+    """What a run stopped now leaves: its last checkpoint, or that none was saved yet."""
+    last = ckpt.latest_step()
+    if last is None:
+        return (f"no checkpoint was saved (the first is at step {train_cfg.checkpoint_every}; "
+                "nothing to resume from)")
+    return f"the last checkpoint (step {last}, {ckpt.directory / str(last)}) is intact"
 
 
 def _lr(config, step: int) -> float:

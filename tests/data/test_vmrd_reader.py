@@ -397,7 +397,8 @@ def test_show_refuses_bad_arguments_in_one_line(vmrd_tree, tmp_path, capsys):
         ([str(vmrd_tree), "--id", "a", "--out", str(tmp_path / "a_file" / "x.png")],
          f"error: --out {tmp_path / 'a_file' / 'x.png'}: {tmp_path / 'a_file'} is not a folder"),
         ([str(vmrd_tree), "--id", "zz", "--out", str(tmp_path / "x.png")],
-         f"error: {vmrd_tree / 'Annotations' / 'zz.xml'}: missing file"),
+         f"error: id 'zz' is in none of the splits of {vmrd_tree} (test, trainval) and has no "
+         "files (one that is: c)\n"),
     ]
     for args, message in cases:
         assert vmrd_check.main(["show", *args]) == 1

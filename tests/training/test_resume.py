@@ -34,13 +34,15 @@ def test_non_finite_loss_stops_with_named_step_and_keeps_checkpoint(tiny, tmp_pa
     real = loop.make_train_iterator
 
     class Poisoned:
+        at = 3           # the poisoned batch
+
         def __init__(self, it):
             self.it, self.n = it, 0
 
         def __next__(self):
             b = next(self.it)
             self.n += 1
-            if self.n == 3:
+            if self.n == self.at:
                 b = dict(b, image=np.full_like(b["image"], np.nan))
             return b
 
@@ -51,7 +53,19 @@ def test_non_finite_loss_stops_with_named_step_and_keeps_checkpoint(tiny, tmp_pa
             self.it.set_state(s)
 
     monkeypatch.setattr(loop, "make_train_iterator", lambda c, r: Poisoned(real(c, r)))
-    with pytest.raises(loop.NonFiniteLossError, match=r"step 3: .*loss=nan"):
+    with pytest.raises(loop.NonFiniteLossError, match=r"step 3: .*loss=nan") as e:
         loop.train(tiny, tmp_path / "w")
     ckpts = sorted(p.name for p in (tmp_path / "w" / "checkpoints").iterdir())
     assert ckpts == ["2"], ckpts
+    assert str(e.value).endswith(f"training stopped, the last checkpoint (step 2, "
+                                 f"{(tmp_path / 'w' / 'checkpoints' / '2').absolute()}) is "
+                                 "intact")
+    # a loss that is non-finite before the first checkpoint: the message says none was saved
+    # (it said "the last checkpoint (None) is intact")
+    Poisoned.at = 1
+    with pytest.raises(loop.NonFiniteLossError) as e:
+        loop.train(tiny, tmp_path / "fresh")
+    assert str(e.value).startswith("non-finite loss at step 1: loss=nan")
+    assert str(e.value).endswith("training stopped, no checkpoint was saved (the first is at "
+                                 "step 2; nothing to resume from)")
+    assert list((tmp_path / "fresh" / "checkpoints").iterdir()) == []
