@@ -416,9 +416,10 @@ class ResNetC4(nn.Module):
 class ResNetConv5Head(nn.Module):
     """ResNet layer4 as the Faster R-CNN C4 RoI head (first block stride ``stride``, default 1).
 
-    Input (R, 7, 7, C4) -> output (R, 7, 7, C5) in ``dtype`` (the caller averages); C5 = 2048
-    for 50/101 (3 bottlenecks), 512 for 18 (2 basic blocks), 128 for 'tiny' (1 basic block).
-    Submodule name 'layer4'; ``frozen=True`` wraps the output in stop_gradient.
+    Input (R, 7, 7, C4) -> output (R, 7, 7, C5) in ``dtype``; C5 = 2048 for 50/101 (3
+    bottlenecks), 512 for 18 (2 basic blocks), 128 for 'tiny' (1 basic block). Submodule name
+    'layer4'; ``frozen=True`` wraps the output in stop_gradient; ``spatial_mean=True`` returns
+    the float32 mean over the 7 x 7 cells instead, (R, C5): the RoI's feature vector.
     """
 
     depth: int | str = 101
@@ -429,6 +430,7 @@ class ResNetConv5Head(nn.Module):
     stride: int = 1
     frozen: bool = False
     norm: str = "frozen_bn"
+    spatial_mean: bool = False
 
     @nn.compact
     def __call__(self, x):
@@ -452,7 +454,44 @@ class ResNetConv5Head(nn.Module):
         )(x)
         if self.frozen:
             x = jax.lax.stop_gradient(x)
+        if self.spatial_mean:
+            return jnp.mean(x.astype(jnp.float32), axis=(1, 2))
         return x
+
+
+class Conv5Spec(NamedTuple):
+    """The conv5 RoI head's settings (:class:`ResNetConv5Head`), from a ``model.backbone``
+    config: the backbone's depth, style and norm, ``conv5_stride``; with custom
+    ``stage_sizes`` also ``base_width`` and ``conv5_blocks``."""
+
+    depth: int | str
+    style: str
+    dtype: Dtype
+    norm: str
+    stride: int
+    num_blocks: int | None = None
+    base_width: int | None = None
+
+    @classmethod
+    def from_config(cls, backbone_cfg, dtype) -> Conv5Spec:
+        bb = backbone_cfg
+        custom = bool(bb.stage_sizes)
+        return cls(bb.depth, bb.style, dtype, bb.norm, bb.conv5_stride,
+                   bb.conv5_blocks if custom else None, bb.base_width if custom else None)
+
+    def build(self, name: str) -> ResNetConv5Head:
+        """A conv5 copy named ``name`` returning RoI feature vectors (``spatial_mean``)."""
+        return ResNetConv5Head(**self._asdict(), spatial_mean=True, name=name)
+
+
+def backbone_from_config(backbone_cfg, dtype) -> ResNetC4:
+    """The :class:`ResNetC4` of a ``model.backbone`` config (``base_width`` counts only with
+    custom ``stage_sizes``)."""
+    bb = backbone_cfg
+    kw = dict(stage_sizes=tuple(bb.stage_sizes), base_width=bb.base_width) if bb.stage_sizes \
+        else {}
+    return ResNetC4(depth=bb.depth, style=bb.style, dtype=dtype, norm=bb.norm,
+                    frozen_stages=tuple(bb.frozen_stages), stem_pool=bb.stem_pool, **kw)
 
 
 FEATURE_STRIDE = 16              # input pixels per C4 cell
@@ -481,6 +520,7 @@ __all__ = [
     "STYLES",
     "BasicBlock",
     "Bottleneck",
+    "Conv5Spec",
     "FrozenBatchNorm",
     "PixelNormalisation",
     "ResNetC4",
@@ -488,6 +528,7 @@ __all__ = [
     "ResNetStage",
     "Stem",
     "arch_spec",
+    "backbone_from_config",
     "canonical_depth",
     "feature_size",
     "max_pool_3x3_s2",

@@ -86,47 +86,75 @@ def build_backbone_rpn(model, variables):
         [value_info("image", ["N", hc, wc, 3])],
         [value_info(features, ["N", h, w, c4]), value_info(logits, ["N", h * w * a]),
          value_info(deltas, ["N", h * w * a, 4])],
-        doc="MultiTaskNet.extract + rpn: RGB 0..255 canvas -> C4 features (NHWC), RPN logits "
+        doc="MultiTaskNet.extract + RPN head: RGB 0..255 canvas -> C4 features (NHWC), RPN logits "
             "and deltas ordered (y, x, a).")
+
+
+def _variables(tree: dict, module) -> dict:
+    """The part of a variable collection under a bound ``module``'s path."""
+    for name in module.path:
+        tree = tree.get(name, {})
+    return tree
+
+
+def _roi_branch(g: Graph, nhwc: str, nchw: str | None, channels: int, grid: int, module,
+                params: dict, frozen: dict) -> str:
+    """A RoI feature branch (``model/roi_mlp.RoIBranch``) on pooled RoIs -> (R, F) vectors:
+    a conv5 copy + spatial mean on the ``nchw`` input, or an ``RoIMLP`` on the ``nhwc`` one
+    of ``channels``."""
+    from mtgrasp_jax.model.resnet import ResNetConv5Head
+
+    name = module.name
+    if isinstance(module, ResNetConv5Head):
+        y = ops.conv5(g, nchw, module, _variables(params, module), _variables(frozen, module),
+                      name)
+        return ops.spatial_mean(g, y, f"{name}/mean")
+    return ops.roi_mlp(g, nhwc, channels, grid, module, _variables(params, module), name)
+
+
+def _grasp_head(g: Graph, x: str, head, params: dict, frozen: dict) -> tuple[str, str]:
+    """``perception.grasp.GraspHead`` on NCHW ``x``: its bottlenecks (the convs of
+    ``Bottleneck.CONVS``, BatchNorm folded), then the ``reg`` and ``cls`` convs."""
+    from mtgrasp_jax.perception.grasp import Bottleneck
+
+    pg, fg = _variables(params, head), _variables(frozen, head)
+    z = x
+    last = Bottleneck.CONVS[-1][0]
+    for i in range(head.num_blocks):
+        blk, name = f"block{i}", f"grasp_head/block{i}"
+        t = z
+        for n, size in Bottleneck.CONVS:
+            kernel, bias = ops.layer_folded(pg[blk], fg.get(blk, {}), f"conv{n}", f"bn{n}")
+            t = ops.conv(g, t, kernel, bias, 1, size // 2, f"{name}/conv{n}")
+            if n != last:
+                t = g.op("Relu", [t], f"{name}/relu{n}")
+        z = g.op("Relu", [g.op("Add", [z, t], f"{name}/residual")], f"{name}/out")
+    reg = ops.conv(g, z, pg["reg"]["kernel"], pg["reg"]["bias"], 1, 1, "grasp_head/reg")
+    cls = ops.conv(g, z, pg["cls"]["kernel"], pg["cls"]["bias"], 1, 1, "grasp_head/cls")
+    return reg, cls
 
 
 def build_object_grasp_heads(model, variables):
     """``pooled`` (R, g, g, C4) -> ``cls_logits``, ``box_deltas``, ``grasp_deltas``,
-    ``grasp_logits``; the object branch is ``obj_conv5`` + spatial mean or ``obj_mlp``
-    (``roi.head``)."""
+    ``grasp_logits``: the object branch's layers (``ObjectBranch.layers``: ``obj_conv5`` +
+    spatial mean or ``obj_mlp``, then ``object_head``) and the grasp branch's head."""
     m = model.bind(variables)
     params, frozen = ops.split_variables(variables)
     gs = int(model.cfg.roi.pool_size)
     c4 = _c4(model)
     nc = model.num_classes
-    k = m.grasp_head.k
+    k = m.grasp.grasp_head.k
     g = Graph("object_grasp_heads")
     x = ops.nhwc_to_nchw(g, "pooled", "pooled_nchw")
 
-    kind = model.cfg.roi.head
-    if kind == "conv5":
-        y = ops.conv5(g, x, m.obj_conv5, params["obj_conv5"], frozen.get("obj_conv5", {}),
-                      "obj_conv5")
-        y = ops.spatial_mean(g, y, "object_head/mean")
-    else:
-        y = ops.roi_mlp(g, "pooled", c4, gs, m.obj_mlp, params["obj_mlp"], "obj_mlp")
-    ph = params["object_head"]
+    features, head = m.objects.layers()
+    y = _roi_branch(g, "pooled", x, c4, gs, features, params, frozen)
+    ph = _variables(params, head)
     cls = g.op("Identity", [ops.dense(g, y, ph["cls"], "object_head/cls")], "cls_logits")
     box = g.op("Reshape", [ops.dense(g, y, ph["box"], "object_head/box"),
                            g.ints([0, nc, 4], "object_head/box_shape")], "box_deltas")
 
-    pg = params["grasp_head"]
-    z = x
-    for i in range(m.grasp_head.num_blocks):
-        name = f"grasp_head/block{i}"
-        layer = lambda n, blk=f"block{i}": ops.layer_folded(  # noqa: E731
-            pg[blk], frozen.get("grasp_head", {}).get(blk, {}), f"conv{n}", f"bn{n}")
-        t = g.op("Relu", [ops.conv(g, z, *layer(1), 1, 0, f"{name}/conv1")], f"{name}/relu1")
-        t = g.op("Relu", [ops.conv(g, t, *layer(2), 1, 1, f"{name}/conv2")], f"{name}/relu2")
-        t = ops.conv(g, t, *layer(3), 1, 0, f"{name}/conv3")
-        z = g.op("Relu", [g.op("Add", [z, t], f"{name}/residual")], f"{name}/out")
-    reg = ops.conv(g, z, pg["reg"]["kernel"], pg["reg"]["bias"], 1, 1, "grasp_head/reg")
-    gcl = ops.conv(g, z, pg["cls"]["kernel"], pg["cls"]["bias"], 1, 1, "grasp_head/cls")
+    reg, gcl = _grasp_head(g, x, m.grasp.grasp_head, params, frozen)
     n = gs * gs * k
     gd = g.op("Reshape", [ops.nchw_to_nhwc(g, reg, "grasp_head/reg_nhwc"),
                           g.ints([0, n, 5], "grasp_head/reg_shape")], "grasp_deltas")
@@ -136,57 +164,56 @@ def build_object_grasp_heads(model, variables):
         [value_info("pooled", ["R", gs, gs, c4])],
         [value_info(cls, ["R", nc]), value_info(box, ["R", nc, 4]),
          value_info(gd, ["R", n, 5]), value_info(gl, ["R", n, 2])],
-        doc=f"object_head(roi_vectors('obj', pooled)) (obj_{kind}) and grasp_head(pooled) on "
-            "RoIAligned C4 features.")
+        doc=f"object_head({features.name}(pooled)) and grasp_head(pooled) on RoIAligned C4 "
+            "features.")
 
 
 def build_relation_head(model, variables):
     """``pooled_objects`` (D, g, g, C4), ``pooled_unions`` (P, g, g, C4), ``first``,
     ``second`` (P,) int64 [, ``union_masks`` (P, g, g, 2) with ``relation.box_masks`` or
     ``relation.region_stats``] [, ``pair_pixels`` (P, s, s, 5) with ``relation.pixel_size =
-    s > 0``] -> ``relation_logits`` (P, 3): ``MultiTaskNet.relation_logits`` for one image."""
+    s > 0``] -> ``relation_logits`` (P, 3): ``OP2L.logits`` for one image, walking the
+    stage's ``branches`` and ``union_cues`` in their order."""
     from onnx import TensorProto
 
     from mtgrasp_jax.labels import NUM_RELATIONS
 
     m = model.bind(variables)
+    op2l = m.relation
     params, frozen = ops.split_variables(variables)
     gs = int(model.cfg.roi.pool_size)
     c4 = _c4(model)
-    rel = model.cfg.relation
-    kind = rel.head
-    masks, region, s = bool(rel.box_masks), bool(rel.region_stats), int(rel.pixel_size)
+    kind = op2l.branch.kind
+    masks, s = op2l.cues.box_masks, op2l.cues.pixel_size
+    region = op2l.cues.region is not None
     g = Graph("relation_head")
     xo, xu, cu = "pooled_objects", "pooled_unions", c4
+    xo_nchw = xu_nchw = None
     if kind == "conv5":  # (model.options.check_model_config: no box masks with conv5 branches)
-        xo = ops.nhwc_to_nchw(g, xo, "objects_nchw")
-        xu = ops.nhwc_to_nchw(g, xu, "unions_nchw")
+        xo_nchw = ops.nhwc_to_nchw(g, xo, "objects_nchw")
+        xu_nchw = ops.nhwc_to_nchw(g, xu, "unions_nchw")
     elif masks:  # the masks are two extra channels of the union branch (NHWC, last axis)
         xu = g.op("Concat", [xu, "union_masks"], "unions_masked", axis=3)
         cu = c4 + 2
     feats = []
-    for suffix, x, idx in (("o1", xo, "first"), ("o2", xo, "second"), ("union", xu, None)):
-        branch = f"rel_{kind}_{suffix}"
-        if kind == "conv5":
-            y = ops.conv5(g, x, getattr(m, branch), params[branch], frozen.get(branch, {}),
-                          branch)
-            y = ops.spatial_mean(g, y, f"{branch}/mean")
-        else:
-            y = ops.roi_mlp(g, x, cu if idx is None else c4, gs, getattr(m, branch),
-                            params[branch], branch)
-        if idx is not None:
-            y = g.op("Gather", [y, idx], f"{branch}/gather", axis=0)
+    for module, pick in op2l.branches():
+        x, x_nchw, channels = (xu, xu_nchw, cu) if pick is None else (xo, xo_nchw, c4)
+        y = _roi_branch(g, x, x_nchw, channels, gs, module, params, frozen)
+        if pick is not None:
+            y = g.op("Gather", [y, pick], f"{module.name}/gather", axis=0)
         feats.append(y)
-    if region:  # the union vector: [union branch, region statistics, pixel branch]
-        feats.append(region_stats(g, "pooled_unions", "union_masks", m.rel_region,
-                                  params["rel_region"], "rel_region"))
-    if s > 0:
-        feats.append(pair_pixels(g, "pair_pixels", PIXEL_CHANNELS + 2, m.rel_pixels,
-                                 params["rel_pixels"], "rel_pixels"))
+    for module, what in op2l.union_cues():  # the union vector: [union branch, cues...]
+        if what == "unions":
+            feats.append(region_stats(g, "pooled_unions", "union_masks", module,
+                                      _variables(params, module), module.name))
+        else:
+            feats.append(pair_pixels(g, "pair_pixels", PIXEL_CHANNELS + 2, module,
+                                     _variables(params, module), module.name))
     x = g.op("Concat", feats, "relation_head/concat", axis=1)
-    pr = params["relation_head"]
-    x = ops.dense_relu_stack(g, x, pr, len(m.relation_head.hidden), "relation_head",
-                             frozen.get("relation_head", {}))
+    head = op2l.relation_head
+    pr = _variables(params, head)
+    x = ops.dense_relu_stack(g, x, pr, len(head.hidden), "relation_head",
+                             _variables(frozen, head))
     out = g.op("Identity", [ops.dense(g, x, pr["cls"], "relation_head/cls")], "relation_logits")
     inputs = [value_info("pooled_objects", ["D", gs, gs, c4]),
               value_info("pooled_unions", ["P", gs, gs, c4]),
@@ -217,7 +244,8 @@ def build_dedup_head(model, variables):
 
     m = model.bind(variables)
     params, _ = ops.split_variables(variables)
-    p = params["dedup_head"]
+    head = m.dedup.dedup_head
+    p = _variables(params, head)
     gs = int(model.cfg.roi.pool_size)
     c4 = _c4(model)
     geo = NUM_GEOMETRY + 2 * model.num_classes
@@ -228,7 +256,7 @@ def build_dedup_head(model, variables):
     vi = g.op("Gather", [v, "first"], "dedup/first", axis=0)
     vj = g.op("Gather", [v, "second"], "dedup/second", axis=0)
     z = g.op("Concat", [vi, vj, "pair_geometry"], "dedup/concat", axis=1)
-    z = ops.dense_relu_stack(g, z, p, len(m.dedup_head.dims), "dedup")
+    z = ops.dense_relu_stack(g, z, p, len(head.dims), "dedup")
     logit = ops.dense(g, z, p["out"], "dedup/out")
     out = g.op("Reshape", [logit, g.ints([-1], "dedup/out_shape")], "duplicate_logits")
     inputs = [value_info("pooled_detections", ["K", gs, gs, c4]),

@@ -14,11 +14,9 @@ DEDUP_INPUTS = ("pooled_detections", "pair_geometry", "first", "second")
 def jax_reference(model, variables, name: str, feeds: dict) -> dict:
     """The Flax model's outputs for the inputs of ONNX graph ``name`` (dict of NumPy arrays).
 
-    The relation head is ``MultiTaskNet.relation_logits`` itself (one image: B = 1)."""
+    The relation head is ``OP2L.logits`` itself (one image: B = 1)."""
     import jax
     import jax.numpy as jnp
-
-    from mtgrasp_jax.model.network import MultiTaskNet
 
     def backbone_rpn(m, image):
         f = m.extract(image)
@@ -26,12 +24,12 @@ def jax_reference(model, variables, name: str, feeds: dict) -> dict:
         return dict(features=f.astype(jnp.float32), rpn_logits=logits, rpn_deltas=deltas)
 
     def heads(m, pooled):
-        cls, box = m.object_head(m.roi_vectors("obj", pooled))
-        gd, gl = m.grasp_head(pooled)
+        cls, box = m.objects.heads(pooled)
+        gd, gl = m.grasp.grasp_head(pooled)
         return dict(cls_logits=cls, box_deltas=box, grasp_deltas=gd, grasp_logits=gl)
 
     def relation(v, kw):
-        logits = model.apply(v, method=MultiTaskNet.relation_logits, **kw)
+        logits = model.apply(v, method=lambda m, **a: m.relation.logits(**a), **kw)
         return dict(relation_logits=logits[0])
 
     def dedup(m, pooled_detections, pair_geometry, first, second):
@@ -39,7 +37,7 @@ def jax_reference(model, variables, name: str, feeds: dict) -> dict:
         k = pooled_detections.shape[0]
         geo = jnp.zeros((1, k, k, pair_geometry.shape[-1])).at[0, first, second].set(
             pair_geometry)
-        logits = m.dedup_head(pooled_detections[None], geo)
+        logits = m.dedup.dedup_head(pooled_detections[None], geo)
         return dict(duplicate_logits=logits[0, first, second])
 
     def applied(fn):

@@ -1,4 +1,5 @@
-"""Learned duplicate suppression (``model.dedup``; not in the paper; the synthetic default's).
+"""Learned duplicate suppression (``model.dedup``; not in the paper; the synthetic default's):
+the stage :class:`Dedup`.
 
 After class-wise NMS two detections of DIFFERENT classes can sit on one object (a "bar" on
 an L-shape's arm, an "ellipse" on a disc): NMS never compares them, and class-agnostic NMS
@@ -23,6 +24,7 @@ highest-IoU ground-truth box (any class, IoU > ``dedup.label_iou``) is the one i
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import flax.linen as nn
 import jax
@@ -30,6 +32,8 @@ import jax.numpy as jnp
 
 from mtgrasp_jax.geometry import boxes as box_ops
 from mtgrasp_jax.ops.loss_terms import safe_div, sigmoid_cross_entropy
+from mtgrasp_jax.perception.detection import Detections
+from mtgrasp_jax.perception.pooling import RoIPooler
 
 NUM_GEOMETRY = 10  # pair_geometry's features besides the two class one-hots
 
@@ -195,3 +199,85 @@ def duplicate_loss(logits, labels, pair_valid):
     are none). logits (B, K, K); labels, pair_valid (B, K, K) bool."""
     ce = sigmoid_cross_entropy(logits, labels.astype(jnp.float32))
     return safe_div(jnp.sum(jnp.where(pair_valid, ce, 0.0)), jnp.sum(pair_valid))
+
+
+# --------------------------------------------------------------------------------------------
+# the stage
+
+
+class DedupLoss(NamedTuple):
+    """The duplicate head's loss term (:func:`duplicate_loss`), a scalar."""
+
+    dedup: jax.Array
+
+
+class Dedup(nn.Module):
+    """The duplicate stage: :class:`DuplicateHead` (``dedup_head``, in the network's scope;
+    absent when not ``enabled``) on the first K = ``max_detections`` detections, the rescoring
+    and re-sorting, and its targets and loss. Built by :meth:`from_config`."""
+
+    enabled: bool
+    obj_dim: int
+    dims: tuple[int, ...]
+    num_classes: int
+    pooler: RoIPooler           # the object pooling
+    max_detections: int         # K
+    score_threshold: float
+    match_iou: float
+    label_iou: float
+    num_proposals: int          # the test-time proposals its training detections come from
+
+    @classmethod
+    def from_config(cls, model_cfg, num_classes: int) -> Dedup:
+        dd = model_cfg.dedup
+        return cls(enabled=bool(dd.enabled), obj_dim=dd.obj_dim, dims=tuple(dd.dims),
+                   num_classes=num_classes, pooler=RoIPooler.for_objects(model_cfg),
+                   max_detections=int(dd.max_detections),
+                   score_threshold=float(dd.score_threshold), match_iou=dd.match_iou,
+                   label_iou=dd.label_iou, num_proposals=int(model_cfg.rpn.post_nms_test))
+
+    def setup(self):
+        if self.enabled:
+            self.dedup_head = DuplicateHead(obj_dim=self.obj_dim, dims=self.dims)
+
+    def __call__(self, features, boxes, classes, scores, valid):
+        """The head on the first K detections: boxes (B, N, 4) canvas pixels, classes, scores,
+        valid (B, N), by score -> logits (B, K, K) of "j duplicates i" and pair_valid
+        (B, K, K) (i < j, both valid with score > ``score_threshold``). The C4 features reach
+        the head without gradient: its loss does not train the backbone."""
+        k = min(self.max_detections, boxes.shape[1])
+        b = boxes.shape[0]
+        kb = jax.lax.stop_gradient(boxes[:, :k])
+        ks = jax.lax.stop_gradient(scores[:, :k])
+        kv = valid[:, :k] & (ks > self.score_threshold)
+        pooled = self.pooler(jax.lax.stop_gradient(features), kb)
+        geo = pair_geometry(kb, ks, classes[:, :k], self.num_classes)
+        logits = self.dedup_head(pooled.reshape((b, k) + pooled.shape[1:]), geo)
+        return logits, candidate_pairs(kv)
+
+    def suppress(self, features, det: Detections) -> Detections:
+        """The detections rescored (:func:`rescore`) and re-sorted; unchanged when not
+        ``enabled``."""
+        if not self.enabled:
+            return det
+        logits, pair_valid = self(features, det.boxes, det.classes, det.scores, det.valid)
+        scores, order = rescore(det.scores, det.valid, jax.nn.sigmoid(logits), pair_valid)
+        return det._replace(scores=scores).take(order)
+
+    def train(self, features, props, prop_valid, batch, detect) -> DedupLoss:
+        """The loss on this step's test-time detections: ``detect`` (the object branch's
+        ``detect``) on the first ``num_proposals`` proposals, class-wise NMS, all without
+        gradient; labels from :func:`duplicate_targets`."""
+        n = min(self.num_proposals, props.shape[1])
+        f = jax.lax.stop_gradient(features)
+        det, _, _ = detect(f, props[:, :n], prop_valid[:, :n], batch["image_size"],
+                           self.max_detections, self.score_threshold)
+        boxes, scores = jax.lax.stop_gradient(det.boxes), jax.lax.stop_gradient(det.scores)
+        logits, pair_valid = self(f, boxes, det.classes, scores, det.valid)
+        k = logits.shape[1]
+        labels, _ = duplicate_targets(
+            boxes[:, :k], det.classes[:, :k],
+            det.valid[:, :k] & (scores[:, :k] > self.score_threshold),
+            batch["boxes"], batch["classes"], batch["object_valid"],
+            match_iou=self.match_iou, label_iou=self.label_iou)
+        return DedupLoss(duplicate_loss(logits, labels, pair_valid))

@@ -1,22 +1,27 @@
-"""Object detection: the object head, RoI sampling and targets, its loss, and class-wise NMS.
+"""Object detection (:class:`ObjectBranch`): the RoI pooling and feature branch, the object
+head, RoI sampling and targets, its loss, the two-pass refinement and class-wise NMS.
 
-The RoI feature vectors come from ``model.roi_features`` (the paper's conv5 copy + spatial
-mean, or the light MLP); this module maps them to class logits (background = class 0) and
-class-specific box deltas, samples the training RoIs against the ground truth, and decodes
-detections. Boxes are x1y1x2y2 canvas pixels (``docs/conventions.md``); static shapes.
+The RoI feature vectors come from the branch of ``model.roi.head`` (``model/roi_mlp.RoIBranch``:
+the paper's conv5 copy + spatial mean, or the light MLP); the head maps them to class logits
+(background = class 0) and class-specific box deltas. Boxes are x1y1x2y2 canvas pixels
+(``docs/conventions.md``); static shapes.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
 from mtgrasp_jax.geometry import boxes as box_ops
+from mtgrasp_jax.model.roi_mlp import RoIBranch
 from mtgrasp_jax.ops import sampling
 from mtgrasp_jax.ops.loss_terms import safe_div, smooth_l1, softmax_cross_entropy
 from mtgrasp_jax.ops.nms import class_wise_nms
 from mtgrasp_jax.ops.selection import gather_rows
+from mtgrasp_jax.perception.pooling import RoIPooler
 
 _normal = nn.initializers.normal
 
@@ -152,3 +157,170 @@ def nms_detections(boxes, probs, roi_valid, nms_iou, max_output, score_threshold
         return b[idx, cls], cls, score, keep, idx
 
     return jax.vmap(one)(boxes, probs, roi_valid)
+
+
+# --------------------------------------------------------------------------------------------
+# the stage
+
+
+class Detections(NamedTuple):
+    """Padded detections by score, canvas pixels: boxes (B, D, 4), classes (B, D) int32,
+    scores (B, D), valid (B, D) bool, and keep_idx (B, D), the RoI each came from."""
+
+    boxes: jax.Array
+    classes: jax.Array
+    scores: jax.Array
+    valid: jax.Array
+    keep_idx: jax.Array
+
+    def take(self, order):
+        """The detections in ``order`` (B, D) int32 per image."""
+        bi = jnp.arange(order.shape[0])[:, None]
+        return Detections(*(x[bi, order] for x in self))
+
+
+class RoISampling(NamedTuple):
+    """The training RoIs' sampling and matching rules (:func:`roi_targets`)."""
+
+    num_samples: int
+    fg_fraction: float
+    fg_iou: float
+    bg_iou_hi: float
+    bg_iou_lo: float
+
+    @property
+    def num_foreground(self) -> int:
+        """The static number F of leading slots that hold every sampled foreground RoI."""
+        return int(round(self.num_samples * self.fg_fraction))
+
+
+class ObjectSample(NamedTuple):
+    """The object branch's training pass: ``targets`` (dict of :func:`roi_targets`), pooled
+    (B, R, g, g, C4), logits (B, R, C), deltas (B, R, C, 4) and ``loss``."""
+
+    targets: dict
+    pooled: jax.Array
+    logits: jax.Array
+    deltas: jax.Array
+    loss: DetectionLoss
+
+
+class DetectionLoss(NamedTuple):
+    """The detection head's loss terms (:func:`rcnn_loss`): class and box, scalars."""
+
+    cls: jax.Array
+    box: jax.Array
+
+
+class ObjectBranch(nn.Module):
+    """The object stage: pooling (``pooler``), the feature branch (``obj_conv5`` or
+    ``obj_mlp``, ``branch``), :class:`ObjectHead`, RoI sampling, refinement and class-wise NMS.
+    Its submodules live in the network's scope (``nn.share_scope``). Built by
+    :meth:`from_config`."""
+
+    num_classes: int
+    branch: RoIBranch
+    pooler: RoIPooler
+    box_stds: tuple[float, ...]
+    plus_one: bool
+    sampling: RoISampling
+    refine_boxes: bool          # test.refine_boxes: a second pass on its own boxes
+    nms_iou: float              # test.nms_iou
+    max_detections: int         # test.max_detections
+    score_threshold: float      # test.score_threshold
+    box_beta: float
+
+    @classmethod
+    def from_config(cls, model_cfg, num_classes: int, box_beta: float) -> ObjectBranch:
+        c, r = model_cfg, model_cfg.roi
+        return cls(
+            num_classes=num_classes,
+            branch=RoIBranch.from_config(r.head, r.mlp_dims, c.backbone, jnp.dtype(c.dtype)),
+            pooler=RoIPooler.for_objects(c), box_stds=tuple(r.box_stds),
+            plus_one=c.box_convention == "py_faster_rcnn",
+            sampling=RoISampling(r.batch_per_image, r.fg_fraction, r.fg_iou, r.bg_iou_hi,
+                                 r.bg_iou_lo),
+            refine_boxes=bool(c.test.refine_boxes), nms_iou=c.test.nms_iou,
+            max_detections=int(c.test.max_detections),
+            score_threshold=float(c.test.score_threshold), box_beta=box_beta)
+
+    def setup(self):
+        self.features = self.branch.build("obj")
+        self.object_head = ObjectHead(self.num_classes)
+
+    def heads(self, pooled):
+        """Pooled RoIs (R, g, g, C4) -> logits (R, C), deltas (R, C, 4)."""
+        return self.object_head(self.features(pooled))
+
+    def layers(self):
+        """The modules in their order, for the ONNX graph: (feature branch, head)."""
+        return self.features, self.object_head
+
+    def __call__(self, features, rois):
+        """rois (B, R, 4) -> pooled (B, R, g, g, C4), logits (B, R, C), deltas (B, R, C, 4)."""
+        b, n = rois.shape[:2]
+        pooled = self.pooler(features, rois)
+        logits, deltas = self.heads(pooled)
+        return (pooled.reshape((b, n) + pooled.shape[1:]), logits.reshape(b, n, -1),
+                deltas.reshape(b, n, self.num_classes, 4))
+
+    def detections(self, rois, roi_valid, cls_logits, box_deltas, image_size, max_output,
+                   score_threshold):
+        """Class-wise NMS of the RoIs' class-specific boxes -> the tuple of
+        :class:`Detections`' fields."""
+        probs = jax.nn.softmax(cls_logits, axis=-1)
+        boxes = class_boxes(rois, box_deltas, image_size, self.box_stds, plus_one=self.plus_one)
+        return nms_detections(boxes, probs, roi_valid, self.nms_iou, max_output,
+                              score_threshold, plus_one=self.plus_one)
+
+    def detect(self, features, props, prop_valid, image_size, max_output=None,
+               score_threshold=None):
+        """The object head on the proposals (B, R, 4), then class-wise NMS (by default
+        ``test.max_detections`` above ``test.score_threshold``).
+
+        With ``test.refine_boxes`` (not in the paper; iterative box regression as in Cascade
+        R-CNN's ablations) a second pass: each RoI moves to its box of its best foreground
+        class (decoded, clipped), is pooled and classified again, the two passes' class
+        probabilities are averaged, and the boxes are the second pass's.
+        Returns :class:`Detections`, and the rois (B, R, 4) and pooled features
+        (B, R, g, g, C4) they came from.
+        """
+        def one_pass(rois):
+            pooled, logits, deltas = self(features, rois)
+            boxes = class_boxes(rois, deltas, image_size, self.box_stds, plus_one=self.plus_one)
+            return jax.nn.softmax(logits, axis=-1), boxes, pooled
+
+        probs, boxes, pooled = one_pass(props)
+        if self.refine_boxes:
+            best = jnp.argmax(probs[..., 1:], axis=-1) + 1
+            props = jnp.take_along_axis(boxes, best[..., None, None], axis=2)[:, :, 0]
+            probs2, boxes, pooled = one_pass(props)
+            probs = 0.5 * (probs + probs2)
+        det = nms_detections(
+            boxes, probs, prop_valid, self.nms_iou,
+            self.max_detections if max_output is None else max_output,
+            self.score_threshold if score_threshold is None else score_threshold,
+            plus_one=self.plus_one)
+        return Detections(*det), props, pooled
+
+    def sample_detections(self, sample: ObjectSample, image_size, max_output: int,
+                          score_threshold: float) -> Detections:
+        """Class-wise NMS of the training sample's RoIs (the online relation pairs'
+        detections), boxes without gradient."""
+        t = sample.targets
+        det = Detections(*self.detections(t["rois"], t["roi_valid"], sample.logits,
+                                          sample.deltas, image_size, max_output,
+                                          score_threshold))
+        return det._replace(boxes=jax.lax.stop_gradient(det.boxes))
+
+    def train(self, key, features, props, prop_valid, batch) -> ObjectSample:
+        """Sample RoIs against the ground truth, run the head on them, and its loss."""
+        s = self.sampling
+        targets = roi_targets(
+            key, props, prop_valid, batch["boxes"], batch["classes"], batch["object_valid"],
+            num_samples=s.num_samples, fg_fraction=s.fg_fraction, fg_iou=s.fg_iou,
+            bg_iou_hi=s.bg_iou_hi, bg_iou_lo=s.bg_iou_lo, stds=self.box_stds,
+            plus_one=self.plus_one)
+        pooled, logits, deltas = self(features, targets["rois"])
+        loss = DetectionLoss(*rcnn_loss(logits, deltas, targets, beta=self.box_beta))
+        return ObjectSample(targets, pooled, logits, deltas, loss)

@@ -1,4 +1,5 @@
-"""Grasp detection on oriented anchors: the grasp head, its targets, loss and decoding.
+"""Grasp detection on oriented anchors (:class:`GraspBranch`): the grasp head, its targets,
+loss and decoding of the top grasps.
 
 Each RoI's pooled C4 features (g x g cells) carry k oriented anchors per cell
 (``ops.anchors.grasp_anchors``: ``anchor_size`` squares at angles ``-90 + 180 i / k``), ordered
@@ -9,6 +10,8 @@ The last axis of the grasp logits is (not graspable, graspable).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -17,6 +20,7 @@ from mtgrasp_jax.geometry import grasps as grasp_ops
 from mtgrasp_jax.model.batch_norm import EvalBatchNorm
 from mtgrasp_jax.ops import anchors as anchor_ops
 from mtgrasp_jax.ops.loss_terms import safe_div, smooth_l1, softmax_cross_entropy
+from mtgrasp_jax.perception.detection import ObjectSample
 
 NOT_GRASPABLE = 0
 GRASPABLE = 1
@@ -30,13 +34,18 @@ TRUNK_NORMS = ("none", "eval_bn")   # model.grasp.trunk_norm
 _kaiming = nn.initializers.variance_scaling(2.0, "fan_in", "normal")
 
 
-class _Bottleneck(nn.Module):
+class Bottleneck(nn.Module):
     """Bottleneck ResBlock (1x1 -> 3x3 -> 1x1, identity shortcut, ReLU after the sum).
 
     ``norm = "none"``: convs with biases and no normalisation, the last conv zero-initialised
     (the block starts as the identity). ``norm = "eval_bn"`` (the authors'): bias-free
     He-initialised convs, each followed by an :class:`EvalBatchNorm` (bn1, bn2, bn3).
     """
+
+    # The convs in order: (number n of conv{n} / bn{n}, kernel size; padding size // 2). A ReLU
+    # follows each but the last, whose output is added to the input, then a ReLU. The ONNX graph
+    # (``onnx/parts.py``) walks the same list.
+    CONVS = ((1, 1), (2, 3), (3, 1))
 
     width: int
     norm: str = "none"
@@ -45,19 +54,20 @@ class _Bottleneck(nn.Module):
     @nn.compact
     def __call__(self, x):
         c = x.shape[-1]
-        if self.norm == "eval_bn":
-            def conv_bn(y, features, size, n):
+        y = x
+        for n, size in self.CONVS:
+            last = n == self.CONVS[-1][0]
+            features = c if last else self.width
+            if self.norm == "eval_bn":
                 y = nn.Conv(features, (size, size), padding=size // 2, use_bias=False,
                             kernel_init=_kaiming, dtype=self.dtype, name=f"conv{n}")(y)
-                return EvalBatchNorm(name=f"bn{n}")(y)
-
-            y = nn.relu(conv_bn(x, self.width, 1, 1))
-            y = nn.relu(conv_bn(y, self.width, 3, 2))
-            return nn.relu(x + conv_bn(y, c, 1, 3))
-        y = nn.relu(nn.Conv(self.width, (1, 1), dtype=self.dtype, name="conv1")(x))
-        y = nn.relu(nn.Conv(self.width, (3, 3), padding=1, dtype=self.dtype, name="conv2")(y))
-        y = nn.Conv(c, (1, 1), dtype=self.dtype, kernel_init=nn.initializers.zeros,
-                    name="conv3")(y)
+                y = EvalBatchNorm(name=f"bn{n}")(y)
+            else:
+                init = nn.initializers.zeros if last else nn.linear.default_kernel_init
+                y = nn.Conv(features, (size, size), padding=size // 2, dtype=self.dtype,
+                            kernel_init=init, name=f"conv{n}")(y)
+            if not last:
+                y = nn.relu(y)
         return nn.relu(x + y)
 
 
@@ -66,7 +76,8 @@ class GraspHead(nn.Module):
 
     Returns deltas (R, g*g*k, 5) (Eq. 1, normalised by the target std) and logits
     (R, g*g*k, 2) (index 1 = graspable), ordered (iy, ix, a) like ``ops.anchors.grasp_anchors``.
-    ``trunk_norm``: the bottlenecks' normalisation (``_Bottleneck``).
+    ``trunk_norm``: the bottlenecks' normalisation (:class:`Bottleneck`); then 3x3 convs
+    ``reg`` (5 k) and ``cls`` (2 k).
     """
 
     k: int = 4
@@ -79,7 +90,7 @@ class GraspHead(nn.Module):
     def __call__(self, pooled):
         x = pooled.astype(self.dtype)
         for i in range(self.num_blocks):
-            x = _Bottleneck(self.width, self.trunk_norm, self.dtype, name=f"block{i}")(x)
+            x = Bottleneck(self.width, self.trunk_norm, self.dtype, name=f"block{i}")(x)
         deltas = nn.Conv(5 * self.k, (3, 3), padding=1, dtype=self.dtype,
                          kernel_init=_normal(0.001), name="reg")(x)
         logits = nn.Conv(2 * self.k, (3, 3), padding=1, dtype=self.dtype,
@@ -277,3 +288,72 @@ def top_grasps(deltas, logits, rois, grid: int, k: int, anchor_size: float, std:
     scores = jax.nn.softmax(logits, axis=-1)[..., 1]
     top_s, top_i = jax.lax.top_k(scores, top_n)
     return jnp.take_along_axis(boxes, top_i[..., None], axis=2), top_s
+
+
+# --------------------------------------------------------------------------------------------
+# the stage
+
+
+class GraspLoss(NamedTuple):
+    """The grasp head's loss terms (:func:`grasp_loss`): classification and regression."""
+
+    cls: jax.Array
+    reg: jax.Array
+
+
+class GraspBranch(nn.Module):
+    """The grasp stage: :class:`GraspHead` (``grasp_head``, in the network's scope) on the
+    object branch's pooled RoIs, its targets and loss on the F foreground slots of the RoI
+    sample, and the decoding of each detection's top grasps. Built by :meth:`from_config`."""
+
+    k: int
+    width: int
+    trunk_norm: str
+    dtype: jnp.dtype
+    grid: int                   # roi.pool_size
+    anchor_size: float
+    std: float
+    neg_ratio: int
+    top_n: int
+    decode: str
+    num_foreground: int         # the RoI sample's leading foreground slots F
+
+    @classmethod
+    def from_config(cls, model_cfg, num_foreground: int) -> GraspBranch:
+        g = model_cfg.grasp
+        return cls(k=g.k, width=g.head_width, trunk_norm=g.trunk_norm,
+                   dtype=jnp.dtype(model_cfg.dtype), grid=model_cfg.roi.pool_size,
+                   anchor_size=g.anchor_size, std=g.std, neg_ratio=g.neg_ratio, top_n=g.top_n,
+                   decode=g.decode, num_foreground=num_foreground)
+
+    def setup(self):
+        self.grasp_head = GraspHead(k=self.k, width=self.width, trunk_norm=self.trunk_norm,
+                                    dtype=self.dtype)
+
+    def __call__(self, pooled):
+        """pooled (B, F, g, g, C4) -> deltas (B, F, g*g*k, 5), logits (B, F, g*g*k, 2)."""
+        b, f = pooled.shape[:2]
+        deltas, logits = self.grasp_head(pooled.reshape((b * f,) + pooled.shape[2:]))
+        return deltas.reshape(b, f, -1, 5), logits.reshape(b, f, -1, 2)
+
+    def top(self, pooled, rois, keep_idx):
+        """Each detection's top grasps: pooled (B, R, g, g, C4) and rois (B, R, 4) of the
+        RoIs the detections keep_idx (B, N) came from -> grasps (B, N, T, 5), scores (B, N, T)."""
+        bi = jnp.arange(keep_idx.shape[0])[:, None]
+        deltas, logits = self(pooled[bi, keep_idx])
+        return top_grasps(deltas, logits, rois[bi, keep_idx], grid=self.grid, k=self.k,
+                          anchor_size=self.anchor_size, std=self.std, top_n=self.top_n,
+                          decode=self.decode)
+
+    def train(self, sample: ObjectSample, batch) -> GraspLoss:
+        """The head on the sample's foreground slots, their targets and the loss."""
+        nf, t = self.num_foreground, sample.targets
+        rois = t["rois"][:, :nf]
+        target = grasp_targets(
+            rois, t["matched_gt"][:, :nf], t["is_fg"][:, :nf], batch["grasps"],
+            batch["grasp_owner"], batch["grasp_valid"], grid=self.grid, k=self.k,
+            anchor_size=self.anchor_size, std=self.std)
+        deltas, logits = self(sample.pooled[:, :nf])
+        fg = t["is_fg"][:, :nf] & t["roi_valid"][:, :nf]
+        return GraspLoss(*grasp_loss(logits, deltas, target["positive"], target["deltas"], fg,
+                                     neg_ratio=self.neg_ratio))

@@ -1,4 +1,5 @@
-"""The region proposal network: its head, anchor labels, loss and proposals.
+"""The region proposal stage (:class:`RPN`): its head, anchors, anchor labels, loss and
+proposals.
 
 Anchors are ``ops.anchors.rpn_anchors`` of the C4 map (stride 16), ordered (y, x, a); boxes
 are x1y1x2y2 canvas pixels (``docs/conventions.md``); the ground truth comes in the padded
@@ -8,11 +9,16 @@ static-shape, jit-compatible and batched over B images.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mtgrasp_jax.geometry import boxes as box_ops
+from mtgrasp_jax.model.resnet import FEATURE_STRIDE
+from mtgrasp_jax.ops.anchors import rpn_anchors, rpn_anchors_py_faster_rcnn
 from mtgrasp_jax.ops import sampling
 from mtgrasp_jax.ops.loss_terms import safe_div, sigmoid_cross_entropy, smooth_l1
 from mtgrasp_jax.ops.nms import nms
@@ -25,19 +31,74 @@ RPN_IGNORE = -1
 _normal = nn.initializers.normal
 
 
-class RPNHead(nn.Module):
-    """3x3 conv + ReLU, then 1x1 objectness and 1x1 box deltas.
+class AnchorLabelling(NamedTuple):
+    """The RPN's anchor labelling and sampling rules (:func:`rpn_targets`)."""
 
-    features (B, h, w, C4) -> logits (B, h*w*A) (objectness, sigmoid), deltas (B, h*w*A, 4),
-    ordered (y, x, a) like ``ops.anchors.rpn_anchors``.
+    positive_iou: float
+    negative_iou: float
+    num_samples: int
+    positive_fraction: float
+    allowed_border: float
+    positive_top_k: int
+    top_k_min_iou: float | None
+
+
+class ProposalCounts(NamedTuple):
+    """Boxes kept before and after the proposals' NMS (:func:`propose`)."""
+
+    pre_nms: int
+    post_nms: int
+
+
+class RPNLoss(NamedTuple):
+    """The RPN's loss terms (:func:`rpn_loss`): objectness and box, scalars."""
+
+    cls: jax.Array
+    box: jax.Array
+
+
+class RPN(nn.Module):
+    """The region proposal stage: its head, anchors, proposals, targets and loss.
+
+    The head: a 3x3 conv + ReLU, then 1x1 objectness and 1x1 box deltas; features
+    (B, h, w, C4) -> logits (B, h*w*A) (objectness, sigmoid), deltas (B, h*w*A, 4), ordered
+    (y, x, a) like the anchors (``ops.anchors.rpn_anchors`` of the (h, w) C4 map, or
+    ``rpn_anchors_py_faster_rcnn`` with ``plus_one``). Built by :meth:`from_config`.
     """
 
     num_anchors: int
-    hidden: int = 512
-    dtype: jnp.dtype = jnp.float32
+    hidden: int
+    dtype: jnp.dtype
+    feature_size: tuple[int, int]          # (h, w) of the canvas's C4 map
+    base_size: float
+    scales: tuple[float, ...]
+    ratios: tuple[float, ...]
+    plus_one: bool                         # py-faster-rcnn's box arithmetic
+    nms_iou: float
+    min_size: float
+    train_counts: ProposalCounts
+    test_counts: ProposalCounts
+    labelling: AnchorLabelling
+    box_beta: float                        # the box loss's smooth-L1 beta
+
+    @classmethod
+    def from_config(cls, model_cfg, feature_size, box_beta: float) -> RPN:
+        r = model_cfg.rpn
+        return cls(
+            num_anchors=len(r.scales) * len(r.ratios), hidden=int(r.hidden),
+            dtype=jnp.dtype(model_cfg.dtype), feature_size=tuple(feature_size),
+            base_size=r.base_size, scales=tuple(r.scales), ratios=tuple(r.ratios),
+            plus_one=model_cfg.box_convention == "py_faster_rcnn", nms_iou=r.nms_iou,
+            min_size=r.min_size, train_counts=ProposalCounts(r.pre_nms_train, r.post_nms_train),
+            test_counts=ProposalCounts(r.pre_nms_test, r.post_nms_test),
+            labelling=AnchorLabelling(
+                r.positive_iou, r.negative_iou, r.batch_per_image, r.fg_fraction,
+                float(r.allowed_border), int(r.positive_top_k), r.top_k_min_iou),
+            box_beta=box_beta)
 
     @nn.compact
     def __call__(self, features):
+        """features (B, h, w, C4) -> logits (B, h*w*A), deltas (B, h*w*A, 4), float32."""
         x = nn.relu(nn.Conv(self.hidden, (3, 3), padding=1, dtype=self.dtype,
                             kernel_init=_normal(0.01), name="conv")(features))
         logits = nn.Conv(self.num_anchors, (1, 1), dtype=self.dtype,
@@ -47,6 +108,38 @@ class RPNHead(nn.Module):
         b = features.shape[0]
         return (logits.reshape(b, -1).astype(jnp.float32),
                 deltas.reshape(b, -1, 4).astype(jnp.float32))
+
+    def anchors(self) -> np.ndarray:
+        """(h*w*A, 4) anchors of the canvas (a NumPy constant)."""
+        make = rpn_anchors_py_faster_rcnn if self.plus_one else rpn_anchors
+        h, w = self.feature_size
+        return make(h, w, stride=FEATURE_STRIDE, base_size=self.base_size, scales=self.scales,
+                    ratios=self.ratios)
+
+    def propose(self, logits, deltas, image_size, pre_nms: int, post_nms: int):
+        """:func:`propose` on the head's outputs -> (B, post_nms, 4), valid (B, post_nms)."""
+        return propose(logits, deltas, self.anchors(), image_size, pre_nms, post_nms,
+                       self.nms_iou, self.min_size, plus_one=self.plus_one)
+
+    def proposals(self, features, image_size):
+        """The test-time proposals (``rpn.pre_nms_test`` -> ``post_nms_test``) of features
+        (B, h, w, C4) -> boxes (B, P, 4), valid (B, P)."""
+        return self.propose(*self(features), image_size, *self.test_counts)
+
+    def train(self, key, features, batch):
+        """The training pass: the head, the sampled anchor targets and the loss, and the
+        training proposals -> (proposals (B, P, 4), valid (B, P), :class:`RPNLoss`)."""
+        logits, deltas = self(features)
+        rule = self.labelling
+        targets = rpn_targets(
+            key, jnp.asarray(self.anchors()), batch["boxes"], batch["object_valid"],
+            batch["image_size"], positive_iou=rule.positive_iou, negative_iou=rule.negative_iou,
+            num_samples=rule.num_samples, positive_fraction=rule.positive_fraction,
+            allowed_border=rule.allowed_border, positive_top_k=rule.positive_top_k,
+            top_k_min_iou=rule.top_k_min_iou, plus_one=self.plus_one)
+        props, valid = self.propose(logits, deltas, batch["image_size"], *self.train_counts)
+        loss = RPNLoss(*rpn_loss(logits, deltas, targets, beta=self.box_beta))
+        return props, valid, loss
 
 
 # --------------------------------------------------------------------------------------------
@@ -193,7 +286,7 @@ def propose(rpn_logits, rpn_deltas, anchors, image_size, pre_nms: int, post_nms:
             nms_iou: float, min_size: float, plus_one: bool = False):
     """Proposals per image, no gradient.
 
-    rpn_logits (B, A), rpn_deltas (B, A, 4) of :class:`RPNHead`; anchors (A, 4); image_size
+    rpn_logits (B, A), rpn_deltas (B, A, 4) of the :class:`RPN` head; anchors (A, 4); image_size
     (B, 2) valid ``(h, w)``. The deltas decode onto the anchors, the boxes are clipped to the
     image, those with a side under ``min_size`` are invalid, and NMS at ``nms_iou`` keeps up to
     ``post_nms`` of the ``pre_nms`` best by objectness. -> boxes (B, post_nms, 4) canvas

@@ -16,9 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from mtgrasp_jax.model.network import MultiTaskNet, build_model
-from mtgrasp_jax.perception import dedup, detection, grasp, rpn
-from mtgrasp_jax.reasoning import relation
+from mtgrasp_jax.model.network import MultiTaskNet, TrainOutputs, build_model
 from mtgrasp_jax.training.optimizer import make_optimizer
 from mtgrasp_jax.training.state import TrainState
 
@@ -90,13 +88,11 @@ def _compile_once(fn, *args):
     initialisers, the optimizer's zero state).
 
     On XLA:CPU its LLVM code is built without optimisation (``xla_backend_optimization_level``
-    0): the threefry and ``erf_inv`` code of the initialisers of the tests' tiny config compiled
-    in 2.4 s instead of 8.9 s and ran in 0.2 s instead of 0.07 s. ``init_state`` took 4.5 s
-    instead of 11.0 s for that config, 5.2 s instead of 10.3 s for ``configs/synthetic.py``, and
-    about the same for ``configs/vmrd.py`` (18.8 s against 18.3 s: the tens of millions of random
-    values take longer to draw with the unoptimised code). Floating-point results may differ in
-    the last bit from an optimised compile (no fast-math either way). Under a
-    transformation (``jax.eval_shape(init_state)`` for the shapes) it is ``fn`` itself.
+    0): the initialisers' threefry and ``erf_inv`` code compiles several times faster and runs
+    slower, which for code that runs once is a net gain (``docs/experiments.md`` has the
+    timings). Floating-point results may differ in the last bit from an optimised compile (no
+    fast-math either way). Under a transformation (``jax.eval_shape(init_state)`` for the
+    shapes) it is ``fn`` itself.
     """
     if (jax.default_backend() != "cpu"
             or any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(args))):
@@ -109,33 +105,21 @@ def place_state(state: TrainState, mesh: Mesh) -> TrainState:
     return jax.device_put(state, NamedSharding(mesh, PartitionSpec()))
 
 
-def compute_losses(out, config) -> tuple[jax.Array, dict]:
-    """Total loss L_O + lambda L_G + beta L_R and its terms (dict of scalars); each term is its
-    head's loss (``perception/``, ``reasoning/``) on the outputs of ``train_outputs``."""
+def compute_losses(out: TrainOutputs, config) -> tuple[jax.Array, dict]:
+    """Total loss L_O + lambda L_G + beta L_R (+ the dedup weight times its loss, when
+    ``model.dedup`` trains) and its terms (dict of scalars): the stages' loss terms of
+    ``MultiTaskNet.train_outputs`` (``perception/``, ``reasoning/``) with the weights of
+    ``config.loss``."""
     lc = config.loss
-    rpn_cls, rpn_box = rpn.rpn_loss(out["rpn_logits"], out["rpn_deltas"], out["rpn_targets"],
-                                    beta=lc.rpn_box_beta)
-    rcnn_cls, rcnn_box = detection.rcnn_loss(out["cls_logits"], out["box_deltas"],
-                                             out["roi_targets"], beta=lc.rcnn_box_beta)
-    gt = out["grasp_targets"]
-    grasp_cls, grasp_reg = grasp.grasp_loss(out["grasp_logits"], out["grasp_deltas"],
-                                            gt["positive"], gt["deltas"], out["grasp_roi_fg"],
-                                            neg_ratio=config.model.grasp.neg_ratio)
-    rel = relation.relation_loss(out["rel_logits"], out["rel_labels"], out["rel_valid"])
-    if "rel_logits_online" in out:
-        online = relation.relation_loss(out["rel_logits_online"], out["rel_labels_online"],
-                                        out["rel_valid_online"])
-        n_gt = jnp.sum(out["rel_valid"])
-        n_on = jnp.sum(out["rel_valid_online"])
-        rel = (rel * n_gt + online * n_on) / jnp.maximum(n_gt + n_on, 1)
-    terms = dict(rpn_cls=rpn_cls, rpn_box=rpn_box, rcnn_cls=rcnn_cls, rcnn_box=rcnn_box,
-                 grasp_cls=grasp_cls, grasp_reg=grasp_reg, relation=rel)
-    total = (rpn_cls + rpn_box + rcnn_cls + rcnn_box
-             + lc.grasp_weight * (grasp_cls + grasp_reg) + lc.relation_weight * rel)
-    if "dedup_logits" in out:  # model.dedup, online phase
-        terms["dedup"] = dedup.duplicate_loss(out["dedup_logits"], out["dedup_labels"],
-                                              out["dedup_valid"])
-        total = total + lc.dedup_weight * terms["dedup"]
+    r, d, g = out.rpn, out.detection, out.grasp
+    rel = out.relation.relation
+    terms = dict(rpn_cls=r.cls, rpn_box=r.box, rcnn_cls=d.cls, rcnn_box=d.box,
+                 grasp_cls=g.cls, grasp_reg=g.reg, relation=rel)
+    total = (r.cls + r.box + d.cls + d.box
+             + lc.grasp_weight * (g.cls + g.reg) + lc.relation_weight * rel)
+    if out.dedup is not None:  # model.dedup, online phase
+        terms["dedup"] = out.dedup.dedup
+        total = total + lc.dedup_weight * out.dedup.dedup
     return total, terms
 
 
@@ -167,7 +151,7 @@ def make_train_step(config, model, tx, mesh: Mesh, online_relations: bool = Fals
                                    online_relations, method=MultiTaskNet.train_outputs,
                                    mutable=["frozen"])
         total, terms = compute_losses(out, config)
-        aux = dict(terms, num_proposals=jnp.mean(out["num_proposals"]))
+        aux = dict(terms, num_proposals=jnp.mean(out.num_proposals))
         return total, (aux, updated.get("frozen", frozen))
 
     def step(state: TrainState, batch):
