@@ -9,7 +9,7 @@ input normalisation), the region statistics (with and without box masks) and the
 
 Each graph is checked against ``jax_reference`` on random inputs (``compare_with_onnxruntime``)
 and against the network's own composition (``object_outputs`` / ``relation_outputs`` /
-``dedup_outputs``) on real RoIAlign outputs, with the box masks, pixel crops and pair geometry
+``Dedup``) on real RoIAlign outputs, with the box masks, pixel crops and pair geometry
 computed on the host as ``docs/onnx.md``'s recipe says.
 
 Tolerance: max |onnx - jax| / max |jax| < TOL per output (measured: a few 1e-6 at most).
@@ -201,8 +201,8 @@ def test_heads_match_the_network_composition(variant):
         valid = jnp.ones((1, d), bool)
         rel, _ = m.relation_outputs(feats, boxes, valid, image)
         pi, pj = ordered_pairs(d)
-        unions = m.pool(feats, union_box(boxes[:, pi], boxes[:, pj], xp=jnp))
-        dup = m.dedup_outputs(feats, boxes, classes, scores, valid)[0] if dedup else rel
+        unions = m.objects.pooler(feats, union_box(boxes[:, pi], boxes[:, pj], xp=jnp))
+        dup = m.dedup(feats, boxes, classes, scores, valid)[0] if dedup else rel
         return pooled[0], logits[0], deltas[0], g_deltas[0], g_logits[0], rel[0], unions, dup
 
     pooled, logits, deltas, g_deltas, g_logits, rel, unions, dup = jax.device_get(

@@ -382,7 +382,12 @@ def test_conv5_copies_match_layer4(tiny, branch, seq):
     """Each conv5 copy (stride 2: 7x7 -> 4x4, eval BN) + spatial mean."""
     _, model, variables, sd, _ = tiny
     pooled = np.random.default_rng(3).normal(0, 1, (3, 64, 7, 7))
-    ours = apply(model, variables, lambda m, x: m.roi_vectors(branch, x), nhwc(pooled))
+    def vectors(m, x):
+        rel = m.relation
+        return {"obj": m.objects.features, "rel_o1": rel.o1, "rel_o2": rel.o2,
+                "rel_union": rel.union}[branch](x)
+
+    ours = apply(model, variables, vectors, nhwc(pooled))
     ref = sequential_blocks(pooled, sd, f"{seq}.0", stride=2)
     assert ref.shape[2:] == (4, 4)
     close(ours, ref.mean(axis=(2, 3)))
@@ -391,7 +396,7 @@ def test_conv5_copies_match_layer4(tiny, branch, seq):
 def test_object_head_is_the_linears(tiny):
     cfg, model, variables, sd, _ = tiny
     x = np.random.default_rng(4).normal(0, 1, (5, 128))
-    logits, deltas = apply(model, variables, lambda m, v: m.object_head(v),
+    logits, deltas = apply(model, variables, lambda m, v: m.objects.object_head(v),
                            jnp.asarray(x, jnp.float32))
     close(logits, linear(x, sd, "VMRN_obj_cls_score"))
     close(deltas, linear(x, sd, "VMRN_obj_bbox_pred").reshape(5, -1, 4))
@@ -401,7 +406,7 @@ def test_relation_head_is_the_classifier_in_eval_mode(tiny):
     """fc1 -> BatchNorm1d (running statistics) -> ReLU -> fc2 -> ... -> outlayer."""
     _, model, variables, sd, _ = tiny
     f1, f2, fu = np.random.default_rng(5).normal(0, 1, (3, 6, 128))
-    ours = apply(model, variables, lambda m, a, b, c: m.relation_head(a, b, c),
+    ours = apply(model, variables, lambda m, a, b, c: m.relation.relation_head(a, b, c),
                  *(jnp.asarray(v, jnp.float32) for v in (f1, f2, fu)))
     close(ours, vmrn_rel_classifier(np.concatenate([f1, f2, fu], axis=-1), sd))
 
@@ -416,7 +421,7 @@ def test_grasp_head_reorders_anchors_and_flips_the_angle(tiny):
     cfg, model, variables, sd, _ = tiny
     k, std = cfg.model.grasp.k, cfg.model.grasp.std
     pooled = np.random.default_rng(6).normal(0, 1, (2, 64, 7, 7))
-    deltas, logits = apply(model, variables, lambda m, x: m.grasp_head(x), nhwc(pooled))
+    deltas, logits = apply(model, variables, lambda m, x: m.grasp.grasp_head(x), nhwc(pooled))
     loc, prob = mgn(pooled, sd)
     cells = loc.shape[1] // k
     loc4 = loc.reshape(2, cells, k, 5)

@@ -22,7 +22,7 @@ def test_paper_network_uses_the_authors_anchors_proposals_and_relation_pooling(t
     v = {"params": state.params, "frozen": state.frozen}
     h, w = (feature_size(n, "caffe") for n in cfg.data.canvas)
     r = cfg.model.rpn
-    anchors = model.anchors()
+    anchors = model.apply(v, method=lambda m: m.rpn.anchors())
     want = rpn_anchors_py_faster_rcnn(h, w, 16, r.base_size, tuple(r.scales), tuple(r.ratios))
     np.testing.assert_array_equal(anchors, want)
     assert not np.allclose(anchors, rpn_anchors(h, w, 16, r.base_size, tuple(r.scales),
@@ -42,6 +42,6 @@ def test_paper_network_uses_the_authors_anchors_proposals_and_relation_pooling(t
 
     feats = jnp.asarray(np.random.default_rng(1).normal(size=(1, h, w, 64)), jnp.float32)
     boxes = jnp.array([[[4.0, 6.0, 50.0, 40.0], [30.0, 20.0, 90.0, 80.0]]])
-    got = model.apply(v, feats, boxes, method=lambda m, f, b: m.pool_pairs(f, b))
+    got = model.apply(v, feats, boxes, method=lambda m, f, b: m.relation.pooler(f, b))
     np.testing.assert_array_equal(np.asarray(got), np.asarray(
         roi_pool_per_image(feats, boxes, cfg.model.roi.pool_size, 1 / 16)).reshape(got.shape))

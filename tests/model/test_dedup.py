@@ -171,9 +171,9 @@ def test_network_with_dedup_trains_the_head_and_predict_rescores_by_the_formula(
         rpn_logits, rpn_deltas = m.rpn(feats)
         props, prop_valid = m.propose(rpn_logits, rpn_deltas, image_size,
                                       m.cfg.rpn.pre_nms_test, m.cfg.rpn.post_nms_test)
-        det = m.test_detections(feats, props, prop_valid, image_size,
-                                m.cfg.test.max_detections, m.cfg.test.score_threshold)
-        logits, _ = m.dedup_outputs(feats, *det[:4])
+        det, _, _ = m.objects.detect(feats, props, prop_valid, image_size,
+                                     m.cfg.test.max_detections, m.cfg.test.score_threshold)
+        logits, _ = m.dedup(feats, *det[:4])
         return det[:4], logits
 
     (boxes, classes, scores, valid), logits = jax.device_get(

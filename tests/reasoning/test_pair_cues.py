@@ -149,7 +149,7 @@ def test_box_masks_make_the_union_branch_ordered(variant):
 
     def union_vec(m, pooled, x, y):
         masks = union_masks(x, y, u, g).astype(pooled.dtype)
-        return m.roi_vectors("rel_union", jnp.concatenate([pooled, masks], axis=-1))
+        return m.relation.union(jnp.concatenate([pooled, masks], axis=-1))
 
     ij = model.apply(v, pooled, b1, b2, method=union_vec)
     ji = model.apply(v, pooled, b2, b1, method=union_vec)
@@ -171,7 +171,7 @@ def test_pixel_branch_reads_only_the_union_box(variant):
     style = variant.model.backbone.style
 
     def fp(m, images):
-        return m.rel_pixels(union_pixels(images, b1, b2, u, s, style))
+        return m.relation.pixels(union_pixels(images, b1, b2, u, s, style))
 
     f = jax.jit(lambda v, x: model.apply(v, x, method=fp))
     base = np.asarray(f(v, img))
@@ -184,7 +184,7 @@ def test_pixel_branch_reads_only_the_union_box(variant):
     assert float(np.max(np.abs(np.asarray(f(v, inside)) - base))) > 1e-4
     # (o1, o2) swapped: the masks swap, so the pair is ordered here too.
     swapped = jax.jit(lambda v, x: model.apply(
-        v, x, method=lambda m, x: m.rel_pixels(union_pixels(x, b2, b1, u, s, style))))(v, img)
+        v, x, method=lambda m, x: m.relation.pixels(union_pixels(x, b2, b1, u, s, style))))(v, img)
     assert float(np.max(np.abs(np.asarray(swapped) - base))) > 1e-4
 
 
@@ -221,7 +221,7 @@ def test_region_stats_branch_is_ordered(variant):
     u = union_box(b1, b2, xp=jnp)
 
     def region_vec(m, x, y):
-        return m.rel_region(pooled, union_masks(x, y, u, g))
+        return m.relation.region(pooled, union_masks(x, y, u, g))
 
     ij = model.apply(v, b1, b2, method=region_vec)
     ji = model.apply(v, b2, b1, method=region_vec)

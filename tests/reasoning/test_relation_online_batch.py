@@ -57,12 +57,12 @@ def test_online_phase_runs_the_relation_batch_norm_once_on_both_pair_sets(online
     assert sorted(names) == [f"bn{i}" for i in range(len(cfg.model.relation.hidden))], names
     _, x, valid, train = calls[0]
     assert train
-    b, p = out["rel_valid"].shape
+    b, p = out.relation.pair_valid.shape
     # one batch: image i's ground-truth pairs at row 2i, its detections' pairs at row 2i + 1
     assert x.shape[:2] == valid.shape == (2 * b, p)
-    np.testing.assert_array_equal(valid[0::2], out["rel_valid"])
+    np.testing.assert_array_equal(valid[0::2], out.relation.pair_valid)
     # the online pairs' mask is the detections' pair mask and their labels' validity
-    assert not np.any(out["rel_valid_online"] & ~valid[1::2])
+    assert not np.any(out.relation.online_pair_valid & ~valid[1::2])
     assert valid[0::2].any() and valid[1::2].any()
 
 
