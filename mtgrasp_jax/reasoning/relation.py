@@ -3,8 +3,9 @@ the o1 / o2 / union branches (and the synthetic default's pair cues), the head, 
 and the reading of a pair's two directions.
 
 For D object slots the head scores every ordered pair (i, j), i != j (``ordered_pairs``:
-row-major, P = D (D - 1)), from three feature vectors: o1's, o2's and their union box's. Labels are ``labels`` ids, for (o1, o2):
-PARENT (o2 lies on o1), CHILD (o1 lies on o2), NONE (``docs/conventions.md``).
+row-major, P = D (D - 1)), from three feature vectors: o1's, o2's and their union box's.
+Labels are ``labels`` ids, for (o1, o2): PARENT (o2 lies on o1), CHILD (o1 lies on o2), NONE
+(``docs/conventions.md``).
 """
 
 from __future__ import annotations
