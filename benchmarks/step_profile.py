@@ -5,7 +5,7 @@
 Compiles the train step on random-content batches of the config's exact shapes (as
 ``benchmarks/train_step.py``; ``--online``: the online-relation phase's step), traces ``--steps``
 steps with ``jax.profiler`` and adds up the time of every XLA op by the model path in its HLO
-metadata (``MultiTaskNet.relation_outputs/...``), forward and backward apart. Ops without
+metadata (e.g. ``OP2L.__call__/...``), forward and backward apart. Ops without
 metadata (mostly the weight-gradient convolutions) are "(no op name)". Prints the parts, the op
 kinds and the costliest single ops, and writes
 ``benchmarks/results/step_profile_<config>[_online].json``.

@@ -32,9 +32,8 @@ def get_config():
     b.conv5_blocks = 1
     b.stem_pool = "pytorch"
     m.rpn.hidden = 128
-    # Half-octave anchors (45-181 px) and the boxes' aspect ratios: the objects' boxes are
-    # 52-132 px (sqrt of the area, 1st-99th percentile), h/w 0.35-3.1. With octave scales
-    # (64, 128, 256) 63% of the objects had no anchor at IoU >= 0.7 (bars: 73%); now 12%.
+    # Half-octave anchors and the boxes' aspect ratios, fitted to the scenes' box sizes
+    # (the figures: docs/experiments.md, "Figures behind the default's settings").
     m.rpn.scales = (2.83, 4.0, 5.66, 8.0, 11.3)
     m.rpn.ratios = (0.33, 0.5, 1.0, 2.0, 3.0)
     # ATSS-style extra positives: each object's 8 best anchors reaching IoU 0.5 (thin bars
@@ -42,10 +41,8 @@ def get_config():
     m.rpn.positive_top_k = 8
     m.rpn.top_k_min_iou = 0.5
     # Label every anchor, also those over the image's edge (Detectron2's rule; the paper's
-    # code ignores them). Two anchor shapes (about 314 x 104 px) never lie inside this canvas:
-    # under the paper's rule their outputs never train, and their boxes, scored near 0.5 (above
-    # nearly all trained background anchors), took 116 of the 256 training proposals per image
-    # and 23 of the 100 at test (docs/experiments.md).
+    # code ignores them): two anchor shapes never lie inside this canvas, and under the paper's
+    # rule their untrained boxes crowd out the proposals (docs/experiments.md).
     m.rpn.allowed_border = -1.0
     m.rpn.min_size = 1.0
     m.rpn.pre_nms_train = 2000
@@ -56,8 +53,8 @@ def get_config():
     m.roi.batch_per_image = 32
     m.roi.fg_fraction = 0.5
     m.roi.bg_iou_lo = 0.1      # negatives overlap an object (part boxes: "bar" on an L's arm)
-    # Light RoI heads (not the paper's conv5 copies; docs/experiments.md): on this CPU
-    # they cost 0.27 s per step instead of 0.35 s and learn the shapes faster.
+    # Light RoI heads (not the paper's conv5 copies): cheaper per step on a CPU, and they
+    # learn the shapes faster (docs/experiments.md).
     m.roi.head = "mlp"
     m.roi.mlp_dims = (512, 512)
     m.grasp.head_width = 64
