@@ -7,7 +7,7 @@ import numpy as np
 import onnx
 import pytest
 
-from mtgrasp_jax.model.resnet import max_pool_3x3_s2
+from mtgrasp_jax.layers.resnet import max_pool_3x3_s2
 from mtgrasp_jax.onnx import graph as og
 from mtgrasp_jax.onnx.verify import onnxruntime_session
 

@@ -13,7 +13,7 @@ One Flax Linen module, ``MultiTaskNet``, with two entry points that are pure fun
 The stages, each a module built once from the config with plain-valued fields
 (``from_config``), each with its forward, targets, loss and decoding in its own file:
 
-* backbone: ``model/resnet.py`` (ResNet to C4, stride 16);
+* backbone: ``layers/resnet.py`` (ResNet to C4, stride 16);
 * perception: ``perception/rpn.RPN``, ``perception/detection.ObjectBranch``,
   ``perception/grasp.GraspBranch``, ``perception/dedup.Dedup`` (the synthetic default's
   duplicate suppression);
@@ -27,12 +27,12 @@ so the parameter paths are the checkpoints': ``backbone``, ``rpn``, ``obj_conv5`
 
 All coordinates are CANVAS pixels, x1y1x2y2 boxes and (cx, cy, w, h, theta) grasps
 (``docs/conventions.md``). Images are (B, Hc, Wc, 3) float32 RGB in [0, 255]; the backbone's
-normalisation (``model/resnet.normalise_image``) happens here.
+normalisation (``layers/image.normalise_image``) happens here.
 
 Variable collections: ``params`` (trainable, but the frozen stages are masked in the optimizer)
 and ``frozen`` (BatchNorm statistics, never trained by gradient: the backbone's and the conv5
 copies' FrozenBatchNorm and the grasp trunk's, fixed; the relation MLP's BatchNorm1d running
-statistics, which the train step moves (``model/batch_norm.py``)).
+statistics, which the train step moves (``layers/batch_norm.py``)).
 """
 
 from __future__ import annotations
@@ -44,13 +44,9 @@ import jax
 import jax.numpy as jnp
 
 from mtgrasp_jax.labels import class_list_by_name
+from mtgrasp_jax.layers.image import normalise_image
+from mtgrasp_jax.layers.resnet import backbone_from_config, feature_size, out_channels
 from mtgrasp_jax.model.options import check_model_config
-from mtgrasp_jax.model.resnet import (
-    backbone_from_config,
-    feature_size,
-    normalise_image,
-    out_channels,
-)
 from mtgrasp_jax.perception import dedup, detection, grasp, rpn
 from mtgrasp_jax.reasoning import relation
 

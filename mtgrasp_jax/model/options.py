@@ -11,7 +11,7 @@ from mtgrasp_jax.reasoning import relation
 
 ROI_HEADS = ("conv5", "mlp")
 POOL_MODES = ("align", "align_avg")   # torchvision RoIAlign; the authors' RoIAlignAvg
-STEM_POOLS = ("pytorch", "caffe")     # model/resnet.max_pool_3x3_s2
+STEM_POOLS = ("pytorch", "caffe")     # layers/resnet.max_pool_3x3_s2
 # Box arithmetic: "continuous" (0-based continuous pixels, docs/conventions.md) or
 # "py_faster_rcnn" (the authors': their rounded anchors, "+1" widths in the RPN and detection
 # targets, decoding, clipping to the last pixel and NMS IoU).

@@ -63,7 +63,7 @@ def metadata(config, model, protos: dict, class_names) -> dict:
     """``metadata.json``: every parameter the host-side steps of ``docs/onnx.md`` need, and
     each graph's inputs and outputs."""
     from mtgrasp_jax.labels import RELATION_NAMES
-    from mtgrasp_jax.model.resnet import FEATURE_STRIDE
+    from mtgrasp_jax.layers.resnet import FEATURE_STRIDE
 
     c = model.cfg
     bb, rel = c.backbone, c.relation

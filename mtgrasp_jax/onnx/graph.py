@@ -13,7 +13,7 @@ import numpy as np
 
 OPSET = 17
 IR_VERSION = 8
-GN_EPS = 1e-6  # flax.linen.GroupNorm's default epsilon (model/resnet._GroupNorm keeps it)
+GN_EPS = 1e-6  # flax.linen.GroupNorm's default epsilon (layers/resnet._GroupNorm keeps it)
 
 
 class Graph:
@@ -101,7 +101,7 @@ def conv(g: Graph, x: str, kernel, bias, stride: int, pad: int, name: str) -> st
 def group_norm(g: Graph, x: str, scale, bias, name: str) -> str:
     """flax GroupNorm over NCHW ``x``: per (sample, group) mean / variance over (C/G, H, W),
     decomposed (ONNX's own GroupNormalization changed its semantics at opset 21)."""
-    from mtgrasp_jax.model.resnet import groupnorm_groups
+    from mtgrasp_jax.layers.resnet import groupnorm_groups
 
     c = int(np.shape(scale)[0])
     groups = groupnorm_groups(c)
@@ -124,7 +124,7 @@ def conv_norm(g: Graph, x: str, params: dict, frozen: dict, conv_name: str, norm
     """conv (no bias) -> FrozenBN (folded into the conv: per output channel
     ``a = scale / sqrt(var + BN_EPS)``, ``b = bias - mean * a``, in float64) or GroupNorm ->
     optional ReLU."""
-    from mtgrasp_jax.model.resnet import BN_EPS
+    from mtgrasp_jax.layers.resnet import BN_EPS
 
     kernel = f32(params[conv_name]["kernel"])
     pad = kernel.shape[0] // 2
@@ -145,7 +145,7 @@ def conv_norm(g: Graph, x: str, params: dict, frozen: dict, conv_name: str, norm
 
 def res_block(g: Graph, x: str, kind: str, params: dict, frozen: dict, stride: int,
               stride_in_1x1: bool, norm: str, name: str) -> str:
-    """Bottleneck / BasicBlock of model/resnet.py on NCHW ``x``."""
+    """Bottleneck / BasicBlock of layers/resnet.py on NCHW ``x``."""
 
     def cn(inp, i, s, relu, conv_name=None, bn=None):
         return conv_norm(g, inp, params, frozen, conv_name or f"conv{i}", bn or f"bn{i}", norm,
@@ -184,7 +184,7 @@ def stage(g: Graph, x: str, kind: str, params: dict, frozen: dict, num_blocks: i
 
 
 def max_pool_3x3_s2(g: Graph, x: str, h: int, w: int, mode: str, name: str) -> str:
-    """model/resnet.max_pool_3x3_s2 on NCHW ``x`` of spatial size (h, w): -inf Pad + VALID."""
+    """layers/resnet.max_pool_3x3_s2 on NCHW ``x`` of spatial size (h, w): -inf Pad + VALID."""
     if mode == "pytorch":
         (pt, pb), (pl, pr) = (1, 1), (1, 1)
     elif mode == "caffe":
@@ -199,7 +199,7 @@ def max_pool_3x3_s2(g: Graph, x: str, h: int, w: int, mode: str, name: str) -> s
 
 def conv5(g: Graph, x: str, head, params: dict, frozen: dict, name: str) -> str:
     """``resnet.ResNetConv5Head`` (layer4) on NCHW ``x``; ``head`` is the bound Flax module."""
-    from mtgrasp_jax.model.resnet import arch_spec
+    from mtgrasp_jax.layers.resnet import arch_spec
 
     kind, sizes, _ = arch_spec(head.depth, base_width=head.base_width)
     n = head.num_blocks if head.num_blocks is not None else sizes[3]
@@ -218,9 +218,9 @@ def dense(g: Graph, x: str, params: dict, name: str) -> str:
 
 def layer_folded(params: dict, frozen: dict, layer: str, bn: str) -> tuple[np.ndarray, np.ndarray]:
     """(kernel, bias) of ``params[layer]``, with the inference-mode BatchNorm ``bn`` that
-    follows it folded in when the module has one (``model.batch_norm``: the grasp trunk's
+    follows it folded in when the module has one (``layers.batch_norm``: the grasp trunk's
     ``eval_bn``, the relation MLP's ``batch_norm``; a bias-free layer then gets a bias)."""
-    from mtgrasp_jax.model.batch_norm import fold_batch_norm
+    from mtgrasp_jax.layers.batch_norm import fold_batch_norm
 
     kernel, bias = params[layer]["kernel"], params[layer].get("bias")
     if bn in params:

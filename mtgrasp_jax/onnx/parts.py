@@ -32,12 +32,8 @@ def relation_input_names(model) -> tuple[str, ...]:
 
 def build_backbone_rpn(model, variables):
     """``image`` (N, Hc, Wc, 3) RGB 0..255 -> ``features``, ``rpn_logits``, ``rpn_deltas``."""
-    from mtgrasp_jax.model.resnet import (
-        LAYER_STRIDES,
-        arch_spec,
-        feature_size,
-        pixel_normalisation,
-    )
+    from mtgrasp_jax.layers.image import pixel_normalisation
+    from mtgrasp_jax.layers.resnet import LAYER_STRIDES, arch_spec, feature_size
 
     m = model.bind(variables)
     params, frozen = ops.split_variables(variables)
@@ -99,10 +95,10 @@ def _variables(tree: dict, module) -> dict:
 
 def _roi_branch(g: Graph, nhwc: str, nchw: str | None, channels: int, grid: int, module,
                 params: dict, frozen: dict) -> str:
-    """A RoI feature branch (``model/roi_mlp.RoIBranch``) on pooled RoIs -> (R, F) vectors:
+    """A RoI feature branch (``layers/roi_mlp.RoIBranch``) on pooled RoIs -> (R, F) vectors:
     a conv5 copy + spatial mean on the ``nchw`` input, or an ``RoIMLP`` on the ``nhwc`` one
     of ``channels``."""
-    from mtgrasp_jax.model.resnet import ResNetConv5Head
+    from mtgrasp_jax.layers.resnet import ResNetConv5Head
 
     name = module.name
     if isinstance(module, ResNetConv5Head):

@@ -31,9 +31,9 @@ import jax
 import jax.numpy as jnp
 
 from mtgrasp_jax.geometry import boxes as box_ops
+from mtgrasp_jax.layers.pooling import RoIPooler
 from mtgrasp_jax.ops.loss_terms import safe_div, sigmoid_cross_entropy
 from mtgrasp_jax.perception.detection import Detections
-from mtgrasp_jax.perception.pooling import RoIPooler
 
 NUM_GEOMETRY = 10  # pair_geometry's features besides the two class one-hots
 

@@ -1,7 +1,7 @@
 """Object detection (:class:`ObjectBranch`): the RoI pooling and feature branch, the object
 head, RoI sampling and targets, its loss, the two-pass refinement and class-wise NMS.
 
-The RoI feature vectors come from the branch of ``model.roi.head`` (``model/roi_mlp.RoIBranch``:
+The RoI feature vectors come from the branch of ``model.roi.head`` (``layers/roi_mlp.RoIBranch``:
 the paper's conv5 copy + spatial mean, or the light MLP); the head maps them to class logits
 (background = class 0) and class-specific box deltas. Boxes are x1y1x2y2 canvas pixels
 (``docs/conventions.md``); static shapes.
@@ -16,12 +16,12 @@ import jax
 import jax.numpy as jnp
 
 from mtgrasp_jax.geometry import boxes as box_ops
-from mtgrasp_jax.model.roi_mlp import RoIBranch
+from mtgrasp_jax.layers.pooling import RoIPooler
+from mtgrasp_jax.layers.roi_mlp import RoIBranch
 from mtgrasp_jax.ops import sampling
 from mtgrasp_jax.ops.loss_terms import safe_div, smooth_l1, softmax_cross_entropy
 from mtgrasp_jax.ops.nms import class_wise_nms
 from mtgrasp_jax.ops.selection import gather_rows
-from mtgrasp_jax.perception.pooling import RoIPooler
 
 _normal = nn.initializers.normal
 

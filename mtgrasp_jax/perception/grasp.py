@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from mtgrasp_jax.geometry import grasps as grasp_ops
-from mtgrasp_jax.model.batch_norm import EvalBatchNorm
+from mtgrasp_jax.layers.batch_norm import EvalBatchNorm
 from mtgrasp_jax.ops import anchors as anchor_ops
 from mtgrasp_jax.ops.loss_terms import safe_div, smooth_l1, softmax_cross_entropy
 from mtgrasp_jax.perception.detection import ObjectSample

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mtgrasp_jax.geometry import boxes as box_ops
-from mtgrasp_jax.model.resnet import FEATURE_STRIDE
+from mtgrasp_jax.layers.resnet import FEATURE_STRIDE
 from mtgrasp_jax.ops import sampling
 from mtgrasp_jax.ops.anchors import rpn_anchors, rpn_anchors_py_faster_rcnn
 from mtgrasp_jax.ops.loss_terms import safe_div, sigmoid_cross_entropy, smooth_l1

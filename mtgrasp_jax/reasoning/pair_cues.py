@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from mtgrasp_jax.geometry import boxes as box_ops
-from mtgrasp_jax.model.resnet import normalise_image
+from mtgrasp_jax.layers.image import normalise_image
 from mtgrasp_jax.ops.roi_align import roi_align_gather
 
 

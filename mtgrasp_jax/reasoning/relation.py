@@ -20,11 +20,11 @@ import numpy as np
 
 from mtgrasp_jax.geometry import boxes as box_ops
 from mtgrasp_jax.labels import MIRROR_INDEX, NONE, NUM_RELATIONS, combine_directions
-from mtgrasp_jax.model.batch_norm import MaskedBatchNorm
-from mtgrasp_jax.model.roi_mlp import RoIBranch
+from mtgrasp_jax.layers.batch_norm import MaskedBatchNorm
+from mtgrasp_jax.layers.pooling import RoIPooler
+from mtgrasp_jax.layers.roi_mlp import RoIBranch
 from mtgrasp_jax.ops.loss_terms import safe_div, softmax_cross_entropy
 from mtgrasp_jax.perception.detection import Detections
-from mtgrasp_jax.perception.pooling import RoIPooler
 from mtgrasp_jax.reasoning import pair_cues
 
 _normal = nn.initializers.normal

@@ -9,7 +9,7 @@ schedule, weight decay on kernels only, and frozen stages.
 * weight decay (added to the gradient before momentum, as PyTorch's SGD): on conv and dense
   kernels only; never on biases or BatchNorm scales (the backbone's BatchNorm statistics and
   affine terms are in the ``frozen`` collection and never reach the optimizer; the heads'
-  BatchNorm scale and bias, ``model/batch_norm.py``, are trained without decay);
+  BatchNorm scale and bias, ``layers/batch_norm.py``, are trained without decay);
 * frozen stages: every parameter under ``backbone/<stage>`` for the configured stages gets a
   zero update (and the forward pass stops gradients there anyway);
 * ``train.grad_clip`` > 0 clips by the global norm of the trained parameters' gradients,

@@ -146,7 +146,7 @@ def make_train_step(config, model, tx, mesh: Mesh, online_relations: bool = Fals
 
     def loss_fn(params, frozen, batch, key):
         # "frozen" is mutable: the relation MLP's BatchNorm1d moves its running statistics
-        # (model/batch_norm.py); every other statistic comes back unchanged.
+        # (layers/batch_norm.py); every other statistic comes back unchanged.
         out, updated = model.apply({"params": params, "frozen": frozen}, batch, key,
                                    online_relations, method=MultiTaskNet.train_outputs,
                                    mutable=["frozen"])

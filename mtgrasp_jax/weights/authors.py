@@ -41,7 +41,7 @@ authors                                     project (``params`` unless said othe
 BatchNorm weight, bias, running_mean, running_var are scale, bias, mean, var (eps 1e-5);
 ``*.num_batches_tracked`` is read by nobody (and absent from PyTorch 0.4.0 files). The heads'
 BatchNorms (``model.grasp.trunk_norm = "eval_bn"``, ``model.relation.mlp_norm = "batch_norm"``,
-``model/batch_norm.py``) keep their trainable scale and bias in ``params`` and their statistics
+``layers/batch_norm.py``) keep their trainable scale and bias in ``params`` and their statistics
 in ``frozen``. The grasp head's anchors: the authors' angles (-67.5, -22.5, 22.5, 67.5)
 count counter-clockwise on screen, the project's clockwise (``docs/conventions.md``), so the
 authors' anchor a is the project's k - 1 - a and its dθ output changes sign (weights and bias).
@@ -263,7 +263,7 @@ def _bias_free_conv(tree: _Tree, key: str, path: tuple[str, ...]) -> Rule | None
     return Rule("conv", ((f"{key}.weight", _oihw(k)),), ((("params", path + ("kernel",)), k),))
 
 
-# A head's BatchNorm (model/batch_norm.py): trainable scale / bias, statistics in "frozen".
+# A head's BatchNorm (layers/batch_norm.py): trainable scale / bias, statistics in "frozen".
 _HEAD_BN_LEAVES = (("params", "scale"), ("params", "bias"), ("frozen", "mean"),
                    ("frozen", "var"))
 

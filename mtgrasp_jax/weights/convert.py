@@ -8,7 +8,7 @@ torchvision's ``resnet101-*.pth`` and the caffe-style ``resnet101_caffe.pth`` us
 Faster R-CNN code share these names; they differ in where the stride sits and in the input
 normalisation, which is why the style must be given and is stored with the weights.
 
-Mapping (torch -> Flax; see :mod:`mtgrasp_jax.model.resnet` for the module layout):
+Mapping (torch -> Flax; see :mod:`mtgrasp_jax.layers.resnet` for the module layout):
 
 * ``conv1``/``bn1`` -> ``stem/conv1``, ``stem/bn1``;
 * ``layer{k}.{j}.conv{n}`` / ``bn{n}`` -> ``layer{k}/block_{j}/conv{n}`` / ``bn{n}``;
@@ -123,7 +123,8 @@ def convert_state_dict(state_dict: Mapping[str, Any], arch: str, style: str, *,
       the file's arch, and the keys with bad values (arrays that are not floating point,
       non-finite values, negative BatchNorm running variances: :func:`.layout.value_problems`).
     """
-    from mtgrasp_jax.model.resnet import BN_EPS, STYLES
+    from mtgrasp_jax.layers.image import STYLES
+    from mtgrasp_jax.layers.resnet import BN_EPS
 
     if style not in STYLES:
         raise WeightsError(f"unknown style {style!r}; expected one of {STYLES}")

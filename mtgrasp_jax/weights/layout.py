@@ -2,7 +2,7 @@
 
 Shared by the conversion (:mod:`.convert`), the ``.npz`` files (:mod:`.store`) and applying
 weights to a network (:mod:`.apply`). The shapes come from the models themselves
-(:mod:`mtgrasp_jax.model.resnet`, through ``jax.eval_shape``; imported only when asked for).
+(:mod:`mtgrasp_jax.layers.resnet`, through ``jax.eval_shape``; imported only when asked for).
 """
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ def arch_depth(arch: str) -> int:
 
 def depth_arch(depth: int | str) -> str:
     """101 -> 'resnet101' (the inverse of :func:`arch_depth`)."""
-    from mtgrasp_jax.model.resnet import canonical_depth
+    from mtgrasp_jax.layers.resnet import canonical_depth
 
     d = canonical_depth(depth)
     for a, v in ARCHS.items():
@@ -93,7 +93,7 @@ def model_shapes(arch: str, style: str = "torchvision") -> dict[str, Tree]:
     import jax
     import jax.numpy as jnp
 
-    from mtgrasp_jax.model.resnet import ResNetC4, ResNetConv5Head, out_channels
+    from mtgrasp_jax.layers.resnet import ResNetC4, ResNetConv5Head, out_channels
 
     depth = arch_depth(arch)
     c4, _ = out_channels(depth)

@@ -17,7 +17,7 @@ import pytest
 from ml_collections import ConfigDict
 
 from mtgrasp_jax import weights as W
-from mtgrasp_jax.model.resnet import ResNetC4, ResNetConv5Head, ResNetStage, Stem
+from mtgrasp_jax.layers.resnet import ResNetC4, ResNetConv5Head, ResNetStage, Stem
 
 EPS = 1e-5
 TV_LAYERS = {"resnet18": ("basic", (2, 2, 2, 2)), "resnet50": ("bottleneck", (3, 4, 6, 3)),

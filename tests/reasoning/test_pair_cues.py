@@ -1,5 +1,5 @@
 """The synthetic default's RoI heads and pair cues: "mlp" object / relation heads, box masks,
-the pixel branch and the region statistics (``model/roi_mlp.py``, ``reasoning/pair_cues.py``).
+the pixel branch and the region statistics (``layers/roi_mlp.py``, ``reasoning/pair_cues.py``).
 
 * ``geometry.boxes.box_coverage_grid`` against a supersampled rasterisation on random boxes
   (and one hand-worked case);

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from mtgrasp_jax.model.resnet import FEATURE_STRIDE
+from mtgrasp_jax.layers.resnet import FEATURE_STRIDE
 from mtgrasp_jax.ops.roi_align import roi_align_per_image
 from mtgrasp_jax.ops.roi_align_avg import roi_align_avg_per_image
 from mtgrasp_jax.ops.roi_pool import roi_pool_per_image

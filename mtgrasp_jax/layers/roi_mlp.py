@@ -1,5 +1,5 @@
 """The light RoI feature extractor of the synthetic default (``roi.head`` / ``relation.head``
-= "mlp"; the paper's is the conv5 copy of ``model/resnet.ResNetConv5Head`` + spatial mean)."""
+= "mlp"; the paper's is the conv5 copy of ``layers/resnet.ResNetConv5Head`` + spatial mean)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from typing import NamedTuple
 import flax.linen as nn
 import jax.numpy as jnp
 
-from mtgrasp_jax.model.resnet import Conv5Spec
+from mtgrasp_jax.layers.resnet import Conv5Spec
 
 
 class RoIMLP(nn.Module):

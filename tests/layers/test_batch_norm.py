@@ -1,4 +1,4 @@
-"""The heads' BatchNorms (``model/batch_norm.py``) against independent references: Flax's own
+"""The heads' BatchNorms (``layers/batch_norm.py``) against independent references: Flax's own
 ``nn.BatchNorm`` on the valid rows alone, and NumPy transcriptions of PyTorch's BatchNorm1d
 (training: batch mean and biased variance, running statistics moved with the unbiased variance
 and momentum 0.1; eval: the running statistics), on random inputs."""
@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mtgrasp_jax.model.batch_norm import EvalBatchNorm, MaskedBatchNorm, fold_batch_norm
+from mtgrasp_jax.layers.batch_norm import EvalBatchNorm, MaskedBatchNorm, fold_batch_norm
 
 EPS = 1e-5
 

@@ -17,15 +17,17 @@ Convolution kernels are the only trainable variables ("params"); every BatchNorm
 lives in the separate collection "frozen", so an optimiser over "params" never sees it.
 
 Input of the backbone: the already-normalised image, (N, H, W, 3) float; use
-:func:`normalise_image` with the style of the weights. Output: (N, H4, W4, C4) where the
-spatial size follows PyTorch's arithmetic (conv 7x7/2 pad 3, pool 3x3/2 pad 1, two 3x3/2 or
-1x1/2 convs), see :func:`feature_size`: for H divisible by 16 it is exactly H/16.
+:func:`mtgrasp_jax.layers.image.normalise_image` with the style of the weights. Output:
+(N, H4, W4, C4) where the spatial size follows PyTorch's arithmetic (conv 7x7/2 pad 3, pool
+3x3/2 pad 1, two 3x3/2 or 1x1/2 convs), see :func:`feature_size`: for H divisible by 16 it is
+exactly H/16.
 
 Styles:
 
-* ``'torchvision'``: stride of a bottleneck on its 3x3 conv; input RGB/255, ImageNet mean/std.
-* ``'caffe'``: stride on the first 1x1 conv (MSRA / Faster R-CNN caffe weights); input BGR
-  minus (102.9801, 115.9465, 122.7717), no scaling.
+* ``'torchvision'``: stride of a bottleneck on its 3x3 conv.
+* ``'caffe'``: stride on the first 1x1 conv (MSRA / Faster R-CNN caffe weights).
+
+Each style's input normalisation is in :mod:`mtgrasp_jax.layers.image`.
 
 Blocks are unrolled Python loops (``nn.scan`` over conv blocks is 5-18x slower on XLA:CPU when
 differentiated).
@@ -40,9 +42,10 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from mtgrasp_jax.layers.image import check_style
+
 Dtype = Any
 
-STYLES = ("caffe", "torchvision")
 STAGES = ("stem", "layer1", "layer2", "layer3")
 BN_EPS = 1e-5
 
@@ -98,51 +101,6 @@ def out_channels(depth: int | str, base_width: int | None = None) -> tuple[int, 
     kind, _, width = arch_spec(depth, base_width=base_width)
     e = _EXPANSION[kind]
     return width * 4 * e, width * 8 * e
-
-
-def _check_style(style: str) -> str:
-    if style not in STYLES:
-        raise ValueError(f"unknown style {style!r}; expected one of {STYLES}")
-    return style
-
-
-class PixelNormalisation(NamedTuple):
-    """``out[..., c] = (image_in_order[..., c] * scale - mean[c]) / std[c]``.
-
-    ``channel_order`` is the order the network expects ('BGR' or 'RGB'); mean/std are given in
-    that order.
-    """
-
-    channel_order: str
-    scale: float
-    mean: tuple[float, float, float]
-    std: tuple[float, float, float]
-
-
-def pixel_normalisation(style: str) -> PixelNormalisation:
-    """The input normalisation the weights of ``style`` were trained with."""
-    if _check_style(style) == "caffe":
-        return PixelNormalisation("BGR", 1.0, (102.9801, 115.9465, 122.7717), (1.0, 1.0, 1.0))
-    return PixelNormalisation("RGB", 1.0 / 255.0, (0.485, 0.456, 0.406), (0.229, 0.224, 0.225))
-
-
-def normalise_image(image_rgb_0_255, style: str, xp=jnp):
-    """RGB image(s) in [0, 255], (..., H, W, 3) -> normalised float32 input of the backbone.
-
-    ``xp`` is ``jax.numpy`` (default) or ``numpy``.
-    """
-    n = pixel_normalisation(style)
-    x = xp.asarray(image_rgb_0_255, dtype=xp.float32)
-    if n.channel_order == "BGR":
-        x = x[..., ::-1]
-    mean = xp.asarray(n.mean, dtype=xp.float32)
-    std = xp.asarray(n.std, dtype=xp.float32)
-    if n.scale != 1.0:
-        x = x * xp.float32(n.scale)
-    x = x - mean
-    if n.std != (1.0, 1.0, 1.0):
-        x = x / std
-    return x
 
 
 class FrozenBatchNorm(nn.Module):
@@ -356,7 +314,7 @@ def _check_frozen(frozen_stages: Sequence[str]) -> tuple[str, ...]:
 class ResNetC4(nn.Module):
     """ResNet up to conv4 (stem, layer1 stride 1, layer2 stride 2, layer3 stride 2): stride 16.
 
-    Input (N, H, W, 3), already normalised (see :func:`normalise_image`); output
+    Input (N, H, W, 3), already normalised (``layers/image.normalise_image``); output
     (N, H/16, W/16, C4) in ``dtype`` with C4 = ``out_channels(depth)[0]`` (1024 for 50/101,
     256 for 18, 64 for 'tiny').
 
@@ -387,7 +345,7 @@ class ResNetC4(nn.Module):
     def __call__(self, x):
         """x (N, H, W, 3) -> C4 (N, H/16, W/16, C4)."""
         kind, sizes, width = arch_spec(self.depth, self.stage_sizes, self.base_width)
-        s1x1 = _check_style(self.style) == "caffe"
+        s1x1 = check_style(self.style) == "caffe"
         frozen = _check_frozen(self.frozen_stages)
         if x.ndim != 4 or x.shape[-1] != 3:
             raise ValueError(f"expected (N, H, W, 3) input, got shape {x.shape}")
@@ -435,7 +393,7 @@ class ResNetConv5Head(nn.Module):
     @nn.compact
     def __call__(self, x):
         kind, sizes, width = arch_spec(self.depth, base_width=self.base_width)
-        s1x1 = _check_style(self.style) == "caffe"
+        s1x1 = check_style(self.style) == "caffe"
         c4, _ = out_channels(self.depth, self.base_width)
         if x.shape[-1] != c4:
             raise ValueError(
@@ -517,12 +475,10 @@ __all__ = [
     "FEATURE_STRIDE",
     "LAYER_STRIDES",
     "STAGES",
-    "STYLES",
     "BasicBlock",
     "Bottleneck",
     "Conv5Spec",
     "FrozenBatchNorm",
-    "PixelNormalisation",
     "ResNetC4",
     "ResNetConv5Head",
     "ResNetStage",
@@ -532,8 +488,6 @@ __all__ = [
     "canonical_depth",
     "feature_size",
     "max_pool_3x3_s2",
-    "normalise_image",
     "out_channels",
-    "pixel_normalisation",
     "stem_size",
 ]

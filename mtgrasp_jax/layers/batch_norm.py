@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mtgrasp_jax.model.resnet import BN_EPS  # PyTorch's BatchNorm default, the authors' everywhere
+from mtgrasp_jax.layers.resnet import BN_EPS  # PyTorch's BatchNorm default, the authors' everywhere
 
 MOMENTUM = 0.1       # PyTorch's: running = (1 - m) running + m batch
 

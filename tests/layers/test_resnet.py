@@ -10,15 +10,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mtgrasp_jax.model.resnet import (
+from mtgrasp_jax.layers.image import normalise_image, pixel_normalisation
+from mtgrasp_jax.layers.resnet import (
     FrozenBatchNorm,
     ResNetC4,
     ResNetConv5Head,
     feature_size,
     max_pool_3x3_s2,
-    normalise_image,
     out_channels,
-    pixel_normalisation,
 )
 
 KEY = jax.random.key(0)
