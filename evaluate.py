@@ -219,7 +219,7 @@ def evaluate_model(args) -> int:
         checkpoint_identity,
     )
     from mtgrasp_jax.evaluation.report import format_report
-    from mtgrasp_jax.training.checkpoint import CheckpointUnreadable, quiet_third_party_errors
+    from mtgrasp_jax.train_state.checkpoint import CheckpointUnreadable, quiet_third_party_errors
 
     if not os.path.isdir(args.ckpt):
         return error(f"--ckpt {args.ckpt}: no such directory")

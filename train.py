@@ -53,7 +53,7 @@ class UsageError(Exception):
 def fail(message: str, status: int = 2):
     """Print the one error line and exit; what third-party threads report while the process
     ends (orbax's abandoned reads of a checkpoint that did not fit) is not printed after it."""
-    from mtgrasp_jax.training.checkpoint import quiet_third_party_errors
+    from mtgrasp_jax.train_state.checkpoint import quiet_third_party_errors
 
     quiet_third_party_errors()
     print(f"error: {message}", file=sys.stderr, flush=True)

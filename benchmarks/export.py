@@ -24,7 +24,7 @@ IMAGE_SIZE = {"synthetic": (320, 320), "vmrd": (756, 1008), "vmrd_hires": (756, 
 
 
 def make_workdir(name: str, root: Path) -> Path:
-    from mtgrasp_jax.training.checkpoint import Checkpointer, save_config
+    from mtgrasp_jax.train_state.checkpoint import Checkpointer, save_config
     from mtgrasp_jax.training.step import build_model, init_state
 
     cfg = load_config(name)

@@ -22,7 +22,7 @@ from common import REPO, load_config, merge_rows, peak_rss_gib, print_table, wri
 def _random_batch(cfg, rng):
     import numpy as np
 
-    from mtgrasp_jax.training.step import dummy_batch
+    from mtgrasp_jax.train_state.state import dummy_batch
 
     b = dummy_batch(cfg)
     bsz, m = b["classes"].shape

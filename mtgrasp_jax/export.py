@@ -184,7 +184,7 @@ def exit_status(status: int):
     while the process ends (orbax's abandoned reads of a checkpoint that did not fit, each with
     a traceback) is not printed: the error line said what went wrong."""
     if status:
-        from mtgrasp_jax.training.checkpoint import quiet_third_party_errors
+        from mtgrasp_jax.train_state.checkpoint import quiet_third_party_errors
 
         sys.stderr.flush()
         quiet_third_party_errors()
@@ -204,7 +204,7 @@ def run_or_error_line(fn, workdir):
     except (OSError, ValueError) as e:
         # The command exits after this error line; orbax's threads that still run the abandoned
         # reads may raise at any moment until then.
-        from mtgrasp_jax.training.checkpoint import quiet_third_party_errors
+        from mtgrasp_jax.train_state.checkpoint import quiet_third_party_errors
 
         quiet_third_party_errors()
         text = (str(e).strip().splitlines() or [type(e).__name__])[0]

@@ -241,8 +241,8 @@ def main(argv=None) -> int:
                 np.savez(f, **out)
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
-        if "mtgrasp_jax.training.checkpoint" in sys.modules:   # a restore was under way
-            sys.modules["mtgrasp_jax.training.checkpoint"].quiet_third_party_errors()
+        if "mtgrasp_jax.train_state.checkpoint" in sys.modules:   # a restore was under way
+            sys.modules["mtgrasp_jax.train_state.checkpoint"].quiet_third_party_errors()
         return 2
     print(f"wrote {a.out}: " + ", ".join(f"{k} {v.shape}" for k, v in out.items()))
     return 0

@@ -2,7 +2,7 @@
 
 What the command lines and ``inference.Predictor.from_workdir`` load; the one place that knows
 how training lays out a workdir (``config.json`` read by ``defaults.load_saved_config``,
-``checkpoints/`` written by ``training.checkpoint.Checkpointer``). Reading a workdir writes
+``checkpoints/`` written by ``train_state.checkpoint.Checkpointer``). Reading a workdir writes
 nothing into it.
 """
 
@@ -15,8 +15,8 @@ import numpy as np
 from jax.sharding import SingleDeviceSharding
 
 from mtgrasp_jax.model.network import MultiTaskNet, build_model
-from mtgrasp_jax.training.checkpoint import Checkpointer, load_config
-from mtgrasp_jax.training.step import init_state
+from mtgrasp_jax.train_state.checkpoint import Checkpointer, load_config
+from mtgrasp_jax.train_state.state import new_state
 
 
 class UnusableWeights(ValueError):
@@ -54,7 +54,7 @@ def restore_workdir(workdir, step: int | None = None) -> tuple[object, MultiTask
     config's ``model.backbone_weights`` is cleared: the checkpoint holds every weight.
 
     ``FileNotFoundError`` naming ``workdir`` when it is not a folder, has no config.json or no
-    checkpoint (nothing is created in it); ``training.checkpoint.CheckpointUnreadable`` when
+    checkpoint (nothing is created in it); ``train_state.checkpoint.CheckpointUnreadable`` when
     the step's files do not restore; :class:`UnusableWeights` for BatchNorm statistics that
     are not finite or negative variances (:func:`statistics_problem`)."""
     p = Path(workdir)
@@ -70,7 +70,7 @@ def restore_workdir(workdir, step: int | None = None) -> tuple[object, MultiTask
     local = SingleDeviceSharding(jax.local_devices()[0])
     abstract = jax.tree_util.tree_map(
         lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=local),
-        jax.eval_shape(lambda: init_state(config, model, restoring=True)[0]))
+        jax.eval_shape(lambda: new_state(config, model)[0]))
     ckpt = Checkpointer(workdir, keep=config.train.keep_checkpoints, create=False)
     try:
         step = ckpt.latest_step() if step is None else step

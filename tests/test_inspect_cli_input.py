@@ -21,7 +21,7 @@ SIZE = 96   # the test image, W = H
 
 
 def _workdir(path, cfg, negative_var: bool):
-    from mtgrasp_jax.training.checkpoint import Checkpointer, save_config
+    from mtgrasp_jax.train_state.checkpoint import Checkpointer, save_config
     from mtgrasp_jax.weights import authors as A
     from mtgrasp_jax.weights import authors_workdir as AW
 
@@ -200,7 +200,7 @@ def test_an_unreadable_json_file_is_named_by_its_json_error(tmp_path):
     JSONDecodeError is not the reason given for a step that does not restore."""
     import json
 
-    from mtgrasp_jax.training.checkpoint import _unreadable
+    from mtgrasp_jax.train_state.checkpoint import _unreadable
 
     try:
         try:

@@ -18,7 +18,7 @@ TOL = 1e-4
 
 def test_cli_exports_a_trained_workdir(tiny_workdir, tiny_root, tmp_path, capsys):
     from mtgrasp_jax.inference import Predictor, load_image
-    from mtgrasp_jax.training.checkpoint import load_config
+    from mtgrasp_jax.train_state.checkpoint import load_config
 
     out = tmp_path / "onnx"
     assert ox.main(["--ckpt", str(tiny_workdir), "--out", str(out), "--verify"]) == 0

@@ -42,21 +42,21 @@ import numpy as np
 
 from mtgrasp_jax import distributed
 from mtgrasp_jax.atomic import write_text_atomic
-from mtgrasp_jax.training.budget import (
-    apply_values,
-    fit_num_steps,
-    online_fraction,
-    scaled_schedule,
-)
-from mtgrasp_jax.training.checkpoint import (
+from mtgrasp_jax.train_state.checkpoint import (
     Checkpointer,
     CheckpointMismatch,
     CheckpointUnreadable,
     quiet_third_party_errors,
     save_config,
 )
+from mtgrasp_jax.train_state.optimizer import make_optimizer
+from mtgrasp_jax.training.budget import (
+    apply_values,
+    fit_num_steps,
+    online_fraction,
+    scaled_schedule,
+)
 from mtgrasp_jax.training.config_check import check_config
-from mtgrasp_jax.training.optimizer import make_optimizer
 from mtgrasp_jax.training.step import (
     LOSS_TERMS,
     OPTIONAL_LOSS_TERMS,
@@ -382,7 +382,7 @@ class _BudgetFit:
 def _mismatch_message(path, workdir, config, error) -> str:
     """One sentence for a checkpoint that does not fit ``config``'s network: the model fields
     that differ from the workdir's ``config.json`` (when it reads), and orbax's first sentence."""
-    from mtgrasp_jax.training.checkpoint import load_config
+    from mtgrasp_jax.train_state.checkpoint import load_config
 
     def flat(tree, prefix="model."):
         out = {}
@@ -415,6 +415,6 @@ def _kept_checkpoint(ckpt, train_cfg) -> str:
 
 
 def _lr(config, step: int) -> float:
-    from mtgrasp_jax.training.optimizer import learning_rate_schedule
+    from mtgrasp_jax.train_state.optimizer import learning_rate_schedule
 
     return float(np.asarray(learning_rate_schedule(config.train)(step)))

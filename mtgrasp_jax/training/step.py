@@ -1,4 +1,4 @@
-"""Model construction, state initialisation, the total loss and the jitted train step.
+"""The trainer's initial state, the total loss and the jitted train step.
 
 The train step is one ``jax.jit`` over a 1-D data-parallel mesh (axis ``"data"``) of all
 devices: the batch is sharded along its first axis, the train state replicated; the state is
@@ -9,16 +9,13 @@ rows of the global batch (``shard_batch``).
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from mtgrasp_jax.model.network import MultiTaskNet, TrainOutputs, build_model
-from mtgrasp_jax.training.optimizer import make_optimizer
-from mtgrasp_jax.training.state import TrainState
+from mtgrasp_jax.model.network import MultiTaskNet, TrainOutputs
+from mtgrasp_jax.train_state.state import TrainState, new_state
 
 LOSS_TERMS = ("rpn_cls", "rpn_box", "rcnn_cls", "rcnn_box", "grasp_cls", "grasp_reg",
               "relation")
@@ -26,40 +23,12 @@ LOSS_TERMS = ("rpn_cls", "rpn_box", "rcnn_cls", "rcnn_box", "grasp_cls", "grasp_
 OPTIONAL_LOSS_TERMS = ("dedup",)
 
 
-def dummy_batch(config, batch_size: int | None = None) -> dict:
-    """A zero batch with the exact shapes and dtypes of ``data/record.py`` (for init/shapes)."""
-    b = batch_size or config.train.batch_size
-    h, w = config.data.canvas
-    m, g = config.data.max_objects, config.data.max_grasps
-    return dict(
-        image=np.zeros((b, h, w, 3), np.float32),
-        image_size=np.tile(np.array([[h, w]], np.int32), (b, 1)),
-        scale=np.ones((b,), np.float32),
-        boxes=np.tile(np.array([10.0, 10.0, 60.0, 60.0], np.float32), (b, m, 1)),
-        classes=np.ones((b, m), np.int32),
-        object_valid=np.zeros((b, m), bool),
-        relations=np.full((b, m, m), 2, np.int32),
-        grasps=np.tile(np.array([35.0, 35.0, 20.0, 10.0, 0.0], np.float32), (b, g, 1)),
-        grasp_owner=np.zeros((b, g), np.int32),
-        grasp_valid=np.zeros((b, g), bool),
-        index=np.zeros((b,), np.int32),
-    )
-
-
-def init_state(config, model=None, key=None, restoring: bool = False
-               ) -> tuple[TrainState, object]:
-    """Initialise parameters (random; plus the backbone weights file if configured) and the
-    optimizer. Returns (state, optimizer). ``restoring``: the state's structure for a checkpoint
-    that holds every weight (no warning about a missing backbone weights file)."""
-    model = model or build_model(config)
-    key = jax.random.PRNGKey(config.seed) if key is None else key
-    k_init, k_fwd, k_state = jax.random.split(key, 3)
-    batch = dummy_batch(config, 1)
-    init = jax.jit(functools.partial(model.init, method=MultiTaskNet.train_outputs))
-    variables = _compile_once(init, k_init, batch, k_fwd)(k_init, batch, k_fwd)
-    params, frozen = variables["params"], variables.get("frozen", {})
-    if (not restoring and not config.model.backbone_weights
-            and config.model.backbone.norm == "frozen_bn"):
+def init_state(config, model=None, key=None) -> tuple[TrainState, object]:
+    """The trainer's fresh state: :func:`train_state.state.new_state` (random parameters, the
+    optimizer's zero state) with the backbone weights file of ``model.backbone_weights`` put in
+    when one is configured (``weights.apply``). Returns (state, optimizer)."""
+    norm, path = config.model.backbone.norm, config.model.backbone_weights
+    if not path and norm == "frozen_bn":
         import logging
 
         logging.getLogger(__name__).warning(
@@ -67,37 +36,17 @@ def init_state(config, model=None, key=None, restoring: bool = False
             "unnormalised (identity BatchNorm) and a deep ResNet trained from scratch this way "
             "diverges; give --config.model.backbone_weights=FILE (the paper) or train from "
             "scratch with --config.model.backbone.norm=group")
-    if config.model.backbone_weights:
-        if config.model.backbone.norm != "frozen_bn":
-            raise ValueError("model.backbone_weights needs model.backbone.norm='frozen_bn' (the "
-                             f"converted BatchNorm statistics), got {config.model.backbone.norm!r}")
-        from mtgrasp_jax.weights.apply import apply_pretrained_to_network
+    if not path:
+        return new_state(config, model, key)
+    if norm != "frozen_bn":
+        raise ValueError("model.backbone_weights needs model.backbone.norm='frozen_bn' (the "
+                         f"converted BatchNorm statistics), got {norm!r}")
+    from mtgrasp_jax.weights.apply import apply_pretrained_to_network
 
-        params, frozen = apply_pretrained_to_network(params, frozen,
-                                                     config.model.backbone_weights,
-                                                     config.model.backbone)
-    tx = make_optimizer(params, config.train, config.model.backbone.frozen_stages)
-    opt_state = _compile_once(jax.jit(tx.init), params)(params)
-    state = TrainState(step=jnp.zeros((), jnp.int32), params=params, frozen=frozen,
-                       opt_state=opt_state, rng=k_state)
-    return state, tx
+    def pretrained(params, frozen):
+        return apply_pretrained_to_network(params, frozen, path, config.model.backbone)
 
-
-def _compile_once(fn, *args):
-    """Compile the jitted ``fn`` for ``args``, for a computation that runs once (the random
-    initialisers, the optimizer's zero state).
-
-    On XLA:CPU its LLVM code is built without optimisation (``xla_backend_optimization_level``
-    0): the initialisers' threefry and ``erf_inv`` code compiles several times faster and runs
-    slower, which for code that runs once is a net gain (``docs/experiments.md`` has the
-    timings). Floating-point results may differ in the last bit from an optimised compile (no
-    fast-math either way). Under a transformation (``jax.eval_shape(init_state)`` for the
-    shapes) it is ``fn`` itself.
-    """
-    if (jax.default_backend() != "cpu"
-            or any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(args))):
-        return fn
-    return fn.lower(*args).compile(compiler_options={"xla_backend_optimization_level": 0})
+    return new_state(config, model, key, pretrained)
 
 
 def place_state(state: TrainState, mesh: Mesh) -> TrainState:

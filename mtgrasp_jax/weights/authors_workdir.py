@@ -1,6 +1,6 @@
 """``import-authors``: the authors' all_in_one checkpoint -> a workdir of the config's network.
 
-The workdir is what training leaves (``mtgrasp_jax/training/checkpoint.py``): ``config.json``
+The workdir is what training leaves (``mtgrasp_jax/train_state/checkpoint.py``): ``config.json``
 and an orbax checkpoint at step 0 whose ``params`` and ``frozen`` are the converted weights
 (:mod:`.authors`), with the optimizer state of a fresh start; ``evaluate.py --ckpt``, ``demo.py
 --ckpt`` and ``inference.Predictor.from_workdir`` read it (``mtgrasp_jax.workdir``). Beside them
@@ -11,7 +11,6 @@ place whole (``mtgrasp_jax.atomic``).
 from __future__ import annotations
 
 import importlib.util
-import logging
 import os
 import zipfile
 from pathlib import Path
@@ -105,20 +104,13 @@ def check_config(config) -> list[str]:
 
 
 def abstract_state(config, model):
-    """``jax.eval_shape`` of ``training.step.init_state``: the TrainState's structure,
-    shapes and dtypes, nothing computed (its warning on missing backbone weights silenced:
-    the import provides them)."""
+    """``jax.eval_shape`` of ``train_state.state.new_state``: the TrainState's structure,
+    shapes and dtypes, nothing computed."""
     import jax
 
-    from mtgrasp_jax.training.step import init_state
+    from mtgrasp_jax.train_state.state import new_state
 
-    log = logging.getLogger("mtgrasp_jax.training.step")
-    level = log.level
-    log.setLevel(logging.ERROR)
-    try:
-        return jax.eval_shape(lambda: init_state(config, model, restoring=True)[0])
-    finally:
-        log.setLevel(level)
+    return jax.eval_shape(lambda: new_state(config, model)[0])
 
 
 def variable_shapes(state) -> dict:
@@ -151,12 +143,12 @@ def _read(src: str) -> dict[str, np.ndarray]:
 def build_state(config, abstract, converted):
     """The TrainState at step 0 holding ``converted`` (``{'params', 'frozen'}`` NumPy trees):
     each leaf cast to the abstract state's dtype, the optimizer state of a fresh start
-    (``training.optimizer.make_optimizer`` on these params), the rng of ``init_state``."""
+    (``train_state.optimizer.make_optimizer`` on these params), the rng of ``new_state``."""
     import jax
     import jax.numpy as jnp
 
-    from mtgrasp_jax.training.optimizer import make_optimizer
-    from mtgrasp_jax.training.state import TrainState
+    from mtgrasp_jax.train_state.optimizer import make_optimizer
+    from mtgrasp_jax.train_state.state import TrainState
 
     trees = {}
     for coll in ("params", "frozen"):
@@ -170,8 +162,8 @@ def build_state(config, abstract, converted):
     tx = make_optimizer(trees["params"], config.train, config.model.backbone.frozen_stages)
     opt_state = tx.init(trees["params"])
     if jax.tree.structure(opt_state) != jax.tree.structure(abstract.opt_state):
-        raise AssertionError("optimizer state does not match init_state's")  # a bug
-    rng = jax.random.split(jax.random.PRNGKey(config.seed), 3)[2]  # as init_state
+        raise AssertionError("optimizer state does not match new_state's")  # a bug
+    rng = jax.random.split(jax.random.PRNGKey(config.seed), 3)[2]  # as new_state
     return TrainState(step=jnp.zeros((), jnp.int32), params=trees["params"],
                       frozen=trees["frozen"], opt_state=opt_state, rng=rng)
 
@@ -239,7 +231,7 @@ def import_authors(src: str | os.PathLike, out: str | os.PathLike, config=None, 
     """
     from mtgrasp_jax.atomic import atomic_output_folder, write_json_atomic
     from mtgrasp_jax.labels import class_list_by_name
-    from mtgrasp_jax.training.checkpoint import Checkpointer, save_config
+    from mtgrasp_jax.train_state.checkpoint import Checkpointer, save_config
 
     src, out = os.fspath(src), Path(out)
     if (problem := out_problem(out, force)) is not None:

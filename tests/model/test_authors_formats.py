@@ -230,7 +230,7 @@ def test_integer_weights_and_negative_variances_are_refused(setup, tmp_path, cap
 
 def test_a_failed_write_is_one_line_and_leaves_nothing(setup, tmp_path, capsys, monkeypatch):
     """A full disk while the checkpoint is written: one line, no --out, no temporary folder."""
-    from mtgrasp_jax.training.checkpoint import Checkpointer
+    from mtgrasp_jax.train_state.checkpoint import Checkpointer
 
     t, sd = setup
     src = tmp_path / "a.npz"

@@ -17,7 +17,8 @@ from mtgrasp_jax.perception.detection import DetectionLoss
 from mtgrasp_jax.perception.grasp import GraspLoss
 from mtgrasp_jax.perception.rpn import RPNLoss
 from mtgrasp_jax.reasoning.relation import RelationLoss
-from mtgrasp_jax.training.step import compute_losses, dummy_batch
+from mtgrasp_jax.train_state.state import dummy_batch
+from mtgrasp_jax.training.step import compute_losses
 
 STAGES = ("rpn", "objects", "grasp", "relation", "dedup")
 

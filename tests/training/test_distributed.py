@@ -196,7 +196,7 @@ def _check_evaluate_names_the_checkpoint_that_does_not_restore(runs, capsys):
     import threading
 
     import evaluate
-    from mtgrasp_jax.training.checkpoint import quiet_abandoned_reads
+    from mtgrasp_jax.train_state.checkpoint import quiet_abandoned_reads
 
     hooks = sys.unraisablehook, threading.excepthook, sys.excepthook   # the error path quiets
     workdir = runs["base"] / "two_truncated"

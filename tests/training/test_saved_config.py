@@ -14,8 +14,8 @@ from mtgrasp_jax.defaults import (
     load_saved_config,
     paper_config,
 )
-from mtgrasp_jax.training.checkpoint import load_config as load_workdir_config
-from mtgrasp_jax.training.checkpoint import save_config
+from mtgrasp_jax.train_state.checkpoint import load_config as load_workdir_config
+from mtgrasp_jax.train_state.checkpoint import save_config
 
 BEFORE = Path(__file__).resolve().parents[1] / "fixtures" / "config_before_redesign.json"
 

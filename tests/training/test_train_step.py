@@ -8,12 +8,12 @@ import numpy as np
 from mtgrasp_jax.data.sources import load_records
 from mtgrasp_jax.model.network import MultiTaskNet
 from mtgrasp_jax.ops.anchors import rpn_anchors
+from mtgrasp_jax.train_state.state import dummy_batch
 from mtgrasp_jax.training.loop import make_train_iterator
 from mtgrasp_jax.training.step import (
     LOSS_TERMS,
     build_model,
     compute_losses,
-    dummy_batch,
     init_state,
     make_mesh,
     make_train_step,

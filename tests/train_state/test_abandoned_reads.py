@@ -7,7 +7,7 @@ import sys
 import threading
 import types
 
-from mtgrasp_jax.training import checkpoint
+from mtgrasp_jax.train_state import checkpoint
 
 
 def _raised_in(filename: str, exc: BaseException) -> BaseException:

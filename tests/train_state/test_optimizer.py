@@ -1,4 +1,4 @@
-"""train.optimizer: SGD with momentum and AdamW (training/optimizer.py) against a direct NumPy
+"""train.optimizer: SGD with momentum and AdamW (train_state/optimizer.py) against a direct NumPy
 transcription of their update rules, on random parameters and gradients over several steps:
 global-norm clipping first, weight decay on kernels only, the lr schedule read at each step,
 frozen backbone stages left untouched."""
@@ -12,7 +12,7 @@ import numpy as np
 import optax
 import pytest
 
-from mtgrasp_jax.training.optimizer import learning_rate_schedule, make_optimizer
+from mtgrasp_jax.train_state.optimizer import learning_rate_schedule, make_optimizer
 
 
 def _params(rng):

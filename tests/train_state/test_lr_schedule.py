@@ -1,5 +1,5 @@
 """train.lr_schedule: the step and cosine schedules against a direct transcription of their
-formulas (module docstring of training/optimizer.py) on random settings, and bad settings."""
+formulas (module docstring of train_state/optimizer.py) on random settings, and bad settings."""
 
 import math
 
@@ -7,7 +7,7 @@ import ml_collections
 import numpy as np
 import pytest
 
-from mtgrasp_jax.training.optimizer import learning_rate_schedule
+from mtgrasp_jax.train_state.optimizer import learning_rate_schedule
 
 
 def _train_cfg(**kw):
