@@ -24,8 +24,9 @@ IMAGE_SIZE = {"synthetic": (320, 320), "vmrd": (756, 1008), "vmrd_hires": (756, 
 
 
 def make_workdir(name: str, root: Path) -> Path:
+    from mtgrasp_jax.model.network import build_model
     from mtgrasp_jax.train_state.checkpoint import Checkpointer, save_config
-    from mtgrasp_jax.training.step import build_model, init_state
+    from mtgrasp_jax.training.step import init_state
 
     cfg = load_config(name)
     cfg.data.classes = "synthetic" if name == "synthetic" else "vmrd"

@@ -29,7 +29,8 @@ def measure(name: str, repeats: int) -> dict:
     import numpy as np
 
     from mtgrasp_jax.inference import Predictor
-    from mtgrasp_jax.training.step import build_model, init_state
+    from mtgrasp_jax.model.network import build_model
+    from mtgrasp_jax.training.step import init_state
 
     cfg = load_config(name)
     cfg.data.classes = "synthetic" if name == "synthetic" else "vmrd"

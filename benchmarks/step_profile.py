@@ -62,8 +62,8 @@ def profile(cfg, steps: int, online: bool, depth: int) -> dict:
     import jax
     import numpy as np
 
+    from mtgrasp_jax.model.network import build_model
     from mtgrasp_jax.training.step import (
-        build_model,
         init_state,
         make_mesh,
         make_train_step,

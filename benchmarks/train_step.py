@@ -66,8 +66,8 @@ def measure(name: str, steps: int, overrides=()) -> dict:
     import jax
     import numpy as np
 
+    from mtgrasp_jax.model.network import build_model
     from mtgrasp_jax.training.step import (
-        build_model,
         init_state,
         make_mesh,
         make_train_step,

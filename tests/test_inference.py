@@ -135,8 +135,7 @@ def test_refine_boxes_is_a_second_head_pass_with_averaged_probabilities(tiny_wor
     import copy
 
     from mtgrasp_jax.geometry.boxes import decode
-    from mtgrasp_jax.model.network import MultiTaskNet
-    from mtgrasp_jax.training.step import build_model
+    from mtgrasp_jax.model.network import MultiTaskNet, build_model
 
     predictor = Predictor.from_workdir(tiny_workdir)
     config = copy.deepcopy(predictor.config)

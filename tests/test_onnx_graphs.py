@@ -26,11 +26,11 @@ from tiny_setup import tiny_config
 from mtgrasp_jax import onnx_export as ox
 from mtgrasp_jax.geometry.boxes import box_coverage_grid, union_box
 from mtgrasp_jax.layers.image import normalise_image
-from mtgrasp_jax.model.network import backbone_channels
+from mtgrasp_jax.model.network import backbone_channels, build_model
 from mtgrasp_jax.ops.roi_align import roi_align
 from mtgrasp_jax.perception.dedup import pair_geometry
 from mtgrasp_jax.reasoning.relation import ordered_pairs
-from mtgrasp_jax.training.step import build_model, init_state
+from mtgrasp_jax.training.step import init_state
 
 TOL = 1e-4
 MAX_SEEN: dict[str, float] = {}

@@ -42,6 +42,7 @@ import numpy as np
 
 from mtgrasp_jax import distributed
 from mtgrasp_jax.atomic import write_text_atomic
+from mtgrasp_jax.model.network import build_model
 from mtgrasp_jax.train_state.checkpoint import (
     Checkpointer,
     CheckpointMismatch,
@@ -60,7 +61,6 @@ from mtgrasp_jax.training.config_check import check_config
 from mtgrasp_jax.training.step import (
     LOSS_TERMS,
     OPTIONAL_LOSS_TERMS,
-    build_model,
     init_state,
     make_mesh,
     make_train_step,

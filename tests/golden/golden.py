@@ -102,9 +102,9 @@ def compute(name: str, root) -> dict:
     from mtgrasp_jax import onnx_export as ox
     from mtgrasp_jax.data.sources import load_records
     from mtgrasp_jax.inference import make_predict_fn
+    from mtgrasp_jax.model.network import build_model
     from mtgrasp_jax.training.loop import make_train_iterator
     from mtgrasp_jax.training.step import (
-        build_model,
         init_state,
         make_mesh,
         make_train_step,

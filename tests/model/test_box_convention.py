@@ -9,9 +9,10 @@ from tiny_setup import tiny_paper_config
 
 from mtgrasp_jax.geometry.boxes import clip_to_image_plus_one
 from mtgrasp_jax.layers.resnet import feature_size
+from mtgrasp_jax.model.network import build_model
 from mtgrasp_jax.ops.anchors import rpn_anchors, rpn_anchors_py_faster_rcnn
 from mtgrasp_jax.ops.roi_pool import roi_pool_per_image
-from mtgrasp_jax.training.step import build_model, init_state
+from mtgrasp_jax.training.step import init_state
 
 
 def test_paper_network_uses_the_authors_anchors_proposals_and_relation_pooling(tiny_root):

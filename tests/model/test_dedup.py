@@ -18,10 +18,10 @@ import numpy as np
 from tiny_setup import placed_train_step
 
 from mtgrasp_jax.evaluation.relations import match_detections
-from mtgrasp_jax.model.network import MultiTaskNet
+from mtgrasp_jax.model.network import MultiTaskNet, build_model
 from mtgrasp_jax.perception import dedup
 from mtgrasp_jax.perception.dedup import NUM_GEOMETRY, candidate_pairs, pair_geometry, rescore
-from mtgrasp_jax.training.step import build_model, init_state, shard_batch
+from mtgrasp_jax.training.step import init_state, shard_batch
 
 
 def _random_boxes(rng, shape, lo=0.0, hi=200.0):

@@ -7,8 +7,8 @@ import jax
 import numpy as np
 from tiny_setup import placed_train_step, tiny_paper_config
 
-from mtgrasp_jax.model.network import MultiTaskNet
-from mtgrasp_jax.training.step import LOSS_TERMS, build_model, init_state, shard_batch
+from mtgrasp_jax.model.network import MultiTaskNet, build_model
+from mtgrasp_jax.training.step import LOSS_TERMS, init_state, shard_batch
 from mtgrasp_jax.weights import expected_torch_keys
 from mtgrasp_jax.weights import main as weights_cli
 from mtgrasp_jax.weights.layout import flatten_tree

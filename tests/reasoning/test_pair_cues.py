@@ -18,9 +18,9 @@ import pytest
 from tiny_setup import placed_train_step
 
 from mtgrasp_jax.geometry.boxes import box_coverage_grid, union_box
-from mtgrasp_jax.model.network import MultiTaskNet
+from mtgrasp_jax.model.network import MultiTaskNet, build_model
 from mtgrasp_jax.reasoning.pair_cues import region_comparison, union_masks, union_pixels
-from mtgrasp_jax.training.step import LOSS_TERMS, build_model, init_state, shard_batch
+from mtgrasp_jax.training.step import LOSS_TERMS, init_state, shard_batch
 
 
 def _coverage_by_supersampling(box, frame, grid, n=400):

@@ -12,9 +12,9 @@ from tiny_setup import tiny_paper_config
 
 from mtgrasp_jax.data.sources import load_records
 from mtgrasp_jax.layers.batch_norm import MOMENTUM, MaskedBatchNorm
-from mtgrasp_jax.model.network import MultiTaskNet
+from mtgrasp_jax.model.network import MultiTaskNet, build_model
 from mtgrasp_jax.training.loop import make_train_iterator
-from mtgrasp_jax.training.step import build_model, init_state
+from mtgrasp_jax.training.step import init_state
 
 
 @pytest.fixture(scope="module")

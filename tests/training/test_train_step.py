@@ -6,13 +6,12 @@ import jax
 import numpy as np
 
 from mtgrasp_jax.data.sources import load_records
-from mtgrasp_jax.model.network import MultiTaskNet
+from mtgrasp_jax.model.network import MultiTaskNet, build_model
 from mtgrasp_jax.ops.anchors import rpn_anchors
 from mtgrasp_jax.train_state.state import dummy_batch
 from mtgrasp_jax.training.loop import make_train_iterator
 from mtgrasp_jax.training.step import (
     LOSS_TERMS,
-    build_model,
     compute_losses,
     init_state,
     make_mesh,
