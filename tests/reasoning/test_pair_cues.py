@@ -1,5 +1,5 @@
 """The synthetic default's RoI heads and pair cues: "mlp" object / relation heads, box masks,
-the pixel branch and the region statistics (``model/roi_mlp.py``, ``reasoning/pair_cues.py``).
+the pixel branch and the region statistics (``layers/roi_mlp.py``, ``reasoning/pair_cues.py``).
 
 * ``geometry.boxes.box_coverage_grid`` against a supersampled rasterisation on random boxes
   (and one hand-worked case);
@@ -18,9 +18,9 @@ import pytest
 from tiny_setup import placed_train_step
 
 from mtgrasp_jax.geometry.boxes import box_coverage_grid, union_box
-from mtgrasp_jax.model.network import MultiTaskNet
+from mtgrasp_jax.model.network import MultiTaskNet, build_model
 from mtgrasp_jax.reasoning.pair_cues import region_comparison, union_masks, union_pixels
-from mtgrasp_jax.training.step import LOSS_TERMS, build_model, init_state, shard_batch
+from mtgrasp_jax.training.step import LOSS_TERMS, init_state, shard_batch
 
 
 def _coverage_by_supersampling(box, frame, grid, n=400):
