@@ -13,10 +13,10 @@ them overlapping, and writes
 <root>/manifest.json               the generator parameters (reuse / regenerate decision)
 ```
 
-which ``data/vmrd.py`` reads back exactly like real VMRD. ``Masks/`` is the one extra (real
-VMRD has no masks): each object's full pixel mask, occluded parts included. Nothing in the
-package reads it; it is written so that the files of generator version 2 stay as they are.
-The class names are ``labels.SYNTHETIC_CLASSES``.
+through ``data/vmrd_writer.py`` (its conventions), which ``data/vmrd.py`` reads back exactly
+like real VMRD. ``Masks/`` is the one extra (real VMRD has no masks): each object's full pixel
+mask, occluded parts included. Nothing in the package reads it; it is written so that the
+files of generator version 2 stay as they are. The class names are ``labels.SYNTHETIC_CLASSES``.
 
 The generator is three modules: ``synthetic_shapes`` (shapes, grasps fitted to the masks, the
 layout), ``synthetic_render`` (the picture) and this one (one scene, its files, the dataset).
@@ -62,8 +62,8 @@ import numpy as np
 from mtgrasp_jax.atomic import atomic_path
 from mtgrasp_jax.data.synthetic_render import render
 from mtgrasp_jax.data.synthetic_shapes import layout
-from mtgrasp_jax.geometry.grasps import rect_to_corners
-from mtgrasp_jax.labels import CHILD, PARENT, SYNTHETIC_CLASSES
+from mtgrasp_jax.data.vmrd_writer import SceneAnnotation, make_layout, write_scene, write_split
+from mtgrasp_jax.labels import SYNTHETIC_CLASSES
 
 GENERATOR = "mtgrasp_jax.data.synthetic"   # the manifest's "generator"
 GENERATOR_VERSION = 2          # 2: Masks/ (the images and labels are those of version 1)
@@ -73,33 +73,6 @@ _SPLITS = (("trainval", 0), ("test", 1))
 
 # ----------------------------------------------------------------------------------------------
 # One image -> files.
-
-
-def _xml(image_id, h, w, objs, node_ids, rel, order):
-    lines = ["<annotation>", "  <folder>synthetic</folder>",
-             f"  <filename>{image_id}.jpg</filename>",
-             f"  <size><width>{w}</width><height>{h}</height><depth>3</depth></size>"]
-    for i in order:
-        o = objs[i]
-        x1, y1, x2, y2 = o.bbox
-        fathers = [node_ids[j] for j in range(len(objs)) if rel[i, j] == CHILD]
-        children = [node_ids[j] for j in range(len(objs)) if rel[i, j] == PARENT]
-        lines += [
-            "  <object>",
-            f"    <name>{o.cls}</name>",
-            "    <pose>Unspecified</pose>",
-            "    <truncated>0</truncated>",
-            "    <difficult>0</difficult>",
-            "    <bndbox>"
-            f"<xmin>{int(x1) + 1}</xmin><ymin>{int(y1) + 1}</ymin>"
-            f"<xmax>{int(x2) + 1}</xmax><ymax>{int(y2) + 1}</ymax></bndbox>",
-            f"    <index>{node_ids[i]}</index>",
-            "    <father>" + "".join(f"<num>{v}</num>" for v in fathers) + "</father>",
-            "    <children>" + "".join(f"<num>{v}</num>" for v in children) + "</children>",
-            "  </object>",
-        ]
-    lines.append("</annotation>")
-    return "\n".join(lines) + "\n"
 
 
 def generate_scene(seed_seq, image_size, min_objects, max_objects):
@@ -124,23 +97,13 @@ def _write_one(args):
     root, image_id, seed, split_code, index, image_size, min_objects, max_objects = args
     ss = np.random.SeedSequence([seed, split_code, index])
     image, objs, rel, node_ids = generate_scene(ss, image_size, min_objects, max_objects)
-    h, w = image_size
     rng = np.random.default_rng(ss.spawn(1)[0])
     order = rng.permutation(len(objs))
     root = Path(root)
-    ok = cv2.imwrite(str(root / "JPEGImages" / f"{image_id}.jpg"), image[:, :, ::-1],
-                     [cv2.IMWRITE_JPEG_QUALITY, 92])
-    if not ok:
-        raise OSError(f"could not write {root / 'JPEGImages' / image_id}.jpg")
-    (root / "Annotations" / f"{image_id}.xml").write_text(
-        _xml(image_id, h, w, objs, node_ids, rel, order))
-    lines = []
-    for i in order:
-        o = objs[i]
-        for g in o.grasps:
-            c = rect_to_corners(g).reshape(-1)
-            lines.append(" ".join(f"{v:.1f}" for v in c) + f" {node_ids[i]} {o.cls}")
-    (root / "Grasps" / f"{image_id}.txt").write_text("\n".join(lines) + "\n")
+    scene = SceneAnnotation(names=[o.cls for o in objs], boxes=np.array([o.bbox for o in objs]),
+                            node_ids=node_ids, relations=rel, grasps=[o.grasps for o in objs],
+                            order=order)
+    write_scene(root, image_id, image, scene, folder="synthetic")
     write_object_masks(root / "Masks" / f"{image_id}.png", [objs[i].mask for i in order])
     return len(objs)
 
@@ -251,8 +214,7 @@ def _generate(tmp: Path, root: Path, params: dict, workers) -> None:
     ``root``). Plain writes: nothing is visible at ``root`` until ``tmp`` replaces it."""
     num_train, num_test = params["num_train"], params["num_test"]
     image_size = tuple(params["image_size"])
-    for sub in ("Annotations", "JPEGImages", "Grasps", "Masks", "ImageSets/Main"):
-        (tmp / sub).mkdir(parents=True, exist_ok=True)
+    make_layout(tmp, extra=("Masks",))
     jobs, split_ids = [], {}
     start = 0
     for (split, code), count in zip(_SPLITS, (num_train, num_test), strict=True):
@@ -284,5 +246,5 @@ def _generate(tmp: Path, root: Path, params: dict, workers) -> None:
             for k, _ in enumerate(ex.map(_write_one, jobs, chunksize=16), 1):
                 progress(k)
     for split, ids in split_ids.items():
-        (tmp / "ImageSets" / "Main" / f"{split}.txt").write_text("".join(f"{i}\n" for i in ids))
+        write_split(tmp, split, ids)
     (tmp / MANIFEST).write_text(json.dumps(params, indent=1) + "\n")

@@ -2,7 +2,8 @@
 
     python -m mtgrasp_jax.sim.dataset --out cache/sim --num-train 1500 --num-test 150
 
-writes
+writes, through ``data/vmrd_writer.py`` (its conventions: whole-pixel boxes that contain the
+projected outlines, grasp corners to 0.1 px, JPEG quality 92),
 
 ```
 <out>/JPEGImages/<id>.jpg          the rendered RGB image (320 x 240)
@@ -42,14 +43,14 @@ import cv2
 import numpy as np
 
 from mtgrasp_jax.atomic import atomic_path, write_json_atomic
+from mtgrasp_jax.data import vmrd_writer
 from mtgrasp_jax.data.synthetic import read_manifest
-from mtgrasp_jax.geometry.grasps import rect_to_corners
-from mtgrasp_jax.labels import CHILD, PARENT, SIM_CLASSES
+from mtgrasp_jax.labels import SIM_CLASSES
 from mtgrasp_jax.sim.cli import MAX_SEED, bounded_int, fail, output_folder_problem
 from mtgrasp_jax.sim.gl import SimUnavailable
 
 GENERATOR = "mtgrasp_jax.sim.dataset"
-VERSION = 1
+VERSION = 2    # 2: written by data/vmrd_writer.py (1: boxes 1 px short, grasps .2f, JPEG 95)
 DATA_SEED = 1_000_000
 SPLITS = (("trainval", 0), ("test", 1))
 MAX_SCENES = 99_999       # per split: image ids are the split's digit and five digits
@@ -76,43 +77,11 @@ def folder_problem(out) -> str | None:
     return None
 
 
-def annotation_xml(image_id: str, size, labels, node_ids, order) -> str:
-    """The VOC-style XML of one scene (``labels``: ``sim.annotate.SceneLabels``)."""
-    h, w = size
-    lines = ["<annotation>", "  <folder>sim</folder>", f"  <filename>{image_id}.jpg</filename>",
-             f"  <size><width>{w}</width><height>{h}</height><depth>3</depth></size>"]
-    rel = labels.relations
-    n = len(labels.objects)
-    for i in order:
-        x1, y1, x2, y2 = (float(v) for v in labels.boxes[i])
-        # continuous 0-based -> VMRD's 1-based inclusive indices (the reader subtracts 1)
-        xmin, ymin = int(np.floor(x1)) + 1, int(np.floor(y1)) + 1
-        xmax, ymax = max(xmin + 1, int(np.ceil(x2))), max(ymin + 1, int(np.ceil(y2)))
-        fathers = [node_ids[j] for j in range(n) if rel[i, j] == CHILD]
-        children = [node_ids[j] for j in range(n) if rel[i, j] == PARENT]
-        lines += [
-            "  <object>",
-            f"    <name>{SIM_CLASSES[int(labels.classes[i])]}</name>",
-            "    <pose>Unspecified</pose>", "    <truncated>0</truncated>",
-            "    <difficult>0</difficult>",
-            f"    <bndbox><xmin>{xmin}</xmin><ymin>{ymin}</ymin><xmax>{xmax}</xmax>"
-            f"<ymax>{ymax}</ymax></bndbox>",
-            f"    <index>{node_ids[i]}</index>",
-            "    <father>" + "".join(f"<num>{v}</num>" for v in fathers) + "</father>",
-            "    <children>" + "".join(f"<num>{v}</num>" for v in children) + "</children>",
-            "  </object>"]
-    lines.append("</annotation>")
-    return "\n".join(lines) + "\n"
-
-
-def grasp_lines(labels, node_ids, order) -> list[str]:
-    out = []
-    for i in order:
-        name = SIM_CLASSES[int(labels.classes[i])]
-        for g in labels.grasps[i]:
-            c = rect_to_corners(g).reshape(-1)
-            out.append(" ".join(f"{v:.2f}" for v in c) + f" {node_ids[i]} {name}")
-    return out
+def scene_annotation(labels, node_ids, order) -> vmrd_writer.SceneAnnotation:
+    """The writer's view of one scene (``labels``: ``sim.annotate.SceneLabels``)."""
+    return vmrd_writer.SceneAnnotation(
+        names=[SIM_CLASSES[int(c)] for c in labels.classes], boxes=np.asarray(labels.boxes),
+        node_ids=node_ids, relations=labels.relations, grasps=labels.grasps, order=order)
 
 
 def validate_grasps(world, camera, labels, depth, rng, count: int) -> tuple[int, int]:
@@ -166,16 +135,11 @@ def write_scene(root: Path, image_id: str, scene, validate: int, rng) -> dict:
     n = len(labels.objects)
     node_ids = [int(v) for v in rng.permutation(n) + 1]
     order = [int(v) for v in rng.permutation(n)]
-    ok = cv2.imwrite(str(root / "JPEGImages" / f"{image_id}.jpg"), rgb[:, :, ::-1],
-                     [cv2.IMWRITE_JPEG_QUALITY, 95])
+    vmrd_writer.write_scene(root, image_id, rgb, scene_annotation(labels, node_ids, order),
+                            folder="sim")
     mm = np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)
-    ok = ok and cv2.imwrite(str(root / "Depth" / f"{image_id}.png"), mm)
-    if not ok:
-        raise OSError(f"could not write the images of {image_id} under {root}")
-    (root / "Annotations" / f"{image_id}.xml").write_text(
-        annotation_xml(image_id, rgb.shape[:2], labels, node_ids, order))
-    (root / "Grasps" / f"{image_id}.txt").write_text(
-        "\n".join(grasp_lines(labels, node_ids, order)) + "\n")
+    if not cv2.imwrite(str(root / "Depth" / f"{image_id}.png"), mm):
+        raise OSError(f"could not write {root / 'Depth' / image_id}.png")
     return dict(objects=n, pairs=len(labels.pairs), grasps=sum(len(g) for g in labels.grasps),
                 executed=executed, failed=failed, attempts=scene.attempts)
 
@@ -214,8 +178,7 @@ def generate_dataset(out, num_train: int, num_test: int, seed: int = 0, validate
     total = num_train + num_test
     done, t0 = 0, time.time()
     with atomic_path(out, directory=True) as tmp:
-        for sub in ("JPEGImages", "Annotations", "Grasps", "Depth", "ImageSets/Main"):
-            (tmp / sub).mkdir(parents=True, exist_ok=True)
+        vmrd_writer.make_layout(tmp, extra=("Depth",))
         for split, code in SPLITS:
             count = num_train if split == "trainval" else num_test
             ids = []
@@ -233,7 +196,7 @@ def generate_dataset(out, num_train: int, num_test: int, seed: int = 0, validate
                 done += 1
                 if progress:
                     _progress(done, total, t0, f"sim scenes ({split})")
-            (tmp / "ImageSets" / "Main" / f"{split}.txt").write_text("\n".join(ids) + "\n")
+            vmrd_writer.write_split(tmp, split, ids)
         manifest = dict(params, scene_types=per_type, statistics=stats,
                         seconds=round(time.time() - t0, 1))
         write_json_atomic(tmp / "manifest.json", manifest)
