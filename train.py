@@ -20,11 +20,8 @@ non-finite.
 """
 
 import difflib
-import importlib.machinery
-import importlib.util
 import os
 import sys
-import traceback
 from pathlib import Path
 
 from absl import app, flags, logging
@@ -87,37 +84,16 @@ def config_args(argv):
 
 def load_config_file(spec: str) -> ConfigDict:
     """``get_config()`` of the config file ``spec`` (``path[:argument]``, as config_flags reads
-    it); ``UsageError`` naming the file (and line) when it cannot."""
+    it, ``mtgrasp_jax/config_file.py``); ``UsageError`` naming the file (and line) when it
+    cannot."""
+    from mtgrasp_jax.config_file import ConfigFileError
+    from mtgrasp_jax.config_file import load_config_file as load
+
     path, _, arg = spec.partition(":")
-    flag = f"--config={spec}"
-    if not path:
-        raise UsageError(f"{flag}: no config file given")
-    if not os.path.isfile(path):
-        where = "" if os.path.isabs(path) else f" (relative to {os.getcwd()})"
-        what = "is a folder, not a config file" if os.path.isdir(path) else "no such file"
-        raise UsageError(f"{flag}: {what}{where}")
     try:
-        loader = importlib.machinery.SourceFileLoader("_train_config_check", path)
-        module = importlib.util.module_from_spec(importlib.util.spec_from_loader(loader.name,
-                                                                                 loader))
-        loader.exec_module(module)
-        if not callable(getattr(module, "get_config", None)):
-            raise UsageError(f"{path}: no get_config() function (a config file defines one)")
-        config = module.get_config(*([arg] if arg else []))
-    except UsageError:
-        raise
-    except SyntaxError as e:
-        raise UsageError(f"{e.filename}, line {e.lineno}: {e.msg} (the --config file)") from None
-    except Exception as e:  # the config file's own code failed: name its line
-        frames = [f for f in traceback.extract_tb(e.__traceback__)
-                  if os.path.abspath(f.filename) == os.path.abspath(path)]
-        where = f"{path}, line {frames[-1].lineno}" if frames else path
-        raise UsageError(f"{where}: {type(e).__name__}: {_first_line(e)} (the --config file)"
-                         ) from None
-    if not isinstance(config, ConfigDict):
-        raise UsageError(f"{path}: get_config() returned {type(config).__name__}, not an "
-                         "ml_collections.ConfigDict")
-    return config
+        return load(path, arg or None, flag=f"--config={spec}")
+    except ConfigFileError as e:
+        raise UsageError(str(e)) from None
 
 
 def field_problem(config: ConfigDict, name: str) -> str | None:

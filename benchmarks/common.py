@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import platform
@@ -21,10 +20,10 @@ from mtgrasp_jax.atomic import write_text_atomic  # noqa: E402
 
 
 def load_config(name: str):
-    spec = importlib.util.spec_from_file_location(f"_cfg_{name}", REPO / "configs" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.get_config()
+    """``configs/<name>.py``'s config (the checkout's ``configs`` package)."""
+    from configs import get_config
+
+    return get_config(name)
 
 
 def time_it(fn, repeats: int = 5, warmup: int = 1) -> dict:

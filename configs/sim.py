@@ -9,20 +9,11 @@ The scenes are 320 x 240 RGB images in the VMRD layout (read by the same reader,
 30-90), so the anchors are a half octave to an octave smaller than the synthetic scenes'.
 """
 
-import importlib.util
-from pathlib import Path
-
-
-def _synthetic():
-    spec = importlib.util.spec_from_file_location(
-        "_config_synthetic_for_sim", Path(__file__).resolve().parent / "synthetic.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.get_config()
+from configs import synthetic
 
 
 def get_config():
-    c = _synthetic()
+    c = synthetic.get_config()
     d = c.data
     d.dataset = "vmrd"              # a VMRD-layout folder on disk: the simulator wrote it
     d.classes = "sim"

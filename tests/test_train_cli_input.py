@@ -136,10 +136,10 @@ def test_values_that_depend_on_each_other(tmp_path):
 
 
 def test_the_shipped_configs_pass():
-    from configs_loader import load_config
+    from configs import get_config
 
     for name in ("synthetic", "sim", "vmrd", "vmrd_authors", "vmrd_hires"):
-        assert config_problem(load_config(name)) is None, name
+        assert config_problem(get_config(name)) is None, name
 
 
 # -- a synthetic data.root that does not exist ---------------------------------------------------

@@ -5,9 +5,9 @@ option's head in its train steps, and the losses of two train steps on a device 
 
 def tiny_config(root):
     """The synthetic config shrunk to seconds per step on a CPU (96x96 canvas)."""
-    from configs_loader import load_config
+    from configs import get_config
 
-    c = load_config("synthetic")
+    c = get_config("synthetic")
     d = c.data
     d.root = str(root)
     d.short_side = d.max_size = 96
@@ -49,9 +49,9 @@ def tiny_paper_config(root):
     """``configs/vmrd.py``'s network layout (caffe-style bottleneck ResNet, frozen BatchNorm,
     frozen stem and layer1, conv5 object head and three conv5 relation copies) shrunk to a
     tiny backbone on the tiny synthetic scenes (the tiny config's data and sampling sizes)."""
-    from configs_loader import load_config
+    from configs import get_config
 
-    c = load_config("vmrd")
+    c = get_config("vmrd")
     small = tiny_config(root)
     c.data = small.data
     c.train = small.train

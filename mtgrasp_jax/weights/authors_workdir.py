@@ -10,7 +10,6 @@ place whole (``mtgrasp_jax.atomic``).
 
 from __future__ import annotations
 
-import importlib.util
 import logging
 import os
 import zipfile
@@ -60,13 +59,13 @@ def load_config_file(path: str | os.PathLike | None):
     if not p.exists():
         raise WeightsError(f"no such config file: {p}")
     if p.suffix == ".py":
-        spec = importlib.util.spec_from_file_location(f"_config_{p.stem}", p)
-        mod = importlib.util.module_from_spec(spec)
+        from mtgrasp_jax.config_file import ConfigFileError
+        from mtgrasp_jax.config_file import load_config_file as load
+
         try:
-            spec.loader.exec_module(mod)
-            return mod.get_config()
-        except Exception as e:  # the file's own error, as one line
-            raise WeightsError(f"{p}: cannot load the config ({type(e).__name__}: {e})") from e
+            return load(str(p), flag=f"--config {p}")
+        except ConfigFileError as e:  # one line naming the file (and its line)
+            raise WeightsError(str(e)) from None
     try:
         return load_saved_config(p)
     except (OSError, ValueError) as e:

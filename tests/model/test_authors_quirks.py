@@ -4,8 +4,8 @@ test code (docs/architecture.md)."""
 
 import jax.numpy as jnp
 import numpy as np
-from configs_loader import load_config
 
+from configs import get_config
 from mtgrasp_jax.labels import CHILD, NONE, PARENT
 from mtgrasp_jax.ops.anchors import default_grasp_angles
 from mtgrasp_jax.perception.grasp import top_grasps
@@ -67,7 +67,7 @@ def test_authors_grasp_decode_matches_their_formula_in_their_angle_sign():
 
 
 def test_vmrd_authors_config_differs_from_vmrd_only_in_the_quirks():
-    a, b = load_config("vmrd_authors").to_dict(), load_config("vmrd").to_dict()
+    a, b = get_config("vmrd_authors").to_dict(), get_config("vmrd").to_dict()
     assert a["model"]["test"].pop("relation_directions") == "class_major"
     assert a["model"]["grasp"].pop("decode") == "authors"
     del b["model"]["test"]["relation_directions"], b["model"]["grasp"]["decode"]

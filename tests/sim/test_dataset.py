@@ -44,14 +44,13 @@ def test_written_scenes_read_back_and_check(tmp_path, capsys):
 
 
 def test_configs_sim_reads_them_through_the_pipeline(tmp_path):
-    from configs_loader import load_config
-
+    from configs import get_config
     from mtgrasp_jax.data.sources import load_records
     from mtgrasp_jax.training.loop import make_train_iterator
 
     root = tmp_path / "sim"
     generate_dataset(root, num_train=2, num_test=1, seed=1, validate=0, progress=False)
-    cfg = load_config("sim")
+    cfg = get_config("sim")
     cfg.data.root = str(root)
     cfg.train.batch_size = 2
     batch = next(make_train_iterator(cfg, load_records(cfg, "trainval")))

@@ -5,9 +5,9 @@ import json
 from pathlib import Path
 
 import pytest
-from configs_loader import load_config
 from tiny_setup import tiny_config
 
+from configs import get_config
 from mtgrasp_jax.defaults import (
     REMOVED_OPTIONS,
     config_from_saved,
@@ -22,7 +22,7 @@ BEFORE = Path(__file__).resolve().parents[1] / "fixtures" / "config_before_redes
 
 @pytest.mark.parametrize("name", ["synthetic", "vmrd", "vmrd_hires"])
 def test_shipped_configs_round_trip(name, tmp_path):
-    c = load_config(name)
+    c = get_config(name)
     save_config(c, tmp_path)
     assert load_workdir_config(tmp_path).to_dict() == c.to_dict()
 
