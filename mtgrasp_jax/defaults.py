@@ -209,11 +209,13 @@ ADDED_FIELDS: dict[str, object] = {
 }
 
 
-def _flatten(tree: dict, prefix: str = "") -> dict[str, object]:
+def flatten_dict(tree: dict, prefix: str = "") -> dict[str, object]:
+    """``{"a": {"b": 1}, "c": 2}`` -> ``{prefix + "a.b": 1, prefix + "c": 2}``: the dotted field
+    names of a nested dict (a config's ``to_dict()``); an empty sub-dict leaves no key."""
     out = {}
     for k, v in tree.items():
         if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
+            out.update(flatten_dict(v, f"{prefix}{k}."))
         else:
             out[f"{prefix}{k}"] = v
     return out
@@ -237,8 +239,8 @@ def config_from_saved(saved: dict, source: str = "config.json") -> ml_collection
     know, ``ValueError`` names ``source``, the field and the value.
     """
     c = paper_config()
-    known = _flatten(c.to_dict())
-    flat = _flatten(_tuples(saved))
+    known = flatten_dict(c.to_dict())
+    flat = flatten_dict(_tuples(saved))
     for key, value in ADDED_FIELDS.items():
         flat.setdefault(key, value)
     for key, value in flat.items():

@@ -33,7 +33,7 @@ def tiny_config(root):
     m.relation.max_objects = 3
     m.relation.hidden = (16,)
     m.relation.online_after_steps = 10**9
-    m.dedup.enabled = False   # its own tests (tests/model/test_dedup.py) turn it on
+    m.dedup.enabled = False   # its own tests (tests/perception/test_dedup.py) turn it on
     m.test.max_detections = 5
     t = c.train
     t.batch_size = 2

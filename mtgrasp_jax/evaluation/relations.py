@@ -45,6 +45,7 @@ from mtgrasp_jax.data.record import SceneRecord
 from mtgrasp_jax.evaluation.annotated_relations import read_one_sided
 from mtgrasp_jax.evaluation.predictions import ImagePrediction
 from mtgrasp_jax.evaluation.protocol import AUTHORS, OURS, box_iou, check_protocol
+from mtgrasp_jax.geometry.matching import greedy_one_to_one_match
 from mtgrasp_jax.labels import NONE
 
 IOU_THRESHOLD = 0.5  # a detection matches a GT box of its class at IoU strictly above this
@@ -54,31 +55,24 @@ PAPER_COUNTS = (2, 3, 4, 5)
 
 def match_detections(pred_boxes, pred_classes, gt_boxes, gt_classes,
                      iou_threshold: float = IOU_THRESHOLD, protocol: str = OURS) -> np.ndarray:
-    """Greedy one-to-one matching in the given detection order.
+    """The protocol's matching: greedy one-to-one in the given detection order
+    (``geometry.matching.greedy_one_to_one_match``) on the IoU of ``protocol.box_iou``.
 
-    Each detection in turn takes the not-yet-matched GT of its class with the highest IoU
-    (``protocol.box_iou`` of ``protocol``), when that IoU is > ``iou_threshold``; of GTs with
-    equal IoU the first takes it under ``"ours"``, the last under ``"authors"`` (their reversed
-    ascending sort). Returns (D,) int64: the GT index, or -1.
+    Each detection in turn takes the not-yet-matched GT of its class with the highest IoU,
+    when that IoU is > ``iou_threshold``; of GTs with equal IoU the first takes it under
+    ``"ours"``, the last under ``"authors"`` (their reversed ascending sort). Returns (D,)
+    int64: the GT index, or -1.
     """
     pred_boxes = np.asarray(pred_boxes, np.float64).reshape(-1, 4)
     gt_boxes = np.asarray(gt_boxes, np.float64).reshape(-1, 4)
     pred_classes = np.asarray(pred_classes).reshape(-1)
     gt_classes = np.asarray(gt_classes).reshape(-1)
-    out = np.full(len(pred_boxes), -1, np.int64)
     if len(pred_boxes) == 0 or len(gt_boxes) == 0:
-        return out
-    iou = box_iou(pred_boxes, gt_boxes, protocol)
-    iou = np.where(pred_classes[:, None] == gt_classes[None, :], iou, -1.0)
-    last_of_ties = check_protocol(protocol) == AUTHORS
-    taken = np.zeros(len(gt_boxes), bool)
-    for d in range(len(pred_boxes)):
-        row = np.where(taken, -1.0, iou[d])
-        j = len(row) - 1 - int(np.argmax(row[::-1])) if last_of_ties else int(np.argmax(row))
-        if row[j] > iou_threshold:
-            out[d] = j
-            taken[j] = True
-    return out
+        return np.full(len(pred_boxes), -1, np.int64)
+    ties = "last" if check_protocol(protocol) == AUTHORS else "first"
+    return greedy_one_to_one_match(box_iou(pred_boxes, gt_boxes, protocol), pred_classes,
+                                   gt_classes, iou_threshold=iou_threshold,
+                                   ties=ties).astype(np.int64)
 
 
 def kept_and_matched(record: SceneRecord, prediction: ImagePrediction | None,

@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 
 from mtgrasp_jax.geometry import boxes as box_ops
+from mtgrasp_jax.geometry.matching import greedy_one_to_one_match
 from mtgrasp_jax.ops.loss_terms import safe_div, sigmoid_cross_entropy
 from mtgrasp_jax.perception.detection import Detections
 from mtgrasp_jax.perception.pooling import RoIPooler
@@ -130,53 +131,14 @@ def rescore(scores, valid, dup_prob, pair_valid):
 # targets and loss
 
 
-def greedy_match(det_boxes, det_classes, det_valid, gt_boxes, gt_classes, gt_valid,
-                 iou_threshold=0.5):
-    """The evaluation's one-to-one matching (``evaluation.relations.match_detections``), batched.
-
-    Detections in the given order (by score) each take the not-yet-taken valid GT of their
-    class with the highest IoU, when that IoU is ``> iou_threshold``.
-
-    Args: det_boxes (B, D, 4), det_classes (B, D), det_valid (B, D) bool; gt_boxes (B, M, 4),
-      gt_classes (B, M), gt_valid (B, M) bool.
-    Returns: matched_gt (B, D) int32, the GT slot or -1.
-    """
-    iou = box_ops.pairwise_iou(jnp.asarray(det_boxes, jnp.float32),
-                               jnp.asarray(gt_boxes, jnp.float32),
-                               jnp.asarray(det_valid, bool), jnp.asarray(gt_valid, bool), xp=jnp)
-    return _greedy_match_on_iou(iou, det_classes, det_valid, gt_classes, gt_valid,
-                                iou_threshold)
-
-
-def _greedy_match_on_iou(iou, det_classes, det_valid, gt_classes, gt_valid, iou_threshold):
-    """:func:`greedy_match` given the detections' IoU with the GT boxes (B, D, M)."""
-    same = jnp.asarray(det_classes)[:, :, None] == jnp.asarray(gt_classes)[:, None, :]
-    ok = same & jnp.asarray(det_valid, bool)[:, :, None] & jnp.asarray(gt_valid, bool)[:, None]
-    iou = jnp.where(ok, iou, -1.0)
-    d = iou.shape[1]
-
-    def one(iou_img):
-        def body(i, carry):
-            taken, out = carry
-            row = jnp.where(taken, -1.0, iou_img[i])
-            j = jnp.argmax(row)
-            hit = row[j] > iou_threshold
-            taken = taken.at[j].set(taken[j] | hit)
-            return taken, out.at[i].set(jnp.where(hit, j, -1))
-
-        init = (jnp.zeros(iou_img.shape[1], bool), jnp.full((d,), -1, jnp.int32))
-        return jax.lax.fori_loop(0, d, body, init)[1]
-
-    return jax.vmap(one)(iou).astype(jnp.int32)
-
-
 def duplicate_targets(det_boxes, det_classes, det_valid, gt_boxes, gt_classes, gt_valid,
                       match_iou=0.5, label_iou=0.3):
     """Labels of ordered detection pairs for the duplicate head (this module).
 
-    With the matching of :func:`greedy_match` (the evaluation's): (i, j), i < j (i scored
-    higher), is a duplicate pair when i matched a GT, j matched none, and j's highest-IoU
-    valid GT of any class is i's GT with IoU ``> label_iou``.
+    With the evaluation's matching (``geometry.matching.greedy_one_to_one_match``, greedy
+    one-to-one in score order, IoU ``> match_iou``): (i, j), i < j (i scored higher), is a
+    duplicate pair when i matched a GT, j matched none, and j's highest-IoU valid GT of any
+    class is i's GT with IoU ``> label_iou``.
 
     Returns: labels (B, D, D) bool; pair_valid (B, D, D) bool: i < j, both valid.
     """
@@ -184,7 +146,8 @@ def duplicate_targets(det_boxes, det_classes, det_valid, gt_boxes, gt_classes, g
     iou = box_ops.pairwise_iou(jnp.asarray(det_boxes, jnp.float32),
                                jnp.asarray(gt_boxes, jnp.float32),
                                det_valid, jnp.asarray(gt_valid, bool), xp=jnp)
-    matched = _greedy_match_on_iou(iou, det_classes, det_valid, gt_classes, gt_valid, match_iou)
+    matched = greedy_one_to_one_match(iou, det_classes, gt_classes, det_valid, gt_valid,
+                                      match_iou, xp=jnp)
     best = jnp.argmax(iou, axis=-1).astype(jnp.int32)
     near = jnp.max(iou, axis=-1) > label_iou
     tp = matched >= 0

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mtgrasp_jax.geometry import boxes as box_ops
+from mtgrasp_jax.geometry.matching import best_iou_match
 from mtgrasp_jax.labels import MIRROR_INDEX, NONE, NUM_RELATIONS, combine_directions
 from mtgrasp_jax.model.batch_norm import MaskedBatchNorm
 from mtgrasp_jax.model.roi_mlp import RoIBranch
@@ -98,43 +99,27 @@ def relation_targets(gt_relations, gt_valid):
     return labels.astype(jnp.int32), pair_valid
 
 
-def match_detections(det_boxes, det_classes, det_valid, gt_boxes, gt_classes, gt_valid,
-                     iou_threshold=0.5):
-    """Match each detection to its max-IoU GT of the same class.
-
-    Args: det_boxes: (B, D, 4); det_classes: (B, D) int32; det_valid: (B, D) bool; gt_boxes:
-      (B, M, 4); gt_classes: (B, M); gt_valid: (B, M).
-    Returns: matched_gt (B, D) int32 GT slot; matched (B, D) bool, the detection is valid and its
-      best same-class IoU is ``>= iou_threshold``. Several detections may match the same GT.
-    """
-    iou = box_ops.pairwise_iou(jnp.asarray(det_boxes, jnp.float32),
-                               jnp.asarray(gt_boxes, jnp.float32),
-                               jnp.asarray(det_valid, bool), jnp.asarray(gt_valid, bool), xp=jnp)
-    same = jnp.asarray(det_classes)[:, :, None] == jnp.asarray(gt_classes)[:, None, :]
-    iou = jnp.where(same, iou, 0.0)
-    best = jnp.max(iou, axis=-1)
-    matched_gt = jnp.argmax(iou, axis=-1).astype(jnp.int32)
-    matched = jnp.asarray(det_valid, bool) & (best >= iou_threshold) & (best > 0)
-    return matched_gt, matched
-
-
 def relation_targets_for_detections(det_boxes, det_classes, det_valid, gt_boxes, gt_classes,
                                     gt_valid, gt_relations, iou_threshold=0.5):
     """Relation labels of ordered pairs of an image's own detections (online training pairs).
 
     Each detection is matched to its max-IoU same-class GT when that IoU is ``>= iou_threshold``
-    (:func:`match_detections`). A pair (i, j) of detections is valid when both are matched and
-    to two DIFFERENT GT objects; it then gets the label of that GT pair. All other pairs
-    (unmatched detections, i == j, and two detections of the same GT object) are invalid: they are
-    left out of the loss rather than labelled NONE, because the relation of an object with a
-    duplicate of itself is undefined and a NONE label would teach the head that overlapping
-    copies have no relation.
+    (``geometry.matching.best_iou_match``, many-to-one). A pair (i, j) of detections is valid
+    when both are matched and to two DIFFERENT GT objects; it then gets the label of that GT
+    pair. All other pairs (unmatched detections, i == j, and two detections of the same GT
+    object) are invalid: they are left out of the loss rather than labelled NONE, because the
+    relation of an object with a duplicate of itself is undefined and a NONE label would teach
+    the head that overlapping copies have no relation.
 
-    Args: as :func:`match_detections`, plus gt_relations: (B, M, M) int32.
+    Args: det_boxes: (B, D, 4); det_classes: (B, D) int32; det_valid: (B, D) bool; gt_boxes:
+      (B, M, 4); gt_classes: (B, M); gt_valid: (B, M); gt_relations: (B, M, M) int32.
     Returns: labels (B, D, D) int32 (NONE on invalid pairs), pair_valid (B, D, D) bool.
     """
-    matched_gt, matched = match_detections(det_boxes, det_classes, det_valid, gt_boxes,
-                                           gt_classes, gt_valid, iou_threshold)
+    iou = box_ops.pairwise_iou(jnp.asarray(det_boxes, jnp.float32),
+                               jnp.asarray(gt_boxes, jnp.float32),
+                               jnp.asarray(det_valid, bool), jnp.asarray(gt_valid, bool), xp=jnp)
+    matched_gt, matched = best_iou_match(iou, det_classes, gt_classes, det_valid, gt_valid,
+                                         iou_threshold, xp=jnp)
     gi = matched_gt[:, :, None]
     gj = matched_gt[:, None, :]
     pair_valid = matched[:, :, None] & matched[:, None, :] & (gi != gj)

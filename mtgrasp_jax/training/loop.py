@@ -382,19 +382,14 @@ class _BudgetFit:
 def _mismatch_message(path, workdir, config, error) -> str:
     """One sentence for a checkpoint that does not fit ``config``'s network: the model fields
     that differ from the workdir's ``config.json`` (when it reads), and orbax's first sentence."""
+    from mtgrasp_jax.defaults import flatten_dict
     from mtgrasp_jax.training.checkpoint import load_config
 
-    def flat(tree, prefix="model."):
-        out = {}
-        for k, v in tree.items():
-            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {prefix + k: v})
-        return out
-
     try:
-        saved = flat(load_config(workdir).model.to_dict())
+        saved = flatten_dict(load_config(workdir).model.to_dict(), "model.")
     except (OSError, ValueError):
         saved = {}
-    given = flat(config.model.to_dict())
+    given = flatten_dict(config.model.to_dict(), "model.")
     ignored = {"model.backbone_weights", "model.relation.online_after_steps"}  # not the network
     diffs = [f"{k} is {saved[k]!r} there, {given[k]!r} here" for k in sorted(given)
              if k in saved and saved[k] != given[k] and k not in ignored]

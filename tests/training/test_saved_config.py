@@ -11,6 +11,7 @@ from configs import get_config
 from mtgrasp_jax.defaults import (
     REMOVED_OPTIONS,
     config_from_saved,
+    flatten_dict,
     load_saved_config,
     paper_config,
 )
@@ -41,6 +42,15 @@ def test_a_config_saved_before_the_redesign_reads_as_todays(tmp_path):
     assert c.model.roi.head == "mlp" and c.data.canvas == (96, 96)
     assert "mask" not in c.model and "tta_views" not in c.model.test
     assert set(c.to_dict()) == set(paper_config().to_dict())
+
+
+def test_flatten_dict_names_every_leaf_by_its_dotted_path():
+    tree = {"a": {"b": 1, "c": {"d": (2, 3)}, "e": {}}, "f": None}
+    assert flatten_dict(tree) == {"a.b": 1, "a.c.d": (2, 3), "f": None}
+    assert flatten_dict(tree["a"], "model.") == {"model.b": 1, "model.c.d": (2, 3)}
+    flat = flatten_dict(paper_config().to_dict())
+    assert flat["model.rpn.hidden"] == paper_config().model.rpn.hidden
+    assert not any(isinstance(v, dict) for v in flat.values())
 
 
 def test_missing_fields_keep_their_defaults():

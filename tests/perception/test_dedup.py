@@ -1,7 +1,8 @@
 """Learned duplicate suppression (``model.dedup``, ``perception/dedup.py``).
 
 * ``pair_geometry`` against a loop transcription of its formulas on random boxes;
-* ``dedup.greedy_match`` against the evaluation's NumPy matching on random scenes;
+* the duplicate targets' matching (``geometry.matching.greedy_one_to_one_match`` in JAX, on
+  float32 IoU with padding) against the evaluation's NumPy matching on random scenes;
 * ``dedup.duplicate_targets`` on a hand-made scene, ``rescore`` and ``duplicate_loss`` on
   hand-worked values;
 * the network with the option on: the head's weights exist, the online train step trains
@@ -10,6 +11,7 @@
 * ``dedup_head.onnx`` against the Flax head on random inputs (onnxruntime).
 """
 
+import functools
 import math
 
 import jax
@@ -18,6 +20,8 @@ import numpy as np
 from tiny_setup import placed_train_step
 
 from mtgrasp_jax.evaluation.relations import match_detections
+from mtgrasp_jax.geometry.boxes import pairwise_iou
+from mtgrasp_jax.geometry.matching import greedy_one_to_one_match
 from mtgrasp_jax.model.network import MultiTaskNet
 from mtgrasp_jax.perception import dedup
 from mtgrasp_jax.perception.dedup import NUM_GEOMETRY, candidate_pairs, pair_geometry, rescore
@@ -58,7 +62,7 @@ def test_pair_geometry_matches_a_loop_transcription():
                                rtol=1e-5, atol=1e-6)  # the NumPy form is the same
 
 
-def test_greedy_match_equals_the_evaluation_matching_on_random_scenes():
+def test_the_jax_greedy_match_equals_the_evaluation_matching_on_random_scenes():
     rng = np.random.default_rng(1)
     b, d, m = 40, 7, 5
     gt = _random_boxes(rng, (b, m), hi=120.0)
@@ -72,7 +76,10 @@ def test_greedy_match_equals_the_evaluation_matching_on_random_scenes():
     det_cls = np.where(rng.uniform(size=(b, d)) < 0.8, gt_cls[np.arange(b)[:, None], src],
                        rng.integers(1, 4, (b, d)))
     det_valid = rng.uniform(size=(b, d)) < 0.85
-    got = np.asarray(dedup.greedy_match(det, det_cls, det_valid, gt, gt_cls, gt_valid))
+    iou = pairwise_iou(jnp.asarray(det, jnp.float32), jnp.asarray(gt, jnp.float32),
+                       jnp.asarray(det_valid), jnp.asarray(gt_valid), xp=jnp)
+    got = np.asarray(jax.jit(functools.partial(greedy_one_to_one_match, xp=jnp))(
+        iou, det_cls, gt_cls, det_valid, gt_valid))
     n_matched = 0
     for n in range(b):
         keep = np.nonzero(det_valid[n])[0]
