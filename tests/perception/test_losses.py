@@ -1,3 +1,8 @@
+"""The perception heads' losses (``perception/rpn.py``, ``detection.py``, ``grasp.py``) against
+NumPy, the grasp head's hard negatives, and every head's loss (the relation head's too) finite
+with no positives or only padding. The relation loss against NumPy:
+tests/reasoning/test_relation.py."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -154,17 +159,6 @@ def test_zero_positives_and_all_padding_are_finite():
     grads = jax.jit(jax.grad(lambda p: all_losses(p).sum()))(params)
     for g in jax.tree.leaves(grads):
         assert np.isfinite(np.asarray(g)).all()
-
-
-def test_relation_loss_vs_numpy():
-    rng = np.random.default_rng(4)
-    b, d = 2, 5
-    logits = rng.normal(size=(b, d, d, 3)).astype(np.float32)
-    labels = rng.integers(0, 3, (b, d, d)).astype(np.int32)
-    valid = rng.uniform(size=(b, d, d)) < 0.5
-    out = jax.jit(relation.relation_loss)(logits, labels, valid)
-    np.testing.assert_allclose(out, _np_ce(logits.astype(np.float64), labels)[valid].mean(),
-                               rtol=1e-5)
 
 
 def test_grasp_loss_gradient_equals_fixed_selection():

@@ -1,10 +1,14 @@
+"""The perception heads' training targets (``perception/rpn.py``, ``detection.py``,
+``grasp.py``) against NumPy loop transcriptions and hand-made scenes, py-faster-rcnn's "+1"
+labels, and every head's target function (the relation head's too) compiling once. The
+relation head's own targets: tests/reasoning/test_relation.py."""
+
 import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mtgrasp_jax import labels as L
 from mtgrasp_jax.geometry import boxes as box_ops
 from mtgrasp_jax.geometry import grasps as grasp_ops
 from mtgrasp_jax.ops import anchors as anchor_ops
@@ -489,59 +493,6 @@ def test_grasp_targets_vs_loop_random():
         total += pos.sum()
     assert total > 20
     assert (t["num_matches"] > 1).any()
-
-
-# ---------------------------------------------------------------------------------------------
-# Relations
-
-
-def _relation_scene():
-    # object 1 lies on object 0, object 2 lies on object 1; slot 3 is padding
-    rel = np.full((1, 4, 4), L.NONE, np.int32)
-    rel[0, 0, 1], rel[0, 1, 0] = L.PARENT, L.CHILD
-    rel[0, 1, 2], rel[0, 2, 1] = L.PARENT, L.CHILD
-    gt = np.array([[[0, 0, 40, 40], [30, 30, 70, 70], [60, 60, 90, 90], [0, 0, 0, 0]]],
-                  np.float32)
-    cls = np.array([[1, 2, 3, 0]], np.int32)
-    valid = np.array([[True, True, True, False]])
-    return rel, gt, cls, valid
-
-
-def test_relation_targets_gt_pairs():
-    rel, _, _, valid = _relation_scene()
-    lab, pv = map(np.asarray, _jit(relation.relation_targets)(rel, valid))
-    ref_valid = np.zeros((4, 4), bool)
-    ref_valid[:3, :3] = ~np.eye(3, dtype=bool)
-    np.testing.assert_array_equal(pv[0], ref_valid)
-    assert lab[0, 0, 1] == L.PARENT and lab[0, 1, 0] == L.CHILD
-    assert lab[0, 1, 2] == L.PARENT and lab[0, 2, 1] == L.CHILD
-    assert lab[0, 0, 2] == L.NONE and lab[0, 2, 0] == L.NONE
-    assert (lab[0][~ref_valid] == L.NONE).all()
-
-
-def test_relation_targets_for_detections():
-    rel, gt, cls, valid = _relation_scene()
-    det = np.array([[
-        [31, 31, 70, 71],   # 0 -> GT1
-        [0, 0, 41, 40],     # 1 -> GT0
-        [29, 30, 70, 69],   # 2 -> GT1 as well (duplicate)
-        [60, 60, 90, 90],   # 3: GT2's box but class 1 -> unmatched
-        [60, 60, 90, 90],   # 4: GT2, padding
-        [60, 60, 75, 75],   # 5: class 3, IoU 0.25 with GT2 -> unmatched
-        [61, 60, 90, 90],   # 6 -> GT2
-    ]], np.float32)
-    dcls = np.array([[2, 1, 2, 1, 3, 3, 3]], np.int32)
-    dvalid = np.array([[True, True, True, True, False, True, True]])
-    lab, pv = map(np.asarray, _jit(relation.relation_targets_for_detections)(
-        det, dcls, dvalid, gt, cls, valid, rel))
-    expect = {  # (i, j) -> label; all other pairs invalid
-        (0, 1): L.CHILD, (1, 0): L.PARENT, (2, 1): L.CHILD, (1, 2): L.PARENT,
-        (0, 6): L.PARENT, (6, 0): L.CHILD, (2, 6): L.PARENT, (6, 2): L.CHILD,
-        (1, 6): L.NONE, (6, 1): L.NONE,
-    }
-    got = {(int(i), int(j)): int(lab[0, i, j]) for i, j in zip(*np.nonzero(pv[0]), strict=True)}
-    assert got == expect
-    assert (lab[0][~pv[0]] == L.NONE).all()
 
 
 # ---------------------------------------------------------------------------------------------
