@@ -270,6 +270,7 @@ def main(argv=None) -> int:
     from mtgrasp_jax.inference import Predictor
     from mtgrasp_jax.plan_picture import chosen_grasp, draw_plan
     from mtgrasp_jax.runtime import (
+        GraspOptions,
         build_relation_tree,
         grasp_order,
         next_object,
@@ -318,9 +319,10 @@ def main(argv=None) -> int:
         print(f"\nno robot grasp: no detection with score > {a.score}")
         return 0
     try:
+        options = GraspOptions(on_missing_depth="nearest", image_size=image.shape[:2],
+                               depth_intrinsics=got["depth_intrinsics"])
         g = plan_robot_grasp(det, got["depth"], got["intrinsics"], got["transform"], a.target,
-                             tree=tree, on_missing_depth="nearest", image_size=image.shape[:2],
-                             depth_intrinsics=got["depth_intrinsics"])
+                             tree=tree, options=options)
     except ValueError as e:
         return fail(f"no robot grasp for --depth {a.depth}: {e}", code=1)
     print(f"\nrobot grasp ({got['frame']} frame):\n{g}")

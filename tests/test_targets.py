@@ -7,6 +7,7 @@ import numpy as np
 from mtgrasp_jax import labels as L
 from mtgrasp_jax.geometry import boxes as box_ops
 from mtgrasp_jax.geometry import grasps as grasp_ops
+from mtgrasp_jax.geometry.boxes import PY_FASTER_RCNN
 from mtgrasp_jax.ops import anchors as anchor_ops
 from mtgrasp_jax.perception import detection, grasp, rpn
 from mtgrasp_jax.reasoning import relation
@@ -102,6 +103,11 @@ def _jit(fn, **kwargs):
     return jax.jit(functools.partial(fn, **kwargs))
 
 
+def _cands(convention=box_ops.CONTINUOUS, **rule):
+    """rpn_label_candidates under the labelling ``rule`` (AnchorLabelling's fields), jitted."""
+    return _jit(rpn.rpn_label_candidates, rule=rpn.AnchorLabelling(**rule), convention=convention)
+
+
 def _count_traces(fn):
     count = [0]
 
@@ -172,7 +178,7 @@ def test_rpn_candidates_at_exactly_the_thresholds():
     np.testing.assert_array_equal(np.flatnonzero(c["positive"][0]), [0, 1])
     np.testing.assert_array_equal(np.flatnonzero(c["negative"][0]), [3])
     # the same anchors at thresholds just past them flip to the other side
-    c = jax.tree.map(np.asarray, _jit(rpn.rpn_label_candidates, positive_iou=0.7001,
+    c = jax.tree.map(np.asarray, _cands(positive_iou=0.7001,
                                       negative_iou=0.3001)(anchors, gt, valid, size))
     np.testing.assert_array_equal(np.flatnonzero(c["positive"][0]), [0])
     np.testing.assert_array_equal(np.flatnonzero(c["negative"][0]), [2, 3])
@@ -183,11 +189,11 @@ def test_rpn_candidates_allowed_border_hand_made():
     border labels every anchor, so GT2 gets its only anchor (8) as a positive, and on the
     50 px wide image 1 the anchors over its right edge are labelled by their IoU."""
     anchors, gt, valid, size = _rpn_scene()
-    one = jax.tree.map(np.asarray, _jit(rpn.rpn_label_candidates, allowed_border=1.0)(
+    one = jax.tree.map(np.asarray, _cands(allowed_border=1.0)(
         anchors, gt, valid, size))
     np.testing.assert_array_equal(one["inside"][0], [1, 1, 1, 1, 1, 1, 1, 1, 0])
     np.testing.assert_array_equal(np.flatnonzero(one["positive"][0]), [0, 1, 3, 5, 7])
-    every = jax.tree.map(np.asarray, _jit(rpn.rpn_label_candidates, allowed_border=-1.0)(
+    every = jax.tree.map(np.asarray, _cands(allowed_border=-1.0)(
         anchors, gt, valid, size))
     assert every["inside"].all()
     np.testing.assert_array_equal(np.flatnonzero(every["positive"][0]), [0, 1, 3, 5, 7, 8])
@@ -214,9 +220,9 @@ def test_rpn_candidates_allowed_border_vs_loop_on_random_boxes():
     anchors, gt, valid, size = _random_rpn_scene(7)
     a64 = anchors.astype(np.float64)
     for border in (8.0, -1.0):
-        c = jax.tree.map(np.asarray, _jit(rpn.rpn_label_candidates, allowed_border=border,
+        c = jax.tree.map(np.asarray, _cands(allowed_border=border,
                                           positive_top_k=4)(anchors, gt, valid, size))
-        plain = _jit(rpn.rpn_label_candidates, positive_top_k=4)(anchors, gt, valid, size)
+        plain = _cands(positive_top_k=4)(anchors, gt, valid, size)
         assert c["inside"].sum() > np.asarray(plain["inside"]).sum()
         for i in range(len(gt)):
             g64 = gt[i].astype(np.float64)
@@ -234,7 +240,7 @@ def test_rpn_candidates_top_k_hand_made():
     """positive_top_k = 3: GT0's third anchor (4, IoU 0.5) and GT1's (6, 0.538) become
     positives; anchor 3 (outside) stays ignored, GT2 (no inside anchor) still makes none."""
     anchors, gt, valid, size = _rpn_scene()
-    c = jax.tree.map(np.asarray, _jit(rpn.rpn_label_candidates, positive_top_k=3)(
+    c = jax.tree.map(np.asarray, _cands(positive_top_k=3)(
         anchors, gt, valid, size))
     np.testing.assert_array_equal(np.flatnonzero(c["positive"][0]), [0, 1, 4, 5, 6, 7])
     np.testing.assert_array_equal(np.flatnonzero(c["negative"][0]), [2])
@@ -242,11 +248,11 @@ def test_rpn_candidates_top_k_hand_made():
     np.testing.assert_array_equal(np.flatnonzero(c["positive"][1]), [0, 4])
     np.testing.assert_array_equal(c["matched_gt"][0, [4, 6]], [0, 1])
     # top_k_min_iou 0.52: anchor 4 (IoU 0.5) is left out, anchor 6 (0.538) stays
-    floor = jax.tree.map(np.asarray, _jit(rpn.rpn_label_candidates, positive_top_k=3,
+    floor = jax.tree.map(np.asarray, _cands(positive_top_k=3,
                                           top_k_min_iou=0.52)(anchors, gt, valid, size))
     np.testing.assert_array_equal(np.flatnonzero(floor["positive"][0]), [0, 1, 5, 6, 7])
     # k = 1 is the paper's rule (the best anchor of each GT is already positive)
-    one = jax.tree.map(np.asarray, _jit(rpn.rpn_label_candidates, positive_top_k=1)(
+    one = jax.tree.map(np.asarray, _cands(positive_top_k=1)(
         anchors, gt, valid, size))
     plain = jax.tree.map(np.asarray, _jit(rpn.rpn_label_candidates)(anchors, gt, valid, size))
     np.testing.assert_array_equal(one["positive"], plain["positive"])
@@ -267,7 +273,7 @@ def test_rpn_candidates_top_k_vs_loop_on_random_boxes():
     anchors, gt, valid, size = _random_rpn_scene(4)
     b = len(gt)
     for k in (2, 6):
-        c = jax.tree.map(np.asarray, _jit(rpn.rpn_label_candidates, positive_top_k=k)(
+        c = jax.tree.map(np.asarray, _cands(positive_top_k=k)(
             anchors, gt, valid, size))
         plain = _jit(rpn.rpn_label_candidates)(anchors, gt, valid, size)
         assert c["positive"].sum() > np.asarray(plain["positive"]).sum()
@@ -281,7 +287,7 @@ def test_rpn_candidates_top_k_vs_loop_on_random_boxes():
 
 def test_rpn_targets_hand_made():
     anchors, gt, valid, size = _rpn_scene()
-    t = jax.tree.map(np.asarray, _jit(rpn.rpn_targets, num_samples=16)(
+    t = jax.tree.map(np.asarray, _jit(rpn.rpn_targets, rule=rpn.AnchorLabelling(num_samples=16))(
         jax.random.key(0), anchors, gt, valid, size))
     np.testing.assert_array_equal(t["labels"][0], [1, 1, 0, -1, -1, 1, -1, 1, -1])
     np.testing.assert_array_equal(t["labels"][1], [1, -1, -1, -1, -1, -1, -1, -1, -1])
@@ -295,7 +301,8 @@ def test_rpn_candidates_vs_loop_and_sampling_counts():
     anchors, gt, valid, size = _random_rpn_scene(0)
     b = len(gt)
     valid[2] = False  # an image without objects
-    fn = jax.jit(functools.partial(rpn.rpn_targets, num_samples=32, positive_fraction=0.5))
+    fn = jax.jit(functools.partial(rpn.rpn_targets,
+                                   rule=rpn.AnchorLabelling(num_samples=32, positive_fraction=0.5)))
     t = jax.tree.map(np.asarray, fn(jax.random.key(1), anchors, gt, valid, size))
     for i in range(b):
         inside, pos, neg, max_iou = _rpn_candidates_loop(anchors.astype(np.float64),
@@ -332,7 +339,7 @@ def test_roi_targets_hand_made():
         [0, 0, 5, 5],       # the invalid GT's box: bg (IoU 0 with valid GT)
     ]], np.float32)
     pvalid = np.array([[True, True, False, True, True]])
-    t = jax.tree.map(np.asarray, _jit(detection.roi_targets, num_samples=8, fg_fraction=0.5)(
+    t = jax.tree.map(np.asarray, _jit(detection.roi_targets, rule=detection.RoISampling(8, .5))(
         jax.random.key(0), props, pvalid, gt, cls, gvalid))
     # candidates: 5 proposals then 3 GT boxes; fg = {0, GT0 (5), GT1 (6)}, bg = {1, 3, 4}
     src = t["source"][0]
@@ -368,7 +375,7 @@ def test_roi_targets_random_gt_appended_and_counts():
                             + rng.normal(0, 6, (b, p // 2, 4)).astype(np.float32)], 1)
     pvalid = rng.uniform(size=(b, p)) < 0.8
     stds = (0.1, 0.1, 0.2, 0.2)
-    fn = jax.jit(functools.partial(detection.roi_targets, num_samples=64, fg_fraction=0.5))
+    fn = jax.jit(functools.partial(detection.roi_targets, rule=detection.RoISampling(64, 0.5)))
     t = jax.tree.map(np.asarray, fn(jax.random.key(3), props, pvalid, gt, cls, gvalid))
     for i in range(b):
         cand = np.concatenate([props[i], gt[i]])
@@ -435,7 +442,7 @@ def _aidx(iy, ix, a, grid=7, k=4):
 
 def test_grasp_targets_hand_made():
     rois, matched, fg, grasps, owner, gvalid = _grasp_scene()
-    fn = _jit(grasp.grasp_targets, grid=7, k=4, anchor_size=12.0, std=0.4)
+    fn = _jit(grasp.grasp_targets, anchors=grasp.GraspAnchors(7, 4, size=12.0, std=0.4))
     t = jax.tree.map(np.asarray, fn(rois, matched, fg, grasps, owner, gvalid))
     expect = {  # anchor index -> matching GT grasps, for RoI 0 (object 1)
         _aidx(2, 1, 1): [0], _aidx(2, 1, 2): [0, 1],
@@ -476,8 +483,8 @@ def test_grasp_targets_vs_loop_random():
                              rng.uniform(-89.9, 90, (b, g, 1))], -1).astype(np.float32)
     owner = rng.integers(0, m, (b, g)).astype(np.int32)
     gvalid = rng.uniform(size=(b, g)) < 0.9
-    fn = jax.jit(functools.partial(grasp.grasp_targets, grid=grid, k=k, anchor_size=24.0,
-                                   std=0.4))
+    fn = jax.jit(functools.partial(grasp.grasp_targets,
+                                   anchors=grasp.GraspAnchors(grid, k, size=24.0, std=0.4)))
     t = jax.tree.map(np.asarray, fn(rois, matched, fg, grasps, owner, gvalid))
     total = 0
     for i in range(b):
@@ -565,9 +572,12 @@ def test_target_functions_compile_once():
             owner=rng.integers(0, m, (b, g)).astype(np.int32), gvalid=rng.uniform(size=(b, g)) < .9,
             rel=rng.integers(0, 3, (b, m, m)).astype(np.int32))
 
-    rpn_fn, c1 = _count_traces(functools.partial(rpn.rpn_targets, num_samples=16))
-    roi, c2 = _count_traces(functools.partial(detection.roi_targets, num_samples=8))
-    grasp_fn, c3 = _count_traces(functools.partial(grasp.grasp_targets, grid=3, k=4))
+    rpn_fn, c1 = _count_traces(functools.partial(rpn.rpn_targets,
+                                                 rule=rpn.AnchorLabelling(num_samples=16)))
+    roi, c2 = _count_traces(functools.partial(detection.roi_targets,
+                                              rule=detection.RoISampling(8)))
+    grasp_fn, c3 = _count_traces(functools.partial(grasp.grasp_targets,
+                                                   anchors=grasp.GraspAnchors(3, 4)))
     rel, c4 = _count_traces(relation.relation_targets_for_detections)
     for seed in range(2):
         s = scene()
@@ -612,7 +622,7 @@ def test_rpn_and_roi_labels_with_plus_one_are_py_faster_rcnns():
                   -1).astype(np.float32)
     valid = np.array([[True, True, True, False], [True, True, False, False]])
     size = np.array([[h, w], [h, w]], np.int32)
-    c = jax.tree.map(np.asarray, _jit(rpn.rpn_label_candidates, plus_one=True)(
+    c = jax.tree.map(np.asarray, _cands(convention=PY_FASTER_RCNN)(
         anchors, gt, valid, size))
     inside = ((anchors[:, 0] >= 0) & (anchors[:, 1] >= 0) & (anchors[:, 2] < w)
               & (anchors[:, 3] < h))
@@ -633,7 +643,8 @@ def test_rpn_and_roi_labels_with_plus_one_are_py_faster_rcnns():
                            1).astype(np.float32)
     pvalid = np.ones(props.shape[:2], bool)
     classes = np.ones((2, 4), np.int32)
-    t = jax.tree.map(np.asarray, _jit(detection.roi_targets, num_samples=64, plus_one=True)(
+    t = jax.tree.map(np.asarray, _jit(detection.roi_targets, rule=detection.RoISampling(64),
+                                      convention=PY_FASTER_RCNN)(
         jax.random.PRNGKey(0), props, pvalid, gt, classes, valid))
     for i in range(2):
         cand = np.concatenate([props[i], gt[i]]).astype(np.float64)

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mtgrasp_jax.geometry.boxes import pairwise_iou
+from mtgrasp_jax.geometry.boxes import CONTINUOUS, PY_FASTER_RCNN
 
 OURS = "ours"
 AUTHORS = "authors"
@@ -49,7 +49,8 @@ def box_iou(boxes_a, boxes_b, protocol: str = OURS) -> np.ndarray:
     """
     a = np.asarray(boxes_a, np.float64).reshape(-1, 4)
     b = np.asarray(boxes_b, np.float64).reshape(-1, 4)
-    return pairwise_iou(a, b, plus_one=check_protocol(protocol) != OURS)
+    convention = CONTINUOUS if check_protocol(protocol) == OURS else PY_FASTER_RCNN
+    return convention.pairwise_iou(a, b)
 
 
 def voc07_thresholds(protocol: str = OURS) -> np.ndarray:

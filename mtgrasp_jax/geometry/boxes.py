@@ -6,11 +6,14 @@ height ``y2 - y1`` (no "+1"). VMRD's 1-based inclusive XML boxes are converted o
 subtracting 1 from every coordinate (``data/vmrd.py``).
 
 Every function takes ``xp`` (``numpy`` or ``jax.numpy``) and works on arbitrary leading batch
-dimensions.
+dimensions. :class:`BoxConvention` names the arithmetic a caller follows: :data:`CONTINUOUS`
+(the above) or :data:`PY_FASTER_RCNN` (the authors' inclusive "+1" sizes, the functions at the
+end of this module); code that supports both takes a convention instead of a flag.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -19,37 +22,42 @@ import numpy as np
 BBOX_XFORM_CLIP = math.log(1000.0 / 16.0)
 
 
-def area(boxes, xp=np, plus_one: bool = False):
-    """boxes: (..., 4) -> (...,) area, zero for inverted boxes; ``plus_one``: py-faster-rcnn's
-    inclusive sizes ``(x2 - x1 + 1) * (y2 - y1 + 1)``, each side floored at 0."""
+def area(boxes, xp=np):
+    """boxes: (..., 4) -> (...,) area ``(x2 - x1) * (y2 - y1)``, zero for inverted boxes."""
+    return _area(boxes, xp, inclusive=False)
+
+
+def _area(boxes, xp, inclusive: bool):
     w = boxes[..., 2] - boxes[..., 0]
     h = boxes[..., 3] - boxes[..., 1]
-    if plus_one:
+    if inclusive:
         w, h = w + 1.0, h + 1.0
     return xp.maximum(w, 0.0) * xp.maximum(h, 0.0)
 
 
-def pairwise_iou(boxes_a, boxes_b, valid_a=None, valid_b=None, xp=np, plus_one: bool = False):
+def pairwise_iou(boxes_a, boxes_b, valid_a=None, valid_b=None, xp=np):
     """IoU of every box in ``boxes_a`` with every box in ``boxes_b``.
 
     Args:
       boxes_a: (..., N, 4) x1y1x2y2. boxes_b: (..., M, 4).
       valid_a: optional (..., N) bool; valid_b: optional (..., M) bool. Pairs involving an
         invalid (padding) box get IoU 0 (not -1), so ``max`` over them is still well defined.
-      plus_one: py-faster-rcnn's inclusive "+1" sizes in the intersection and the areas
-        (:func:`pairwise_iou_plus_one`).
     Returns:
       (..., N, M) float IoU; 0 where the union is empty.
     """
+    return _pairwise_iou(boxes_a, boxes_b, valid_a, valid_b, xp, inclusive=False)
+
+
+def _pairwise_iou(boxes_a, boxes_b, valid_a, valid_b, xp, inclusive: bool):
     a = boxes_a[..., :, None, :]
     b = boxes_b[..., None, :, :]
     iw = xp.minimum(a[..., 2], b[..., 2]) - xp.maximum(a[..., 0], b[..., 0])
     ih = xp.minimum(a[..., 3], b[..., 3]) - xp.maximum(a[..., 1], b[..., 1])
-    if plus_one:
+    if inclusive:
         iw, ih = iw + 1.0, ih + 1.0
     inter = xp.maximum(iw, 0.0) * xp.maximum(ih, 0.0)
-    union = (area(boxes_a, xp, plus_one)[..., :, None] + area(boxes_b, xp, plus_one)[..., None, :]
-             - inter)
+    union = (_area(boxes_a, xp, inclusive)[..., :, None]
+             + _area(boxes_b, xp, inclusive)[..., None, :] - inter)
     iou = xp.where(union > 0, inter / xp.where(union > 0, union, 1.0), 0.0)
     if valid_a is not None:
         iou = xp.where(valid_a[..., :, None], iou, 0.0)
@@ -149,7 +157,7 @@ def box_coverage_grid(boxes, frames, grid: int, xp=np):
 
 def area_plus_one(boxes, xp=np):
     """boxes: (..., 4) -> (...,) ``(x2 - x1 + 1) * (y2 - y1 + 1)``, each side floored at 0."""
-    return area(boxes, xp, plus_one=True)
+    return _area(boxes, xp, inclusive=True)
 
 
 def pairwise_iou_plus_one(boxes_a, boxes_b, valid_a=None, valid_b=None, xp=np):
@@ -163,7 +171,7 @@ def pairwise_iou_plus_one(boxes_a, boxes_b, valid_a=None, valid_b=None, xp=np):
     Args / returns as :func:`pairwise_iou`: (..., N, 4), (..., M, 4), optional valid masks
     -> (..., N, M); 0 where the union is not positive and for pairs with an invalid box.
     """
-    return pairwise_iou(boxes_a, boxes_b, valid_a, valid_b, xp, plus_one=True)
+    return _pairwise_iou(boxes_a, boxes_b, valid_a, valid_b, xp, inclusive=True)
 
 
 def encode_plus_one(boxes, anchors, stds=(1.0, 1.0, 1.0, 1.0), xp=np):
@@ -220,3 +228,80 @@ def clip_to_image_plus_one(boxes, height, width, xp=np):
     x2 = xp.clip(boxes[..., 2], 0.0, width - 1.0)
     y2 = xp.clip(boxes[..., 3], 0.0, height - 1.0)
     return xp.stack([x1, y1, x2, y2], axis=-1)
+
+
+# --- the convention object -------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class BoxConvention:
+    """One box arithmetic: sizes, areas, IoU, regression deltas and clipping.
+
+    ``inclusive`` False is the continuous convention of this module's docstring (width
+    ``x2 - x1``, clipping to ``[0, W]``, decode clamps dw, dh at :data:`BBOX_XFORM_CLIP`);
+    True is py-faster-rcnn's inclusive pixel indices (width ``x2 - x1 + 1``, clipping to
+    ``[0, W - 1]``, no clamp; the ``*_plus_one`` functions). Frozen and hashable, so it is a
+    static jit argument and a Flax module field. Build it from the config key
+    ``model.box_convention`` with :meth:`named`. Every method takes ``xp`` (NumPy or jax.numpy)
+    and works on arbitrary leading dimensions.
+    """
+
+    name: str
+    inclusive: bool
+
+    @staticmethod
+    def named(name: str) -> BoxConvention:
+        """The convention of ``model.box_convention``: "continuous" or "py_faster_rcnn"."""
+        for c in (CONTINUOUS, PY_FASTER_RCNN):
+            if c.name == name:
+                return c
+        raise ValueError(f"box convention must be 'continuous' or 'py_faster_rcnn', got {name!r}")
+
+    def width(self, boxes):
+        """(..., 4) -> (...,) ``x2 - x1`` (``+ 1`` when inclusive), not floored."""
+        w = boxes[..., 2] - boxes[..., 0]
+        return w + 1.0 if self.inclusive else w
+
+    def height(self, boxes):
+        """(..., 4) -> (...,) ``y2 - y1`` (``+ 1`` when inclusive), not floored."""
+        h = boxes[..., 3] - boxes[..., 1]
+        return h + 1.0 if self.inclusive else h
+
+    def area(self, boxes, xp=np):
+        """(..., 4) -> (...,) width * height, each side floored at 0 (:func:`area`,
+        :func:`area_plus_one`)."""
+        return _area(boxes, xp, self.inclusive)
+
+    def pairwise_iou(self, boxes_a, boxes_b, valid_a=None, valid_b=None, xp=np):
+        """(..., N, 4), (..., M, 4), optional valid masks -> (..., N, M) IoU, 0 for pairs with
+        an invalid box (:func:`pairwise_iou`, :func:`pairwise_iou_plus_one`)."""
+        return _pairwise_iou(boxes_a, boxes_b, valid_a, valid_b, xp, self.inclusive)
+
+    def encode(self, boxes, anchors, stds=(1.0, 1.0, 1.0, 1.0), xp=np):
+        """Regression deltas (..., 4) of boxes relative to anchors (:func:`encode`,
+        :func:`encode_plus_one`)."""
+        fn = encode_plus_one if self.inclusive else encode
+        return fn(boxes, anchors, stds, xp=xp)
+
+    def decode(self, deltas, anchors, stds=(1.0, 1.0, 1.0, 1.0), xp=np):
+        """The inverse of :meth:`encode`: (..., 4) deltas on (..., 4) anchors -> x1y1x2y2
+        (:func:`decode`, :func:`decode_plus_one`)."""
+        if self.inclusive:
+            return decode_plus_one(deltas, anchors, stds, xp=xp)
+        return decode(deltas, anchors, stds, xp=xp)
+
+    def clip(self, boxes, height, width, xp=np):
+        """Boxes (..., 4) clipped to the image ``(height, width)`` (scalars or broadcastable
+        arrays; :func:`clip_to_image`, :func:`clip_to_image_plus_one`)."""
+        fn = clip_to_image_plus_one if self.inclusive else clip_to_image
+        return fn(boxes, height, width, xp=xp)
+
+    def ends_inside(self, end, limit, xp=np):
+        """Whether a box's far edge ``end`` (x2 or y2) lies inside ``limit`` (the image size
+        plus any border): ``end <= limit``, or ``end < limit`` for inclusive indices
+        (py-faster-rcnn's ``anchor_target_layer``)."""
+        return xp.less(end, limit) if self.inclusive else xp.less_equal(end, limit)
+
+
+CONTINUOUS = BoxConvention("continuous", inclusive=False)
+PY_FASTER_RCNN = BoxConvention("py_faster_rcnn", inclusive=True)

@@ -19,10 +19,10 @@ Two implementations (see ``benchmarks/ops.py`` for the timings that chose the de
 (``"matrix"``: 55-130 ms), 0.2-0.3 ms for 300 -> 100 (``"matrix"``: 0.4 ms) and 5-13 ms for
 class-wise 300 RoIs x 32 classes -> 100 (``"matrix"``: 170-350 ms on its 9300 x 9300 matrix).
 
-``plus_one=True`` (both methods, :func:`nms` and :func:`class_wise_nms`) measures IoU with
-py-faster-rcnn's inclusive "+1" sizes instead (``geometry.boxes.pairwise_iou_plus_one``, the
-authors' CUDA NMS kernel's devIoU), with the same ``> iou_threshold`` rule; the default is the
-"no +1" IoU above.
+``convention=PY_FASTER_RCNN`` (both methods, :func:`nms` and :func:`class_wise_nms`; a
+``geometry.boxes.BoxConvention``) measures IoU with py-faster-rcnn's inclusive "+1" sizes
+instead (``geometry.boxes.pairwise_iou_plus_one``, the authors' CUDA NMS kernel's devIoU), with
+the same ``> iou_threshold`` rule; the default, ``CONTINUOUS``, is the "no +1" IoU above.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from mtgrasp_jax.geometry.boxes import pairwise_iou, pairwise_iou_plus_one
+from mtgrasp_jax.geometry.boxes import CONTINUOUS, BoxConvention
 
 
 def _top_candidates(scores, valid, k):
@@ -41,17 +41,14 @@ def _top_candidates(scores, valid, k):
     return order, valid[order]
 
 
-def _iou_fn(plus_one: bool):
-    return pairwise_iou_plus_one if plus_one else pairwise_iou
-
-
-def _greedy_sorted(boxes, active, iou_threshold, max_output, groups=None, plus_one=False):
+def _greedy_sorted(boxes, active, iou_threshold, max_output, groups=None,
+                   convention: BoxConvention = CONTINUOUS):
     """Greedy NMS on boxes already sorted by descending score.
 
     Args:
       boxes: (K, 4) x1y1x2y2, best first. active: (K,) bool, candidates still eligible.
       groups: optional (K,) int; boxes only suppress boxes of the same group (class-wise NMS).
-      plus_one: static bool, IoU with "+1" sizes (module docstring).
+      convention: static ``BoxConvention`` of the IoU (module docstring).
     Returns:
       (max_output,) int32 positions into the K sorted boxes (0 where padded), (max_output,) bool.
     """
@@ -65,7 +62,7 @@ def _greedy_sorted(boxes, active, iou_threshold, max_output, groups=None, plus_o
     def body(state):
         i, active, out_pos, out_valid = state
         j = jnp.argmax(active)  # first (= best) remaining box
-        iou = _iou_fn(plus_one)(boxes[j][None], boxes, xp=jnp)[0]
+        iou = convention.pairwise_iou(boxes[j][None], boxes, xp=jnp)[0]
         suppress = iou > iou_threshold
         if groups is not None:
             suppress = suppress & (groups == groups[j])
@@ -78,10 +75,11 @@ def _greedy_sorted(boxes, active, iou_threshold, max_output, groups=None, plus_o
     return out_pos, out_valid
 
 
-def _matrix_sorted(boxes, active, iou_threshold, max_output, groups=None, plus_one=False):
+def _matrix_sorted(boxes, active, iou_threshold, max_output, groups=None,
+                   convention: BoxConvention = CONTINUOUS):
     """Same contract as :func:`_greedy_sorted`, via the full IoU matrix and a keep mask."""
     k = boxes.shape[0]
-    overlap = _iou_fn(plus_one)(boxes, boxes, xp=jnp) > iou_threshold
+    overlap = convention.pairwise_iou(boxes, boxes, xp=jnp) > iou_threshold
     if groups is not None:
         overlap = overlap & (groups[:, None] == groups[None, :])
     positions = jnp.arange(k)
@@ -104,7 +102,7 @@ _IMPLS = {"greedy": _greedy_sorted, "matrix": _matrix_sorted}
 
 
 def nms(boxes, scores, iou_threshold, max_output, valid=None, pre_nms_top_k=None,
-        method="greedy", plus_one=False):
+        method="greedy", convention: BoxConvention = CONTINUOUS):
     """Greedy NMS with a fixed-size, padded output.
 
     Args:
@@ -117,8 +115,8 @@ def nms(boxes, scores, iou_threshold, max_output, valid=None, pre_nms_top_k=None
       pre_nms_top_k: optional static int; only the ``pre_nms_top_k`` best valid boxes enter NMS
         (e.g. 6000 of the RPN's anchors). ``None``: all N.
       method: ``"greedy"`` or ``"matrix"`` (same results; see the module docstring).
-      plus_one: static bool; ``True``: IoU with py-faster-rcnn's "+1" sizes (the authors' NMS),
-        ``False`` (default): IoU without "+1".
+      convention: static ``geometry.boxes.BoxConvention`` of the IoU: ``PY_FASTER_RCNN``,
+        py-faster-rcnn's "+1" sizes (the authors' NMS); ``CONTINUOUS`` (default), no "+1".
     Returns:
       keep_idx: (max_output,) int32 indices into the N input boxes, descending score; 0 in
         padding slots.
@@ -130,13 +128,13 @@ def nms(boxes, scores, iou_threshold, max_output, valid=None, pre_nms_top_k=None
     k = n if pre_nms_top_k is None else min(pre_nms_top_k, n)
     order, cand_valid = _top_candidates(scores, valid, k)
     pos, keep_valid = _IMPLS[method](boxes[order], cand_valid, iou_threshold, max_output,
-                                     plus_one=plus_one)
+                                     convention=convention)
     keep_idx = jnp.where(keep_valid, order[pos], 0).astype(jnp.int32)
     return keep_idx, keep_valid
 
 
 def class_wise_nms(boxes, scores, iou_threshold, max_output, score_threshold, valid=None,
-                   pre_nms_top_k=None, method="greedy", plus_one=False):
+                   method="greedy", convention: BoxConvention = CONTINUOUS):
     """Per-class NMS for detector post-processing; the ``max_output`` best over all classes.
 
     Candidates are the (row n, class c) pairs with ``c >= 1`` (class 0 is background and never
@@ -152,10 +150,9 @@ def class_wise_nms(boxes, scores, iou_threshold, max_output, score_threshold, va
       max_output: static int, number of output detections.
       score_threshold: float, candidates need ``score > score_threshold``.
       valid: optional (N,) bool mask over the rows (padded RoIs).
-      pre_nms_top_k: optional static int, only the best ``pre_nms_top_k`` candidates over all
-        classes enter NMS; ``None``: all ``N * (C - 1)``.
       method: ``"greedy"`` or ``"matrix"``.
-      plus_one: static bool, IoU with "+1" sizes (as :func:`nms`).
+      convention: static ``BoxConvention`` of the IoU (as :func:`nms`).
+    All ``N * (C - 1)`` candidates enter NMS.
     Returns:
       keep_idx: (max_output,) int32 row index into N (0 in padding slots).
       keep_class: (max_output,) int32 class in ``[1, C)`` (0 in padding slots).
@@ -170,11 +167,10 @@ def class_wise_nms(boxes, scores, iou_threshold, max_output, score_threshold, va
     flat_valid = (valid[:, None] & (scores[:, 1:] > score_threshold)).reshape(n * (c - 1))
     flat_class = jnp.broadcast_to(jnp.arange(1, c, dtype=jnp.int32), (n, c - 1)).reshape(-1)
     m = n * (c - 1)
-    k = m if pre_nms_top_k is None else min(pre_nms_top_k, m)
-    order, cand_valid = _top_candidates(flat_scores, flat_valid, k)
+    order, cand_valid = _top_candidates(flat_scores, flat_valid, m)
     cand_class = flat_class[order]
     pos, keep_valid = _IMPLS[method](flat_boxes[order], cand_valid, iou_threshold, max_output,
-                                     groups=cand_class, plus_one=plus_one)
+                                     groups=cand_class, convention=convention)
     flat_idx = order[pos]
     keep_idx = jnp.where(keep_valid, flat_idx // (c - 1), 0).astype(jnp.int32)
     keep_class = jnp.where(keep_valid, cand_class[pos], 0).astype(jnp.int32)

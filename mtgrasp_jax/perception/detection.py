@@ -15,7 +15,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from mtgrasp_jax.geometry import boxes as box_ops
+from mtgrasp_jax.geometry.boxes import CONTINUOUS, BoxConvention
 from mtgrasp_jax.model.roi_mlp import RoIBranch
 from mtgrasp_jax.ops import sampling
 from mtgrasp_jax.ops.loss_terms import safe_div, smooth_l1, softmax_cross_entropy
@@ -43,12 +43,29 @@ class ObjectHead(nn.Module):
 # targets
 
 
-def roi_targets(key, proposals, proposal_valid, gt_boxes, gt_classes, gt_valid, num_samples=256,
-                fg_fraction=0.25, fg_iou=0.5, bg_iou_hi=0.5, bg_iou_lo=0.0,
-                stds=(0.1, 0.1, 0.2, 0.2), plus_one: bool = False):
+class RoISampling(NamedTuple):
+    """The training RoIs' sampling and matching rules and their box targets' stds
+    (:func:`roi_targets`, which documents each); the defaults are Faster R-CNN's."""
+
+    num_samples: int = 256
+    fg_fraction: float = 0.25
+    fg_iou: float = 0.5
+    bg_iou_hi: float = 0.5
+    bg_iou_lo: float = 0.0
+    stds: tuple[float, ...] = (0.1, 0.1, 0.2, 0.2)
+
+    @property
+    def num_foreground(self) -> int:
+        """The static number F of leading slots that hold every sampled foreground RoI."""
+        return int(round(self.num_samples * self.fg_fraction))
+
+
+def roi_targets(key, proposals, proposal_valid, gt_boxes, gt_classes, gt_valid,
+                rule: RoISampling = RoISampling(), convention: BoxConvention = CONTINUOUS):
     """Sample RoIs for the detection head and assign their targets (Faster R-CNN).
 
-    The valid GT boxes are appended to the proposals (as the reference), so every valid GT is a
+    ``rule`` (:class:`RoISampling`) gives the fields named here. The valid GT boxes are appended
+    to the proposals (as the reference), so every valid GT is a
     foreground candidate. A candidate is foreground when its max IoU with the valid GT boxes is
     ``>= fg_iou`` and background when it lies in ``[bg_iou_lo, bg_iou_hi)``. Per image at most
     ``int(num_samples * fg_fraction)`` foregrounds are sampled, then backgrounds fill up to
@@ -65,32 +82,30 @@ def roi_targets(key, proposals, proposal_valid, gt_boxes, gt_classes, gt_valid, 
       ``boxes.encode(matched GT, roi, stds)``, zero except on foreground slots; matched_gt: (B, R)
       int32 GT slot; is_fg: (B, R) bool; max_iou: (B, R); source: (B, R) int32 index into the
       concatenation ``[proposals, gt_boxes]`` (P + M candidates).
-    ``plus_one``: py-faster-rcnn's "+1" IoU for the sampling and ``boxes.encode_plus_one``
-    targets.
+    ``convention`` (``geometry.boxes.BoxConvention``) measures the IoU and encodes the targets
+    (``PY_FASTER_RCNN``: the "+1" IoU and ``boxes.encode_plus_one``).
     """
     proposals = jnp.asarray(proposals, jnp.float32)
     gt_boxes = jnp.asarray(gt_boxes, jnp.float32)
     gt_valid = jnp.asarray(gt_valid, bool)
     cand_boxes = jnp.concatenate([proposals, gt_boxes], axis=1)  # (B, P+M, 4)
     cand_valid = jnp.concatenate([jnp.asarray(proposal_valid, bool), gt_valid], axis=1)
-    iou = box_ops.pairwise_iou(cand_boxes, gt_boxes, cand_valid, gt_valid, xp=jnp,
-                               plus_one=plus_one)
+    iou = convention.pairwise_iou(cand_boxes, gt_boxes, cand_valid, gt_valid, xp=jnp)
     max_iou = jnp.max(iou, axis=-1)
     matched = jnp.argmax(iou, axis=-1).astype(jnp.int32)
     any_gt = jnp.any(gt_valid, axis=-1, keepdims=True)
-    fg = cand_valid & any_gt & (max_iou >= fg_iou)
-    bg = cand_valid & ~fg & (max_iou < bg_iou_hi) & (max_iou >= bg_iou_lo)
+    fg = cand_valid & any_gt & (max_iou >= rule.fg_iou)
+    bg = cand_valid & ~fg & (max_iou < rule.bg_iou_hi) & (max_iou >= rule.bg_iou_lo)
 
     keys = jax.random.split(key, proposals.shape[0])
     idx, is_pos, valid = jax.vmap(sampling.sample_indices, in_axes=(0, 0, 0, None, None))(
-        keys, fg, bg, num_samples, fg_fraction)
+        keys, fg, bg, rule.num_samples, rule.fg_fraction)
     rois = gather_rows(cand_boxes, idx)
     matched_gt = gather_rows(matched, idx)
     is_fg = is_pos & valid
     cls = gather_rows(jnp.asarray(gt_classes, jnp.int32), matched_gt)
     labels = jnp.where(is_fg, cls, 0).astype(jnp.int32)
-    encode = box_ops.encode_plus_one if plus_one else box_ops.encode
-    box_targets = encode(gather_rows(gt_boxes, matched_gt), rois, stds, xp=jnp)
+    box_targets = convention.encode(gather_rows(gt_boxes, matched_gt), rois, rule.stds, xp=jnp)
     box_targets = jnp.where(is_fg[..., None], box_targets, 0.0)
     return dict(rois=rois, roi_valid=valid, labels=labels, box_targets=box_targets,
                 matched_gt=matched_gt, is_fg=is_fg, max_iou=gather_rows(max_iou, idx),
@@ -131,29 +146,27 @@ def rcnn_loss(cls_logits, box_deltas, targets, beta=1.0):
 # decoding
 
 
-def class_boxes(rois, box_deltas, image_size, stds, plus_one: bool = False):
+def class_boxes(rois, box_deltas, image_size, stds, convention: BoxConvention = CONTINUOUS):
     """rois (B, R, 4), deltas (B, R, C, 4) -> class-specific boxes (B, R, C, 4), decoded with
-    ``stds`` (``roi.box_stds``) and clipped to each image's valid (h, w) (B, 2); ``plus_one``:
-    py-faster-rcnn's decode and clip (``boxes.decode_plus_one``, ``clip_to_image_plus_one``)."""
+    ``stds`` (``roi.box_stds``) and clipped to each image's valid (h, w) (B, 2) in
+    ``convention``'s arithmetic (``PY_FASTER_RCNN``: ``boxes.decode_plus_one``,
+    ``clip_to_image_plus_one``)."""
     hw = image_size.astype(jnp.float32)[:, None, None, :]
-    if plus_one:
-        boxes = box_ops.decode_plus_one(box_deltas, rois[:, :, None, :], tuple(stds), xp=jnp)
-        return box_ops.clip_to_image_plus_one(boxes, hw[..., 0], hw[..., 1], xp=jnp)
-    boxes = box_ops.decode(box_deltas, rois[:, :, None, :], tuple(stds), xp=jnp)
-    return box_ops.clip_to_image(boxes, hw[..., 0], hw[..., 1], xp=jnp)
+    boxes = convention.decode(box_deltas, rois[:, :, None, :], tuple(stds), xp=jnp)
+    return convention.clip(boxes, hw[..., 0], hw[..., 1], xp=jnp)
 
 
 def nms_detections(boxes, probs, roi_valid, nms_iou, max_output, score_threshold,
-                   plus_one: bool = False):
+                   convention: BoxConvention = CONTINUOUS):
     """Class-wise NMS of class-specific boxes (B, R, C, 4) with class probabilities (B, R, C).
 
     Returns boxes (B, D, 4), classes (B, D) int32, scores (B, D), valid (B, D) bool, sorted by
     score, and keep_idx (B, D): the RoI each detection came from (``ops.nms.class_wise_nms``;
-    ``plus_one``: its "+1" IoU).
+    ``convention``: the IoU's box arithmetic).
     """
     def one(b, s, v):
         idx, cls, score, keep = class_wise_nms(b, s, nms_iou, max_output, score_threshold,
-                                               valid=v, plus_one=plus_one)
+                                               valid=v, convention=convention)
         return b[idx, cls], cls, score, keep, idx
 
     return jax.vmap(one)(boxes, probs, roi_valid)
@@ -177,21 +190,6 @@ class Detections(NamedTuple):
         """The detections in ``order`` (B, D) int32 per image."""
         bi = jnp.arange(order.shape[0])[:, None]
         return Detections(*(x[bi, order] for x in self))
-
-
-class RoISampling(NamedTuple):
-    """The training RoIs' sampling and matching rules (:func:`roi_targets`)."""
-
-    num_samples: int
-    fg_fraction: float
-    fg_iou: float
-    bg_iou_hi: float
-    bg_iou_lo: float
-
-    @property
-    def num_foreground(self) -> int:
-        """The static number F of leading slots that hold every sampled foreground RoI."""
-        return int(round(self.num_samples * self.fg_fraction))
 
 
 class ObjectSample(NamedTuple):
@@ -222,7 +220,7 @@ class ObjectBranch(nn.Module):
     branch: RoIBranch
     pooler: RoIPooler
     box_stds: tuple[float, ...]
-    plus_one: bool
+    convention: BoxConvention   # model.box_convention
     sampling: RoISampling
     refine_boxes: bool          # test.refine_boxes: a second pass on its own boxes
     nms_iou: float              # test.nms_iou
@@ -237,9 +235,9 @@ class ObjectBranch(nn.Module):
             num_classes=num_classes,
             branch=RoIBranch.from_config(r.head, r.mlp_dims, c.backbone, jnp.dtype(c.dtype)),
             pooler=RoIPooler.for_objects(c), box_stds=tuple(r.box_stds),
-            plus_one=c.box_convention == "py_faster_rcnn",
+            convention=BoxConvention.named(c.box_convention),
             sampling=RoISampling(r.batch_per_image, r.fg_fraction, r.fg_iou, r.bg_iou_hi,
-                                 r.bg_iou_lo),
+                                 r.bg_iou_lo, tuple(r.box_stds)),
             refine_boxes=bool(c.test.refine_boxes), nms_iou=c.test.nms_iou,
             max_detections=int(c.test.max_detections),
             score_threshold=float(c.test.score_threshold), box_beta=box_beta)
@@ -269,9 +267,9 @@ class ObjectBranch(nn.Module):
         """Class-wise NMS of the RoIs' class-specific boxes -> the tuple of
         :class:`Detections`' fields."""
         probs = jax.nn.softmax(cls_logits, axis=-1)
-        boxes = class_boxes(rois, box_deltas, image_size, self.box_stds, plus_one=self.plus_one)
+        boxes = class_boxes(rois, box_deltas, image_size, self.box_stds, self.convention)
         return nms_detections(boxes, probs, roi_valid, self.nms_iou, max_output,
-                              score_threshold, plus_one=self.plus_one)
+                              score_threshold, convention=self.convention)
 
     def detect(self, features, props, prop_valid, image_size, max_output=None,
                score_threshold=None):
@@ -287,7 +285,7 @@ class ObjectBranch(nn.Module):
         """
         def one_pass(rois):
             pooled, logits, deltas = self(features, rois)
-            boxes = class_boxes(rois, deltas, image_size, self.box_stds, plus_one=self.plus_one)
+            boxes = class_boxes(rois, deltas, image_size, self.box_stds, self.convention)
             return jax.nn.softmax(logits, axis=-1), boxes, pooled
 
         probs, boxes, pooled = one_pass(props)
@@ -300,7 +298,7 @@ class ObjectBranch(nn.Module):
             boxes, probs, prop_valid, self.nms_iou,
             self.max_detections if max_output is None else max_output,
             self.score_threshold if score_threshold is None else score_threshold,
-            plus_one=self.plus_one)
+            convention=self.convention)
         return Detections(*det), props, pooled
 
     def sample_detections(self, sample: ObjectSample, image_size, max_output: int,
@@ -315,12 +313,9 @@ class ObjectBranch(nn.Module):
 
     def train(self, key, features, props, prop_valid, batch) -> ObjectSample:
         """Sample RoIs against the ground truth, run the head on them, and its loss."""
-        s = self.sampling
         targets = roi_targets(
             key, props, prop_valid, batch["boxes"], batch["classes"], batch["object_valid"],
-            num_samples=s.num_samples, fg_fraction=s.fg_fraction, fg_iou=s.fg_iou,
-            bg_iou_hi=s.bg_iou_hi, bg_iou_lo=s.bg_iou_lo, stds=self.box_stds,
-            plus_one=self.plus_one)
+            self.sampling, self.convention)
         pooled, logits, deltas = self(features, targets["rois"])
         loss = DetectionLoss(*rcnn_loss(logits, deltas, targets, beta=self.box_beta))
         return ObjectSample(targets, pooled, logits, deltas, loss)

@@ -104,8 +104,29 @@ class GraspHead(nn.Module):
 # targets
 
 
-def grasp_match(rois, matched_gt, roi_is_fg, gt_grasps, grasp_owner, grasp_valid, grid=7, k=4,
-                angles=None):
+class GraspAnchors(NamedTuple):
+    """Each RoI's oriented anchors (``ops.anchors.grasp_anchors``) and Eq. 1's std: a
+    ``grid`` x ``grid`` division of the RoI, ``k`` angles per cell (``angles``, degrees; None:
+    ``ops.anchors.default_grasp_angles(k)``), squares of side ``size`` pixels."""
+
+    grid: int = 7
+    k: int = 4
+    size: float = 12.0
+    std: float = 0.4
+    angles: tuple[float, ...] | None = None
+
+    def angle_values(self):
+        """(k,) anchor angles in degrees."""
+        return anchor_ops.default_grasp_angles(self.k) if self.angles is None else self.angles
+
+    def of(self, rois):
+        """rois (..., 4) -> (..., grid * grid * k, 5) anchors ordered (iy, ix, a)."""
+        return anchor_ops.grasp_anchors(rois, self.grid, self.k, self.size, self.angle_values(),
+                                        xp=jnp)
+
+
+def grasp_match(rois, matched_gt, roi_is_fg, gt_grasps, grasp_owner, grasp_valid,
+                anchors: GraspAnchors = GraspAnchors()):
     """Which GT grasps each oriented anchor of each RoI matches.
 
     An anchor of a foreground RoI matches a valid GT grasp owned by the RoI's matched object when
@@ -117,11 +138,11 @@ def grasp_match(rois, matched_gt, roi_is_fg, gt_grasps, grasp_owner, grasp_valid
     Args:
       rois: (B, F, 4); matched_gt: (B, F) int32 object slot; roi_is_fg: (B, F) bool.
       gt_grasps: (B, G, 5); grasp_owner: (B, G) int32 object slot; grasp_valid: (B, G) bool.
+      anchors: :class:`GraspAnchors` (grid, k, angles).
     Returns:
       (B, F, grid * grid * k, G) bool, anchors ordered (iy, ix, a) as ``ops.anchors``.
     """
-    if angles is None:
-        angles = anchor_ops.default_grasp_angles(k)
+    grid, k, angles = anchors.grid, anchors.k, anchors.angle_values()
     rois = jnp.asarray(rois, jnp.float32)
     g = jnp.asarray(gt_grasps, jnp.float32)
     bsz, f = rois.shape[:2]
@@ -150,8 +171,8 @@ def grasp_match(rois, matched_gt, roi_is_fg, gt_grasps, grasp_owner, grasp_valid
     return match.reshape(bsz, f, grid * grid * k, n_g)
 
 
-def grasp_targets(rois, matched_gt, roi_is_fg, gt_grasps, grasp_owner, grasp_valid, grid=7,
-                  k=4, anchor_size=12.0, std=0.4, angles=None):
+def grasp_targets(rois, matched_gt, roi_is_fg, gt_grasps, grasp_owner, grasp_valid,
+                  anchors: GraspAnchors = GraspAnchors()):
     """Oriented-anchor targets of the grasp head (paper Eq. 1).
 
     Matching as :func:`grasp_match`. An anchor with several matching GT grasps gets the MEAN of
@@ -164,18 +185,17 @@ def grasp_targets(rois, matched_gt, roi_is_fg, gt_grasps, grasp_owner, grasp_val
         :func:`roi_targets`); matched_gt: (B, F) int32; roi_is_fg: (B, F) bool (background or
         padding RoIs get no positives).
       gt_grasps: (B, G, 5); grasp_owner: (B, G) int32; grasp_valid: (B, G) bool.
-      grid, k, anchor_size, angles: the anchors (``ops.anchors.grasp_anchors``); std: Eq. 1 std.
+      anchors: :class:`GraspAnchors`, the anchors and Eq. 1's std.
     Returns dict, K = grid * grid * k:
       positive: (B, F, K) bool; deltas: (B, F, K, 5) mean target deltas, zero where not positive;
       anchors: (B, F, K, 5); num_matches: (B, F, K) int32.
     """
-    if angles is None:
-        angles = anchor_ops.default_grasp_angles(k)
+    spec = anchors
+    k, std, angles = spec.k, spec.std, spec.angle_values()
     rois = jnp.asarray(rois, jnp.float32)
     g = jnp.asarray(gt_grasps, jnp.float32)
-    anchors = anchor_ops.grasp_anchors(rois, grid, k, anchor_size, angles, xp=jnp)
-    match = grasp_match(rois, matched_gt, roi_is_fg, g, grasp_owner, grasp_valid, grid, k,
-                        angles)
+    anchors = spec.of(rois)
+    match = grasp_match(rois, matched_gt, roi_is_fg, g, grasp_owner, grasp_valid, spec)
     wgt = match.astype(jnp.float32)  # (B, F, K, G)
     n = jnp.sum(wgt, axis=-1)
     positive = n > 0
@@ -269,16 +289,18 @@ AUTHORS_DECODE_MEAN_SIGN = (1.0, 1.0, 1.0, 1.0, -1.0)
 DECODES = ("trained", "authors")
 
 
-def top_grasps(deltas, logits, rois, grid: int, k: int, anchor_size: float, std: float,
-               top_n: int, decode: str = "trained"):
+def top_grasps(deltas, logits, rois, anchors: GraspAnchors, top_n: int,
+               decode: str = "trained"):
     """Each RoI's ``top_n`` grasps by graspable probability.
 
     deltas (B, N, K, 5), logits (B, N, K, 2) of :class:`GraspHead` on rois (B, N, 4) (K = grid *
-    grid * k anchors) -> grasps (B, N, top_n, 5) canvas pixels, scores (B, N, top_n).
+    grid * k of ``anchors``, :class:`GraspAnchors`) -> grasps (B, N, top_n, 5) canvas pixels,
+    scores (B, N, top_n).
     ``decode``: "trained" (the inverse of the training targets) or "authors" (their test-time
     decoding, ``AUTHORS_DECODE_MEAN_SIGN``; for scoring their checkpoints as they did).
     """
-    anchors = anchor_ops.grasp_anchors(rois, grid=grid, k=k, size=anchor_size, xp=jnp)
+    k, std = anchors.k, anchors.std
+    anchors = anchors.of(rois)
     if decode == "authors":
         boxes = grasp_ops.decode(deltas, anchors, k, std, clip=float("inf"), xp=jnp,
                                  mean=tuple(std * s for s in AUTHORS_DECODE_MEAN_SIGN),
@@ -341,9 +363,12 @@ class GraspBranch(nn.Module):
         RoIs the detections keep_idx (B, N) came from -> grasps (B, N, T, 5), scores (B, N, T)."""
         bi = jnp.arange(keep_idx.shape[0])[:, None]
         deltas, logits = self(pooled[bi, keep_idx])
-        return top_grasps(deltas, logits, rois[bi, keep_idx], grid=self.grid, k=self.k,
-                          anchor_size=self.anchor_size, std=self.std, top_n=self.top_n,
+        return top_grasps(deltas, logits, rois[bi, keep_idx], self.anchors(), self.top_n,
                           decode=self.decode)
+
+    def anchors(self) -> GraspAnchors:
+        """The oriented anchors of each RoI and Eq. 1's std."""
+        return GraspAnchors(self.grid, self.k, self.anchor_size, self.std)
 
     def train(self, sample: ObjectSample, batch) -> GraspLoss:
         """The head on the sample's foreground slots, their targets and the loss."""
@@ -351,8 +376,7 @@ class GraspBranch(nn.Module):
         rois = t["rois"][:, :nf]
         target = grasp_targets(
             rois, t["matched_gt"][:, :nf], t["is_fg"][:, :nf], batch["grasps"],
-            batch["grasp_owner"], batch["grasp_valid"], grid=self.grid, k=self.k,
-            anchor_size=self.anchor_size, std=self.std)
+            batch["grasp_owner"], batch["grasp_valid"], self.anchors())
         deltas, logits = self(sample.pooled[:, :nf])
         fg = t["is_fg"][:, :nf] & t["roi_valid"][:, :nf]
         return GraspLoss(*grasp_loss(logits, deltas, target["positive"], target["deltas"], fg,

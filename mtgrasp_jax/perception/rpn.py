@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mtgrasp_jax.geometry import boxes as box_ops
+from mtgrasp_jax.geometry.boxes import CONTINUOUS, BoxConvention
 from mtgrasp_jax.model.resnet import FEATURE_STRIDE
 from mtgrasp_jax.ops import sampling
 from mtgrasp_jax.ops.anchors import rpn_anchors, rpn_anchors_py_faster_rcnn
@@ -32,15 +32,16 @@ _normal = nn.initializers.normal
 
 
 class AnchorLabelling(NamedTuple):
-    """The RPN's anchor labelling and sampling rules (:func:`rpn_targets`)."""
+    """The RPN's anchor labelling and sampling rules (:func:`rpn_label_candidates`,
+    :func:`rpn_targets`, which documents each); the defaults are py-faster-rcnn's."""
 
-    positive_iou: float
-    negative_iou: float
-    num_samples: int
-    positive_fraction: float
-    allowed_border: float
-    positive_top_k: int
-    top_k_min_iou: float | None
+    positive_iou: float = 0.7
+    negative_iou: float = 0.3
+    num_samples: int = 256
+    positive_fraction: float = 0.5
+    allowed_border: float = 0.0
+    positive_top_k: int = 0
+    top_k_min_iou: float | None = None
 
 
 class ProposalCounts(NamedTuple):
@@ -63,7 +64,7 @@ class RPN(nn.Module):
     The head: a 3x3 conv + ReLU, then 1x1 objectness and 1x1 box deltas; features
     (B, h, w, C4) -> logits (B, h*w*A) (objectness, sigmoid), deltas (B, h*w*A, 4), ordered
     (y, x, a) like the anchors (``ops.anchors.rpn_anchors`` of the (h, w) C4 map, or
-    ``rpn_anchors_py_faster_rcnn`` with ``plus_one``). Built by :meth:`from_config`.
+    ``rpn_anchors_py_faster_rcnn`` under ``PY_FASTER_RCNN``). Built by :meth:`from_config`.
     """
 
     num_anchors: int
@@ -73,7 +74,7 @@ class RPN(nn.Module):
     base_size: float
     scales: tuple[float, ...]
     ratios: tuple[float, ...]
-    plus_one: bool                         # py-faster-rcnn's box arithmetic
+    convention: BoxConvention              # model.box_convention
     nms_iou: float
     min_size: float
     train_counts: ProposalCounts
@@ -88,7 +89,7 @@ class RPN(nn.Module):
             num_anchors=len(r.scales) * len(r.ratios), hidden=int(r.hidden),
             dtype=jnp.dtype(model_cfg.dtype), feature_size=tuple(feature_size),
             base_size=r.base_size, scales=tuple(r.scales), ratios=tuple(r.ratios),
-            plus_one=model_cfg.box_convention == "py_faster_rcnn", nms_iou=r.nms_iou,
+            convention=BoxConvention.named(model_cfg.box_convention), nms_iou=r.nms_iou,
             min_size=r.min_size, train_counts=ProposalCounts(r.pre_nms_train, r.post_nms_train),
             test_counts=ProposalCounts(r.pre_nms_test, r.post_nms_test),
             labelling=AnchorLabelling(
@@ -111,7 +112,7 @@ class RPN(nn.Module):
 
     def anchors(self) -> np.ndarray:
         """(h*w*A, 4) anchors of the canvas (a NumPy constant)."""
-        make = rpn_anchors_py_faster_rcnn if self.plus_one else rpn_anchors
+        make = rpn_anchors_py_faster_rcnn if self.convention.inclusive else rpn_anchors
         h, w = self.feature_size
         return make(h, w, stride=FEATURE_STRIDE, base_size=self.base_size, scales=self.scales,
                     ratios=self.ratios)
@@ -119,7 +120,7 @@ class RPN(nn.Module):
     def propose(self, logits, deltas, image_size, pre_nms: int, post_nms: int):
         """:func:`propose` on the head's outputs -> (B, post_nms, 4), valid (B, post_nms)."""
         return propose(logits, deltas, self.anchors(), image_size, pre_nms, post_nms,
-                       self.nms_iou, self.min_size, plus_one=self.plus_one)
+                       self.nms_iou, self.min_size, convention=self.convention)
 
     def proposals(self, features, image_size):
         """The test-time proposals (``rpn.pre_nms_test`` -> ``post_nms_test``) of features
@@ -130,13 +131,9 @@ class RPN(nn.Module):
         """The training pass: the head, the sampled anchor targets and the loss, and the
         training proposals -> (proposals (B, P, 4), valid (B, P), :class:`RPNLoss`)."""
         logits, deltas = self(features)
-        rule = self.labelling
         targets = rpn_targets(
             key, jnp.asarray(self.anchors()), batch["boxes"], batch["object_valid"],
-            batch["image_size"], positive_iou=rule.positive_iou, negative_iou=rule.negative_iou,
-            num_samples=rule.num_samples, positive_fraction=rule.positive_fraction,
-            allowed_border=rule.allowed_border, positive_top_k=rule.positive_top_k,
-            top_k_min_iou=rule.top_k_min_iou, plus_one=self.plus_one)
+            batch["image_size"], self.labelling, convention=self.convention)
         props, valid = self.propose(logits, deltas, batch["image_size"], *self.train_counts)
         loss = RPNLoss(*rpn_loss(logits, deltas, targets, beta=self.box_beta))
         return props, valid, loss
@@ -146,15 +143,16 @@ class RPN(nn.Module):
 # targets
 
 
-def rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou=0.7,
-                         negative_iou=0.3, allowed_border=0.0, positive_top_k=0,
-                         top_k_min_iou=None, plus_one: bool = False):
+def rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size,
+                         rule: AnchorLabelling = AnchorLabelling(),
+                         convention: BoxConvention = CONTINUOUS):
     """RPN anchor labelling before sampling (Faster R-CNN rules), batched.
 
     Args:
       anchors: (A, 4) x1y1x2y2 canvas pixels (``ops.anchors.rpn_anchors``).
       gt_boxes: (B, M, 4); gt_valid: (B, M) bool.
       image_size: (B, 2) ``(h, w)`` of the valid image inside the canvas.
+      rule: :class:`AnchorLabelling`, of which this reads
       positive_iou, negative_iou: thresholds; allowed_border: pixels an anchor may stick out
         of the valid image and still be labelled (py-faster-rcnn: 0); negative: every anchor
         is labelled (Detectron2's ``BOUNDARY_THRESH = -1``), which also trains the anchor
@@ -165,9 +163,9 @@ def rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou=0
         ``positive_iou`` (a thin bar between two rows of anchor centres) gets k positives
         instead of one. 0: the paper's rule only. top_k_min_iou: the IoU those anchors must
         reach instead (None: ``negative_iou``).
-      plus_one: py-faster-rcnn's rules (``anchor_target_layer``): the "+1" IoU
-        (``boxes.pairwise_iou(plus_one=True)``) and ``x2 < w + border``, ``y2 < h + border``
-        (strict) for inside.
+      convention: ``PY_FASTER_RCNN``: py-faster-rcnn's rules (``anchor_target_layer``): the
+        "+1" IoU (``boxes.pairwise_iou_plus_one``) and ``x2 < w + border``, ``y2 < h + border``
+        (strict) for inside (``BoxConvention.ends_inside``).
     Returns dict:
       inside: (B, A) bool, the anchor lies within ``[-border, w + border] x [-border, h + border]``
         (all True for a negative border); anchors that cross the boundary are ignored
@@ -185,16 +183,17 @@ def rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou=0
     size = jnp.asarray(image_size, jnp.float32)
     h = size[:, 0:1]
     w = size[:, 1:2]
-    b = float(allowed_border)
+    b = float(rule.allowed_border)
     if b < 0:
         inside = jnp.ones((size.shape[0], anchors.shape[0]), bool)
     else:
-        below = jnp.less if plus_one else jnp.less_equal
+        ends_inside = convention.ends_inside
         inside = ((anchors[None, :, 0] >= -b) & (anchors[None, :, 1] >= -b)
-                  & below(anchors[None, :, 2], w + b) & below(anchors[None, :, 3], h + b))
+                  & ends_inside(anchors[None, :, 2], w + b, xp=jnp)
+                  & ends_inside(anchors[None, :, 3], h + b, xp=jnp))
 
-    iou = box_ops.pairwise_iou(anchors[None], gt_boxes, valid_b=gt_valid, xp=jnp,
-                               plus_one=plus_one)  # (B, A, M)
+    iou = convention.pairwise_iou(anchors[None], gt_boxes, valid_b=gt_valid,
+                                  xp=jnp)  # (B, A, M)
     max_iou = jnp.max(iou, axis=-1)
     matched = jnp.argmax(iou, axis=-1).astype(jnp.int32)
 
@@ -203,48 +202,45 @@ def rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou=0
     gt_ok = gt_valid & (gt_max > 0)
     best = jnp.any((iou_in == gt_max[:, None, :]) & gt_ok[:, None, :], axis=-1)
 
-    positive = inside & ((max_iou >= positive_iou) | best)
-    if positive_top_k:
-        k = min(int(positive_top_k), anchors.shape[0])
+    positive = inside & ((max_iou >= rule.positive_iou) | best)
+    if rule.positive_top_k:
+        k = min(int(rule.positive_top_k), anchors.shape[0])
         kth = kth_largest(jnp.swapaxes(iou_in, 1, 2), k)  # (B, M)
-        floor = negative_iou if top_k_min_iou is None else top_k_min_iou
+        floor = rule.negative_iou if rule.top_k_min_iou is None else rule.top_k_min_iou
         top = (iou_in >= kth[:, None, :]) & (iou_in >= floor) & gt_valid[:, None, :]
         positive = positive | (inside & jnp.any(top, axis=-1))
-    negative = inside & ~positive & (max_iou < negative_iou)
+    negative = inside & ~positive & (max_iou < rule.negative_iou)
     return dict(inside=inside, positive=positive, negative=negative, max_iou=max_iou,
                 matched_gt=matched)
 
 
-def rpn_targets(key, anchors, gt_boxes, gt_valid, image_size, positive_iou=0.7,
-                negative_iou=0.3, num_samples=256, positive_fraction=0.5,
-                stds=(1.0, 1.0, 1.0, 1.0), allowed_border=0.0, positive_top_k=0,
-                top_k_min_iou=None, plus_one: bool = False):
+def rpn_targets(key, anchors, gt_boxes, gt_valid, image_size,
+                rule: AnchorLabelling = AnchorLabelling(), stds=(1.0, 1.0, 1.0, 1.0),
+                convention: BoxConvention = CONTINUOUS):
     """Sampled RPN classification labels and box regression targets.
 
     Args:
       key: PRNG key (split per image).
       anchors: (A, 4); gt_boxes: (B, M, 4); gt_valid: (B, M); image_size: (B, 2) ``(h, w)``.
-      See :func:`rpn_label_candidates` for the labelling rules; then per image at most
-      ``int(num_samples * positive_fraction)`` positives are sampled and negatives fill up to
-      ``num_samples`` (as many as available).
+      rule: :class:`AnchorLabelling`; see :func:`rpn_label_candidates` for the labelling
+        rules; then per image at most ``int(num_samples * positive_fraction)`` positives are
+        sampled and negatives fill up to ``num_samples`` (as many as available).
+      stds: the deltas' stds; convention: ``geometry.boxes.BoxConvention``.
     Returns dict (candidates of :func:`rpn_label_candidates` plus):
       labels: (B, A) int32, 1 foreground, 0 background, -1 ignored (not sampled);
-      deltas: (B, A, 4) float32 ``boxes.encode(matched GT, anchor, stds)`` (``plus_one``:
-        ``boxes.encode_plus_one``, py-faster-rcnn's); zero where ``labels != 1``.
+      deltas: (B, A, 4) float32 ``convention.encode(matched GT, anchor, stds)``
+        (``PY_FASTER_RCNN``: ``boxes.encode_plus_one``); zero where ``labels != 1``.
     """
     anchors = jnp.asarray(anchors, jnp.float32)
     gt_boxes = jnp.asarray(gt_boxes, jnp.float32)
-    cand = rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, positive_iou,
-                                negative_iou, allowed_border, positive_top_k, top_k_min_iou,
-                                plus_one)
+    cand = rpn_label_candidates(anchors, gt_boxes, gt_valid, image_size, rule, convention)
     bsz = gt_boxes.shape[0]
     keys = jax.random.split(key, bsz)
     pos_sel, neg_sel = jax.vmap(sampling.sample_mask, in_axes=(0, 0, 0, None, None))(
-        keys, cand["positive"], cand["negative"], num_samples, positive_fraction)
+        keys, cand["positive"], cand["negative"], rule.num_samples, rule.positive_fraction)
     labels = jnp.where(pos_sel, RPN_FG, jnp.where(neg_sel, RPN_BG, RPN_IGNORE)).astype(jnp.int32)
     matched_boxes = gather_rows(gt_boxes, cand["matched_gt"])  # (B, A, 4)
-    encode = box_ops.encode_plus_one if plus_one else box_ops.encode
-    deltas = encode(matched_boxes, anchors[None], stds, xp=jnp)
+    deltas = convention.encode(matched_boxes, anchors[None], stds, xp=jnp)
     deltas = jnp.where(pos_sel[..., None], deltas, 0.0)
     return dict(cand, labels=labels, deltas=deltas)
 
@@ -283,24 +279,21 @@ def rpn_loss(cls_logits, box_deltas, targets, beta=1.0 / 9.0):
 
 
 def propose(rpn_logits, rpn_deltas, anchors, image_size, pre_nms: int, post_nms: int,
-            nms_iou: float, min_size: float, plus_one: bool = False):
+            nms_iou: float, min_size: float, convention: BoxConvention = CONTINUOUS):
     """Proposals per image, no gradient.
 
     rpn_logits (B, A), rpn_deltas (B, A, 4) of the :class:`RPN` head; anchors (A, 4); image_size
     (B, 2) valid ``(h, w)``. The deltas decode onto the anchors, the boxes are clipped to the
     image, those with a side under ``min_size`` are invalid, and NMS at ``nms_iou`` keeps up to
     ``post_nms`` of the ``pre_nms`` best by objectness. -> boxes (B, post_nms, 4) canvas
-    pixels, by score, and valid (B, post_nms) bool. ``plus_one``: py-faster-rcnn's box
-    arithmetic (``boxes.decode_plus_one``, ``clip_to_image_plus_one``, "+1" NMS IoU).
+    pixels, by score, and valid (B, post_nms) bool. ``convention``: the box arithmetic of
+    decoding, clipping and the NMS IoU (``PY_FASTER_RCNN``: ``boxes.decode_plus_one``,
+    ``clip_to_image_plus_one``, "+1" IoU).
     """
     anchors = jnp.asarray(anchors)
     hw = image_size.astype(jnp.float32)
-    if plus_one:
-        boxes = box_ops.decode_plus_one(jax.lax.stop_gradient(rpn_deltas), anchors, xp=jnp)
-        boxes = box_ops.clip_to_image_plus_one(boxes, hw[:, 0:1], hw[:, 1:2], xp=jnp)
-    else:
-        boxes = box_ops.decode(jax.lax.stop_gradient(rpn_deltas), anchors, xp=jnp)
-        boxes = box_ops.clip_to_image(boxes, hw[:, 0:1], hw[:, 1:2], xp=jnp)
+    boxes = convention.decode(jax.lax.stop_gradient(rpn_deltas), anchors, xp=jnp)
+    boxes = convention.clip(boxes, hw[:, 0:1], hw[:, 1:2], xp=jnp)
     wh = boxes[..., 2:] - boxes[..., :2]
     valid = jnp.all(wh >= min_size, axis=-1)
     scores = jax.lax.stop_gradient(rpn_logits)
@@ -308,7 +301,8 @@ def propose(rpn_logits, rpn_deltas, anchors, image_size, pre_nms: int, post_nms:
     post = min(post_nms, pre)
 
     def one(b, s, v):
-        idx, keep = nms(b, s, nms_iou, post, valid=v, pre_nms_top_k=pre, plus_one=plus_one)
+        idx, keep = nms(b, s, nms_iou, post, valid=v, pre_nms_top_k=pre,
+                        convention=convention)
         return b[idx], keep
 
     props, keep = jax.vmap(one)(boxes, scores, valid)

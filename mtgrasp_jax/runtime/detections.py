@@ -17,10 +17,27 @@ NumPy only (no JAX): this module is part of the robot runtime.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from mtgrasp_jax.labels import NUM_RELATIONS, VMRD_CLASSES
+
+
+class PaddedOutputs(NamedTuple):
+    """The network's fixed-shape (padded) outputs of one image, M slots (any array type NumPy
+    can convert, e.g. a jax.Array, without importing JAX): boxes (M, 4), classes (M,),
+    scores (M,), valid (M,) bool, grasps (M, K, 5), grasp_scores (M, K), relation_probs
+    (M, M, 3), grasp_valid (M, K) or None. :meth:`Detections.from_padded` reads them."""
+
+    boxes: Any
+    classes: Any
+    scores: Any
+    valid: Any
+    grasps: Any
+    grasp_scores: Any
+    relation_probs: Any
+    grasp_valid: Any = None
 
 
 @dataclass
@@ -118,15 +135,13 @@ class Detections:
             image_size=self.image_size)
 
     @classmethod
-    def from_padded(cls, boxes, classes, scores, valid, grasps, grasp_scores, relation_probs,
-                    class_names=VMRD_CLASSES, grasp_valid=None, score_threshold=0.0,
+    def from_padded(cls, padded: PaddedOutputs, class_names=VMRD_CLASSES, score_threshold=0.0,
                     image_scale=1.0, image_size=None) -> Detections:
         """Build from fixed-shape (padded) network outputs of one image.
 
         Args:
-          boxes (M, 4), classes (M,), scores (M,), valid (M,) bool, grasps (M, K, 5),
-          grasp_scores (M, K), relation_probs (M, M, 3), grasp_valid (M, K) or None: padded
-            arrays (any array type NumPy can convert, e.g. a jax.Array, without importing JAX).
+          padded: :class:`PaddedOutputs`, the padded arrays.
+          class_names: the names of the class ids.
           score_threshold: keep slots with ``valid & (score > score_threshold)``
             (relations are used for detections with score > 0.5, docs/metrics.md).
           image_scale: the factor by which the network's input was scaled from the original image
@@ -134,16 +149,17 @@ class Detections:
             sizes are divided by it (the resize is isotropic, so theta is unchanged).
           image_size: ``(H, W)`` of the original image, when known.
         """
-        scores = np.asarray(scores, dtype=np.float64)
-        idx = np.flatnonzero(np.asarray(valid, dtype=bool) & (scores > score_threshold))
+        p = padded
+        scores = np.asarray(p.scores, dtype=np.float64)
+        idx = np.flatnonzero(np.asarray(p.valid, dtype=bool) & (scores > score_threshold))
         s = float(image_scale)
-        g = np.asarray(grasps, dtype=np.float64)[idx].copy()
+        g = np.asarray(p.grasps, dtype=np.float64)[idx].copy()
         g[..., :4] /= s
         return cls(
-            boxes=np.asarray(boxes, dtype=np.float64)[idx] / s,
-            classes=np.asarray(classes)[idx], scores=scores[idx], grasps=g,
-            grasp_scores=np.asarray(grasp_scores)[idx],
-            relation_probs=np.asarray(relation_probs)[np.ix_(idx, idx)],
+            boxes=np.asarray(p.boxes, dtype=np.float64)[idx] / s,
+            classes=np.asarray(p.classes)[idx], scores=scores[idx], grasps=g,
+            grasp_scores=np.asarray(p.grasp_scores)[idx],
+            relation_probs=np.asarray(p.relation_probs)[np.ix_(idx, idx)],
             class_names=class_names,
-            grasp_valid=None if grasp_valid is None else np.asarray(grasp_valid)[idx],
+            grasp_valid=None if p.grasp_valid is None else np.asarray(p.grasp_valid)[idx],
             image_size=image_size)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from mtgrasp_jax.labels import NONE, NUM_RELATIONS, mirror_relation
-from mtgrasp_jax.runtime.detections import Detections
+from mtgrasp_jax.runtime.detections import Detections, PaddedOutputs
 
 
 def unpad(out: dict, index: int, scale: float, class_names, image_size=None) -> Detections:
@@ -29,10 +29,11 @@ def unpad(out: dict, index: int, scale: float, class_names, image_size=None) -> 
     scored[:d, :d] = np.asarray(out["relation_valid"][index], bool)
     probs[:d, :d] = np.where(scored[:d, :d, None],
                              np.asarray(out["relations"][index], np.float64), probs[:d, :d])
-    return Detections.from_padded(
+    padded = PaddedOutputs(
         out["boxes"][index], out["classes"][index], out["scores"][index], out["valid"][index],
-        out["grasps"][index], out["grasp_scores"][index], probs, class_names=class_names,
-        score_threshold=-np.inf, image_scale=scale, image_size=image_size)
+        out["grasps"][index], out["grasp_scores"][index], probs)
+    return Detections.from_padded(padded, class_names=class_names, score_threshold=-np.inf,
+                                  image_scale=scale, image_size=image_size)
 
 
 def relation_labels(probs: np.ndarray) -> np.ndarray:

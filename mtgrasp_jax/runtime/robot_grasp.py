@@ -129,13 +129,45 @@ def _check_principal_point(name: str, k: CameraIntrinsics | None, size, what: st
             "are they the intrinsics of another resolution?")
 
 
+@dataclass(frozen=True)
+class GraspOptions:
+    """How :func:`plan_robot_grasp` plans, for one robot cell (the simulator's are
+    ``sim.episode.RUNTIME_OPTIONS``; ``demo.py`` builds its own).
+
+    Attributes:
+      top_n: grasp candidates by score that compete on distance to the box centre.
+      normal_radius: window radius (pixels) of the mean surface normal.
+      max_depth_jump: skip normal triangles across depth jumps larger than this (depth units);
+        None keeps all. Set it (e.g. 1 cm) when grasp points lie near object edges.
+      depth_tolerance: depth band above the minimum treated as equal when picking the grasp
+        point (ties go to the pixel nearest the rectangle centre).
+      on_missing_depth: ``"raise"`` or ``"nearest"`` (see
+        :func:`~mtgrasp_jax.runtime.depth.grasp_point`).
+      combine: how the relationship tree combines the two directions of a pair
+        (:func:`~mtgrasp_jax.runtime.relation_tree.tree_from_detections`), when no tree is given.
+      image_size: ``(H, W)`` of the image the detections refer to (None:
+        ``detections.image_size``); without ``depth_intrinsics`` the depth must have this size,
+        and it must be known.
+      depth_intrinsics: the depth image's own intrinsics, for a depth seen from the image's
+        viewpoint but not registered pixel for pixel to it (another resolution): the grasp
+        rectangle is then found through :func:`~mtgrasp_jax.runtime.depth.depth_pixels_in_image`
+        and the grasp point back-projected with these; any depth size is accepted.
+    """
+
+    top_n: int = 3
+    normal_radius: int = 5
+    max_depth_jump: float | None = None
+    depth_tolerance: float = 0.0
+    on_missing_depth: str = "raise"
+    combine: str = "average"
+    image_size: tuple[int, int] | None = None
+    depth_intrinsics: CameraIntrinsics | None = None
+
+
 def plan_robot_grasp(detections: Detections, depth, intrinsics: CameraIntrinsics,
-                     transform: AffineTransform, target=None, top_n: int = 3, *,
-                     target_index: int | None = None, normal_radius: int = 5,
-                     max_depth_jump: float | None = None, depth_tolerance: float = 0.0,
-                     on_missing_depth: str = "raise", tree: RelationTree | None = None,
-                     combine: str = "average", image_size=None,
-                     depth_intrinsics: CameraIntrinsics | None = None) -> RobotGrasp:
+                     transform: AffineTransform, target=None, *,
+                     target_index: int | None = None, tree: RelationTree | None = None,
+                     options: GraspOptions = GraspOptions()) -> RobotGrasp:
     """Plan the next robot grasp on the way to ``target``.
 
     Args:
@@ -148,22 +180,9 @@ def plan_robot_grasp(detections: Detections, depth, intrinsics: CameraIntrinsics
         :func:`~mtgrasp_jax.runtime.calibration.fit_camera_to_robot`).
       target: class id (int) or class name (str) of the target; None = clear the scene (the
         highest-scoring free object). ``target_index=`` gives a detection index instead.
-      top_n: grasp candidates by score that compete on distance to the box centre.
-      normal_radius: window radius (pixels) of the mean surface normal.
-      max_depth_jump: skip normal triangles across depth jumps larger than this (depth units);
-        None keeps all. Set it (e.g. 1 cm) when grasp points lie near object edges.
-      depth_tolerance: depth band above the minimum treated as equal when picking the grasp
-        point (ties go to the pixel nearest the rectangle centre).
-      on_missing_depth: ``"raise"`` or ``"nearest"`` (see
-        :func:`~mtgrasp_jax.runtime.depth.grasp_point`).
-      tree: a precomputed relationship tree of ``detections`` (else built with ``combine``).
-      image_size: ``(H, W)`` of the image the detections refer to (default:
-        ``detections.image_size``); without ``depth_intrinsics`` the depth must have this size,
-        and it must be known.
-      depth_intrinsics: the depth image's own intrinsics, for a depth seen from the image's
-        viewpoint but not registered pixel for pixel to it (another resolution): the grasp
-        rectangle is then found through :func:`~mtgrasp_jax.runtime.depth.depth_pixels_in_image`
-        and the grasp point back-projected with these; any depth size is accepted.
+      tree: a precomputed relationship tree of ``detections`` (else built with
+        ``options.combine``).
+      options: :class:`GraspOptions`.
     Returns: :class:`RobotGrasp`.
     Raises: ValueError when there is no object, the chosen object has no valid grasp candidate,
       the depth is missing around the grasp or refused (a bool or integer array, not (H, W), no
@@ -176,59 +195,84 @@ def plan_robot_grasp(detections: Detections, depth, intrinsics: CameraIntrinsics
     fronto-parallel, at the grasp point's depth; both pairs are mapped to the robot frame and the
     larger distance is the width (so the opening is never below w at the grasp depth).
     """
-    for name, k in (("intrinsics", intrinsics), ("depth_intrinsics", depth_intrinsics)):
+    o = options
+    d = _checked_depth(detections, depth, intrinsics, transform, o)
+    if len(detections) == 0:
+        raise ValueError("no detections: nothing to grasp")
+    if tree is None:
+        tree = tree_from_detections(detections, combine=o.combine)
+    step = next_object(tree, target, target_index=target_index)
+    t_idx = resolve_target(tree, target, target_index=target_index)
+    i = step.index
+    gidx, chosen = select_grasps(detections.grasps[i:i + 1], detections.grasp_scores[i:i + 1],
+                                 detections.boxes[i:i + 1], top_n=o.top_n,
+                                 valid=detections.grasp_valid[i:i + 1])
+    if gidx[0] < 0:
+        raise ValueError(f"object {detections.label(i)} has no valid grasp candidate")
+    g = chosen[0]
+
+    kd = intrinsics if o.depth_intrinsics is None else o.depth_intrinsics
+    coords = (None if o.depth_intrinsics is None
+              else depth_pixels_in_image(d.shape, kd, intrinsics))
+    gp = grasp_point(d, g, tolerance=o.depth_tolerance, on_missing=o.on_missing_depth,
+                     image_coords=coords)
+    p_cam = backproject(gp.u, gp.v, gp.depth, kd)
+    n_cam = mean_normal(d, kd, gp.u, gp.v, radius=o.normal_radius,
+                        max_depth_jump=o.max_depth_jump)
+    width, normal, closing = _gripper_frame(g, gp.depth, p_cam, n_cam, intrinsics, transform)
+    cid = int(detections.classes[i])
+    return RobotGrasp(
+        position=transform.apply(p_cam), approach=-normal, surface_normal=normal,
+        closing=closing, width=width, object_index=i, class_id=cid,
+        class_name=detections.class_names[cid], score=float(detections.scores[i]),
+        is_target=(t_idx is not None and i == t_idx), target_index=t_idx, reason=step.reason,
+        grasp=g.copy(), grasp_index=int(gidx[0]), pixel=np.array([gp.u, gp.v]),
+        depth=gp.depth, camera_position=p_cam, depth_fallback=gp.fallback)
+
+
+def _checked_depth(detections: Detections, depth, intrinsics, transform, o: GraspOptions):
+    """The depth image as checked float (H, W) (``depth.check_depth`` against the image size
+    unless ``o.depth_intrinsics``); TypeError / ValueError for the inputs
+    :func:`plan_robot_grasp` refuses."""
+    for name, k in (("intrinsics", intrinsics), ("depth_intrinsics", o.depth_intrinsics)):
         if k is not None and not isinstance(k, CameraIntrinsics):
             raise TypeError(f"{name} must be a CameraIntrinsics, got {type(k).__name__}")
     if not isinstance(transform, AffineTransform):
         raise TypeError(f"transform must be an AffineTransform, got {type(transform).__name__}")
-    size = detections.image_size if image_size is None else image_size
+    size = detections.image_size if o.image_size is None else o.image_size
     if size is not None:
         size = np.asarray(size).reshape(-1)
         if size.shape != (2,) or not np.all(size > 0):
-            raise ValueError(f"image_size must be (H, W), got {image_size!r}")
+            raise ValueError(f"image_size must be (H, W), got {o.image_size!r}")
         size = (int(size[0]), int(size[1]))
-    if depth_intrinsics is None:
+    if o.depth_intrinsics is None:
         if size is None:
             raise ValueError(
                 "the size of the image the detections refer to is unknown: pass image_size=(H, W) "
-                "so that the depth image can be checked against it")
+                "in GraspOptions so that the depth image can be checked against it")
         d = check_depth(depth, size)
     else:
         d = check_depth(depth)
     _check_principal_point("intrinsics", intrinsics, size, "image")
-    _check_principal_point("depth_intrinsics", depth_intrinsics, d.shape, "depth image")
+    _check_principal_point("depth_intrinsics", o.depth_intrinsics, d.shape, "depth image")
     if not valid_depth(d).any():
         raise ValueError("the depth image has no valid pixel (all zero, negative or NaN)")
     if transform.in_dim != 3 or transform.out_dim != 3:
         raise ValueError(
             f"transform must map the 3D camera frame to the 3D robot frame, got "
             f"{transform.in_dim}D -> {transform.out_dim}D; fit it with fit_camera_to_robot")
-    if len(detections) == 0:
-        raise ValueError("no detections: nothing to grasp")
-    if tree is None:
-        tree = tree_from_detections(detections, combine=combine)
-    step = next_object(tree, target, target_index=target_index)
-    t_idx = resolve_target(tree, target, target_index=target_index)
-    i = step.index
+    return d
 
-    gidx, chosen = select_grasps(detections.grasps[i:i + 1], detections.grasp_scores[i:i + 1],
-                                 detections.boxes[i:i + 1], top_n=top_n,
-                                 valid=detections.grasp_valid[i:i + 1])
-    if gidx[0] < 0:
-        raise ValueError(f"object {detections.label(i)} has no valid grasp candidate")
-    g = chosen[0]
 
-    kd = intrinsics if depth_intrinsics is None else depth_intrinsics
-    coords = None if depth_intrinsics is None else depth_pixels_in_image(d.shape, kd, intrinsics)
-    gp = grasp_point(d, g, tolerance=depth_tolerance, on_missing=on_missing_depth,
-                     image_coords=coords)
-    p_cam = backproject(gp.u, gp.v, gp.depth, kd)
-    n_cam = mean_normal(d, kd, gp.u, gp.v, radius=normal_radius, max_depth_jump=max_depth_jump)
-
+def _gripper_frame(g, depth: float, p_cam, n_cam, intrinsics: CameraIntrinsics,
+                   transform: AffineTransform):
+    """The opening width, the robot-frame surface normal and the closing direction of the
+    image grasp ``g`` (5,) whose grasp point ``p_cam`` (3,) at ``depth`` has the camera-frame
+    normal ``n_cam`` (:func:`plan_robot_grasp`'s "Width")."""
     th = np.radians(g[4])
     du = 0.5 * g[2] * np.array([np.cos(th), np.sin(th)])
     ends_px = np.stack([g[:2] - du, g[:2] + du])                 # (2, 2) p1-side, p2-side
-    flat = backproject(ends_px[:, 0], ends_px[:, 1], gp.depth, intrinsics)  # (2, 3)
+    flat = backproject(ends_px[:, 0], ends_px[:, 1], depth, intrinsics)  # (2, 3)
     on_plane = [_ray_plane(e[0], e[1], intrinsics, p_cam, n_cam) for e in ends_px]
     flat_r = transform.apply(flat)
     width = float(np.linalg.norm(flat_r[1] - flat_r[0]))
@@ -247,12 +291,4 @@ def plan_robot_grasp(detections: Detections, depth, intrinsics: CameraIntrinsics
         closing = _unit(closing)
     except ValueError:  # width direction along the approach: fall back to the flat direction
         closing = _unit(transform.apply_vector(flat[1] - flat[0]))
-
-    cid = int(detections.classes[i])
-    return RobotGrasp(
-        position=transform.apply(p_cam), approach=approach, surface_normal=normal,
-        closing=closing, width=width, object_index=i, class_id=cid,
-        class_name=detections.class_names[cid], score=float(detections.scores[i]),
-        is_target=(t_idx is not None and i == t_idx), target_index=t_idx, reason=step.reason,
-        grasp=g.copy(), grasp_index=int(gidx[0]), pixel=np.array([gp.u, gp.v]),
-        depth=gp.depth, camera_position=p_cam, depth_fallback=gp.fallback)
+    return width, normal, closing

@@ -119,6 +119,8 @@ def validate_grasps(world, camera, labels, depth, rng, count: int) -> tuple[int,
     """Execute one rectangle of each of up to ``count`` objects that nothing lies on (the world
     is restored after each); drop the rectangles that lifted nothing from ``labels.grasps``.
     Returns (executed, failed)."""
+    from dataclasses import replace
+
     from mtgrasp_jax.runtime.robot_grasp import plan_robot_grasp
     from mtgrasp_jax.sim.episode import RUNTIME_OPTIONS, calibrate
     from mtgrasp_jax.sim.gripper import execute_grasp
@@ -141,7 +143,7 @@ def validate_grasps(world, camera, labels, depth, rng, count: int) -> tuple[int,
         one.grasps[0, 0] = labels.grasps[r][k]
         try:
             g = plan_robot_grasp(one, depth, camera.intrinsics(), transform, target_index=0,
-                                 image_size=labels.image_size, **RUNTIME_OPTIONS)
+                                 options=replace(RUNTIME_OPTIONS, image_size=labels.image_size))
             held = execute_grasp(world, g).held
         except ValueError:
             held = None

@@ -28,12 +28,12 @@ settle).
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
 from mtgrasp_jax.runtime.calibration import fit_camera_to_robot
-from mtgrasp_jax.runtime.robot_grasp import plan_robot_grasp
+from mtgrasp_jax.runtime.robot_grasp import GraspOptions, plan_robot_grasp
 from mtgrasp_jax.sim.annotate import annotate
 from mtgrasp_jax.sim.camera import SimCamera, SimRenderer
 from mtgrasp_jax.sim.gripper import execute_grasp
@@ -44,7 +44,8 @@ CAUSES = ("missed detection", "wrong order", "grasp failed", "object knocked ove
 # The runtime's options for the benchmark: a grasp point within 1 cm of the top nearest the
 # rectangle's centre (not the rim of a tall object seen at an angle), normals not across 5 mm
 # depth edges.
-RUNTIME_OPTIONS = dict(depth_tolerance=0.01, max_depth_jump=0.005, on_missing_depth="nearest")
+RUNTIME_OPTIONS = GraspOptions(depth_tolerance=0.01, max_depth_jump=0.005,
+                               on_missing_depth="nearest")
 # Four non-coplanar reference points (world = robot frame, metres) the camera sees.
 REFERENCE_POINTS = np.array([[-0.15, -0.10, 0.0], [0.15, -0.10, 0.0], [0.0, 0.12, 0.0],
                              [0.05, 0.0, 0.12]])
@@ -124,7 +125,8 @@ def run_episode(scene: Scene, perceive, max_steps: int | None = None,
             grasp = None
             try:
                 grasp = plan_robot_grasp(det, depth, k, transform, target=target_class,
-                                         image_size=rgb.shape[:2], **RUNTIME_OPTIONS)
+                                         options=replace(RUNTIME_OPTIONS,
+                                                         image_size=rgb.shape[:2]))
             except ValueError as e:
                 rec.error = str(e)
             t3 = time.perf_counter()

@@ -156,127 +156,42 @@ def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
     ``train.max_minutes`` after the first ``train.fit_calibration_steps`` steps; ``config`` is
     updated in place with the fitted step counts.
     """
-    from mtgrasp_jax.data.sources import configured_root, data_source_name, load_records
-
     check_config(config)    # before anything is read or written
     workdir = Path(workdir)
     tc = config.train
     mesh = make_mesh()
-    if tc.batch_size % len(mesh.devices.reshape(-1)):
-        raise ValueError(f"train.batch_size={tc.batch_size} is not divisible by the "
-                         f"{mesh.devices.size} devices")
-    _check_process_rows(mesh, tc.batch_size)
-    records = load_records(config, config.data.train_split)
-    _log(f"data: {len(records)} {config.data.train_split} images "
-         f"({data_source_name(config)}, {configured_root(config)}); "
-         f"devices: {mesh.devices.size} x {jax.devices()[0].platform}")
-    # A run that stops before training (a network the config cannot build) leaves no
-    # checkpoints/ behind: a fresh run makes the folder once the model and the data are ready.
-    # Process 0 decides whether this is a resume, so that every process opens the checkpoints
-    # at the same point.
-    resume = bool(distributed.from_primary((workdir / "checkpoints").is_dir()))
-    ckpt = Checkpointer(workdir, keep=tc.keep_checkpoints) if resume else None
-    try:
-        start = ckpt.latest_step() if ckpt is not None else None
-        fit = _BudgetFit.create(config, workdir, resuming=start is not None)
-        model = build_model(config)
-        t0 = _now()
-        state, tx = init_state(config, model)
-        state = place_state(state, mesh)   # the restore reads into the state's sharding
-        it = make_train_iterator(config, records)
-        if ckpt is None:
-            workdir.mkdir(parents=True, exist_ok=True)
-            ckpt = Checkpointer(workdir, keep=tc.keep_checkpoints)
-    except BaseException:
-        if ckpt is not None:
-            ckpt.close()
-        raise
-
-    if start is not None:
-        failure, hook = None, sys.unraisablehook
-        try:
-            state, _, start = ckpt.restore_newest(state, it, log=_log) or (state, None, None)
-        except CheckpointUnreadable as e:
-            failure = (f"{e}; no older checkpoint of {ckpt.directory} restores either (see "
-                       "the lines above; move them away or use a new --workdir)")
-            quiet_third_party_errors()
-        except CheckpointMismatch as e:
-            failure = _mismatch_message(ckpt.directory / str(start), workdir, config, e)
-            # orbax's abandoned reads complain when collected, and its threads may raise
-            # ("Event loop is closed") until the process ends: the run stops here with one
-            # error, so they stay quiet (the hooks are left so: a refused resume ends the
-            # command).
-            quiet_third_party_errors()
-        if failure is not None:
-            try:
-                ckpt.close()
-                gc.collect()
-            finally:
-                sys.unraisablehook = hook
-            raise ValueError(failure)
-        if start is not None:
-            _log(f"resumed from {ckpt.directory}/{start} (step {int(state.step)})")
+    run = _Run.open(config, workdir, mesh, _read_records(config, mesh))
+    state, ckpt, it = run.state, run.ckpt, run.iterator
     save_config(config, workdir)   # after the restore: a refused resume keeps the run's own
-    _log(f"model ready in {_now() - t0:.1f}s; "
+    _log(f"model ready in {_now() - run.t0:.1f}s; "
          f"{sum(x.size for x in jax.tree_util.tree_leaves(state.params)) / 1e6:.2f}M params")
-
-    steps = {}
-
-    def step_fn(online: bool):
-        if online not in steps:
-            steps[online] = make_train_step(config, model, tx, mesh, online_relations=online)
-        return steps[online]
-
+    steps = _Steps(config, run.model, run.tx, mesh)
     writers = _Writers(workdir)
     step = int(state.step)
     last: dict = {}
     t_start = _now()
-    t_log, n_log = _now(), 0
+    rate = _Rate(_now())
     try:
         while step < tc.num_steps:
             t_iter = _now()
             batch = shard_batch(next(it), mesh)
             online = step >= config.model.relation.online_after_steps
-            first_call = online not in steps
-            state, metrics = step_fn(online)(state, batch)
+            first_call = online not in steps.built
+            state, metrics = steps(online)(state, batch)
             step += 1
-            n_log += 1
-            host = {k: float(v) for k, v in jax.device_get(metrics).items()}
-            bad = [k for k in ("loss", *LOSS_TERMS, *OPTIONAL_LOSS_TERMS)
-                   if k in host and not math.isfinite(host[k])]
-            if bad:
-                raise NonFiniteLossError(
-                    f"non-finite loss at step {step}: {', '.join(f'{k}={host[k]}' for k in bad)}; "
-                    f"training stopped, {_kept_checkpoint(ckpt, tc)}")
-            if fit.pending:
-                fit.record(_now() - t_iter, online, first_call)
-                if fit.ready():
-                    fit.run(config, state, batch, step_fn, step, t_start)
-                    tx = make_optimizer(state.params, config.train,
-                                        config.model.backbone.frozen_stages)
-                    steps.clear()
+            rate.tick()
+            host = _host_metrics(metrics, step, ckpt, tc)
+            if run.fit.pending:
+                run.fit.record(_now() - t_iter, online, first_call)
+                if run.fit.ready():
+                    run.fit.run(config, state, batch, steps, step, t_start)
+                    steps.refit(state)
                     save_config(config, workdir)
             if step % tc.log_every == 0 or step == tc.num_steps:
-                now = _now()
-                rate = n_log / max(now - t_log, 1e-9)
-                t_log, n_log = now, 0
-                host["steps_per_s"] = rate
-                host["lr"] = float(_lr(config, step))
-                writers.write(step, host)
-                last = dict(host, step=step)
-                _log(f"step {step}/{tc.num_steps} | loss {host['loss']:.3f} "
-                     f"(rpn {host['rpn_cls'] + host['rpn_box']:.3f} "
-                     f"rcnn {host['rcnn_cls'] + host['rcnn_box']:.3f} "
-                     f"grasp {host['grasp_cls'] + host['grasp_reg']:.3f} "
-                     f"rel {host['relation']:.3f}"
-                     + "".join(f" {k} {host[k]:.3f}" for k in OPTIONAL_LOSS_TERMS if k in host)
-                     + f") | {rate:.2f} steps/s | "
-                     f"ETA {_fmt_time((tc.num_steps - step) / max(rate, 1e-9))}")
+                last = _log_step(config, writers, step, host, rate.read(_now()))
             if crash_after_step is not None and step >= crash_after_step:
                 raise RuntimeError(f"simulated crash after step {step}")
-            out_of_time = tc.max_minutes > 0 and (_now() - t_start) / 60 > tc.max_minutes
-            if tc.max_minutes > 0:
-                out_of_time = bool(distributed.from_primary(out_of_time))  # one clock
+            out_of_time = _out_of_time(tc, t_start)
             if step % tc.checkpoint_every == 0 or step == tc.num_steps or out_of_time:
                 ckpt.save(step, state, iterator=it)
             if out_of_time:
@@ -287,6 +202,166 @@ def train(config, workdir, *, crash_after_step: int | None = None) -> dict:
         ckpt.close()
     _log(f"done: step {step}, {_fmt_time(_now() - t_start)} of training in this run")
     return last
+
+
+def _read_records(config, mesh):
+    """The training split's records, after checking that the batch splits over the devices
+    and the processes; logs the data source."""
+    from mtgrasp_jax.data.sources import configured_root, data_source_name, load_records
+
+    tc = config.train
+    if tc.batch_size % len(mesh.devices.reshape(-1)):
+        raise ValueError(f"train.batch_size={tc.batch_size} is not divisible by the "
+                         f"{mesh.devices.size} devices")
+    _check_process_rows(mesh, tc.batch_size)
+    records = load_records(config, config.data.train_split)
+    _log(f"data: {len(records)} {config.data.train_split} images "
+         f"({data_source_name(config)}, {configured_root(config)}); "
+         f"devices: {mesh.devices.size} x {jax.devices()[0].platform}")
+    return records
+
+
+class _Run:
+    """What the loop starts from: the model, the (restored) state and optimizer, the data
+    iterator, the checkpointer, the budget fit and the clock ``t0`` of the model's build."""
+
+    def __init__(self, **fields):
+        self.__dict__.update(fields)
+
+    @classmethod
+    def open(cls, config, workdir: Path, mesh, records) -> _Run:
+        """Build everything, then resume from the newest checkpoint that restores.
+
+        A run that stops before training (a network the config cannot build) leaves no
+        checkpoints/ behind: a fresh run makes the folder once the model and the data are
+        ready. Process 0 decides whether this is a resume, so that every process opens the
+        checkpoints at the same point.
+        """
+        tc = config.train
+        resume = bool(distributed.from_primary((workdir / "checkpoints").is_dir()))
+        ckpt = Checkpointer(workdir, keep=tc.keep_checkpoints) if resume else None
+        try:
+            start = ckpt.latest_step() if ckpt is not None else None
+            fit = _BudgetFit.create(config, workdir, resuming=start is not None)
+            model = build_model(config)
+            t0 = _now()
+            state, tx = init_state(config, model)
+            state = place_state(state, mesh)   # the restore reads into the state's sharding
+            it = make_train_iterator(config, records)
+            if ckpt is None:
+                workdir.mkdir(parents=True, exist_ok=True)
+                ckpt = Checkpointer(workdir, keep=tc.keep_checkpoints)
+        except BaseException:
+            if ckpt is not None:
+                ckpt.close()
+            raise
+        if start is not None:
+            state = _resume(ckpt, state, it, start, config, workdir)
+        return cls(ckpt=ckpt, fit=fit, model=model, t0=t0, state=state, tx=tx, iterator=it)
+
+
+def _resume(ckpt, state, it, start: int, config, workdir: Path):
+    """The state of the newest checkpoint that restores (``Checkpointer.restore_newest``, which
+    also moves the iterator ``it``); ``ValueError`` in one sentence when none does or the
+    checkpoint does not fit the config's network (the checkpointer is then closed)."""
+    failure, hook = None, sys.unraisablehook
+    try:
+        state, _, start = ckpt.restore_newest(state, it, log=_log) or (state, None, None)
+    except CheckpointUnreadable as e:
+        failure = (f"{e}; no older checkpoint of {ckpt.directory} restores either (see "
+                   "the lines above; move them away or use a new --workdir)")
+        quiet_third_party_errors()
+    except CheckpointMismatch as e:
+        failure = _mismatch_message(ckpt.directory / str(start), workdir, config, e)
+        # orbax's abandoned reads complain when collected, and its threads may raise
+        # ("Event loop is closed") until the process ends: the run stops here with one
+        # error, so they stay quiet (the hooks are left so: a refused resume ends the
+        # command).
+        quiet_third_party_errors()
+    if failure is not None:
+        try:
+            ckpt.close()
+            gc.collect()
+        finally:
+            sys.unraisablehook = hook
+        raise ValueError(failure)
+    if start is not None:
+        _log(f"resumed from {ckpt.directory}/{start} (step {int(state.step)})")
+    return state
+
+
+class _Steps:
+    """The jitted train steps, built on first use: ``steps(online)`` is the step with or
+    without the online relation pairs; ``built`` holds the variants built so far."""
+
+    def __init__(self, config, model, tx, mesh):
+        self.config, self.model, self.tx, self.mesh = config, model, tx, mesh
+        self.built: dict = {}
+
+    def __call__(self, online: bool):
+        if online not in self.built:
+            self.built[online] = make_train_step(self.config, self.model, self.tx, self.mesh,
+                                                 online_relations=online)
+        return self.built[online]
+
+    def refit(self, state) -> None:
+        """After the budget fit changed the schedule: a new optimizer, steps built again."""
+        c = self.config
+        self.tx = make_optimizer(state.params, c.train, c.model.backbone.frozen_stages)
+        self.built.clear()
+
+
+class _Rate:
+    """Steps per second since the last logged step."""
+
+    def __init__(self, now: float):
+        self.t, self.n = now, 0
+
+    def tick(self) -> None:
+        self.n += 1
+
+    def read(self, now: float) -> float:
+        rate = self.n / max(now - self.t, 1e-9)
+        self.t, self.n = now, 0
+        return rate
+
+
+def _host_metrics(metrics, step: int, ckpt, train_cfg) -> dict:
+    """The step's metrics as floats; ``NonFiniteLossError`` naming the step and the terms when
+    a loss is not finite."""
+    host = {k: float(v) for k, v in jax.device_get(metrics).items()}
+    bad = [k for k in ("loss", *LOSS_TERMS, *OPTIONAL_LOSS_TERMS)
+           if k in host and not math.isfinite(host[k])]
+    if bad:
+        raise NonFiniteLossError(
+            f"non-finite loss at step {step}: {', '.join(f'{k}={host[k]}' for k in bad)}; "
+            f"training stopped, {_kept_checkpoint(ckpt, train_cfg)}")
+    return host
+
+
+def _log_step(config, writers: _Writers, step: int, host: dict, rate: float) -> dict:
+    """Write a logged step (metrics.jsonl, TensorBoard) and its progress line; returns the
+    step's metrics with ``step``, ``steps_per_s`` and ``lr``."""
+    tc = config.train
+    host["steps_per_s"] = rate
+    host["lr"] = float(_lr(config, step))
+    writers.write(step, host)
+    _log(f"step {step}/{tc.num_steps} | loss {host['loss']:.3f} "
+         f"(rpn {host['rpn_cls'] + host['rpn_box']:.3f} "
+         f"rcnn {host['rcnn_cls'] + host['rcnn_box']:.3f} "
+         f"grasp {host['grasp_cls'] + host['grasp_reg']:.3f} "
+         f"rel {host['relation']:.3f}"
+         + "".join(f" {k} {host[k]:.3f}" for k in OPTIONAL_LOSS_TERMS if k in host)
+         + f") | {rate:.2f} steps/s | "
+         f"ETA {_fmt_time((tc.num_steps - step) / max(rate, 1e-9))}")
+    return dict(host, step=step)
+
+
+def _out_of_time(train_cfg, t_start: float) -> bool:
+    """``train.max_minutes`` has passed since ``t_start`` (process 0's clock decides)."""
+    if train_cfg.max_minutes <= 0:
+        return False
+    return bool(distributed.from_primary((_now() - t_start) / 60 > train_cfg.max_minutes))
 
 
 class _BudgetFit:

@@ -1,6 +1,7 @@
-"""py-faster-rcnn's "+1" box arithmetic (``geometry.boxes.*_plus_one``, ``ops.nms(plus_one=True)``)
-against loop transcriptions of the authors' ``bbox_transform_inv``, ``clip_boxes`` and CUDA NMS
-(devIoU + the greedy keep loop of ``nms_gpu``), on random boxes and hand-worked cases."""
+"""py-faster-rcnn's "+1" box arithmetic (``geometry.boxes.*_plus_one``, ``PY_FASTER_RCNN``,
+``ops.nms(convention=PY_FASTER_RCNN)``) against loop transcriptions of the authors'
+``bbox_transform_inv``, ``clip_boxes`` and CUDA NMS (devIoU + the greedy keep loop of
+``nms_gpu``), on random boxes and hand-worked cases."""
 
 import jax
 import jax.numpy as jnp
@@ -12,9 +13,9 @@ from mtgrasp_jax.ops.nms import class_wise_nms, nms
 
 f32 = np.float32
 METHODS = ("greedy", "matrix")
-_nms_jit = jax.jit(nms, static_argnames=("max_output", "pre_nms_top_k", "method", "plus_one"))
-_cw_jit = jax.jit(class_wise_nms,
-                  static_argnames=("max_output", "pre_nms_top_k", "method", "plus_one"))
+_nms_jit = jax.jit(nms, static_argnames=("max_output", "pre_nms_top_k", "method", "convention"))
+_cw_jit = jax.jit(class_wise_nms, static_argnames=("max_output", "method", "convention"))
+P1 = box_ops.PY_FASTER_RCNN
 
 
 def _dev_iou(a, b):
@@ -167,9 +168,9 @@ def test_hand_worked_nms(method):
     # threshold 0.5: both keep it (suppression needs IoU > 0.5).
     b = jnp.asarray([[0, 0, 9, 9], [0, 0, 9, 19]], jnp.float32)
     s = jnp.asarray([0.9, 0.8])
-    for thresh, plus_one, kept in [(0.49, True, 1), (0.49, False, 2), (0.5, True, 2)]:
-        _, keep = _nms_jit(b, s, thresh, max_output=2, method=method, plus_one=plus_one)
-        assert int(np.sum(np.asarray(keep))) == kept, (thresh, plus_one)
+    for thresh, conv, kept in [(0.49, P1, 1), (0.49, box_ops.CONTINUOUS, 2), (0.5, P1, 2)]:
+        _, keep = _nms_jit(b, s, thresh, max_output=2, method=method, convention=conv)
+        assert int(np.sum(np.asarray(keep))) == kept, (thresh, conv)
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -183,7 +184,7 @@ def test_nms_matches_the_authors_loop(method, integer):
         valid = rng.uniform(size=n) > 0.2
         for thresh in (0.3, 0.5, 0.7):
             idx, keep = _nms_jit(b, s, thresh, max_output=40, valid=valid, method=method,
-                                 plus_one=True)
+                                 convention=P1)
             got = np.asarray(idx)[np.asarray(keep)].tolist()
             assert got == _nms_loop(b, s, np.float32(thresh), 40, valid), (trial, thresh)
 
@@ -196,7 +197,7 @@ def test_class_wise_nms_matches_per_class_loops(method):
     s = rng.uniform(size=(n, c)).astype(np.float32)
     valid = rng.uniform(size=n) > 0.1
     idx, cls, score, keep = _cw_jit(b, s, 0.3, max_output=50, score_threshold=0.2,
-                                    valid=valid, method=method, plus_one=True)
+                                    valid=valid, method=method, convention=P1)
     dets = []
     for k in range(1, c):
         cand = valid & (s[:, k] > 0.2)

@@ -8,7 +8,7 @@ from configs_loader import load_config
 
 from mtgrasp_jax.labels import CHILD, NONE, PARENT
 from mtgrasp_jax.ops.anchors import default_grasp_angles
-from mtgrasp_jax.perception.grasp import top_grasps
+from mtgrasp_jax.perception.grasp import GraspAnchors, top_grasps
 from mtgrasp_jax.reasoning.relation import class_major_directions
 
 
@@ -45,7 +45,7 @@ def test_authors_grasp_decode_matches_their_formula_in_their_angle_sign():
     ours_logits = logits.reshape(g * g, k, 2)[:, ::-1]
     grasps, scores = top_grasps(jnp.asarray(ours.reshape(1, 1, -1, 5)),
                                 jnp.asarray(ours_logits.reshape(1, 1, -1, 2)), jnp.asarray(rois),
-                                grid=g, k=k, anchor_size=size, std=std, top_n=g * g * k,
+                                GraspAnchors(g, k, size, std), top_n=g * g * k,
                                 decode="authors")
     theirs_angles = -default_grasp_angles(k)[::-1]      # their anchor a's angle, their sign
     want = []
@@ -62,7 +62,7 @@ def test_authors_grasp_decode_matches_their_formula_in_their_angle_sign():
     assert got == {tuple(np.round(x, 3)) for x in want}
     plain, _ = top_grasps(jnp.asarray(ours.reshape(1, 1, -1, 5)),
                           jnp.asarray(ours_logits.reshape(1, 1, -1, 2)), jnp.asarray(rois),
-                          grid=g, k=k, anchor_size=size, std=std, top_n=1)
+                          GraspAnchors(g, k, size, std), top_n=1)
     assert not np.allclose(np.asarray(plain)[0, 0, 0], np.asarray(grasps)[0, 0, 0])
 
 

@@ -9,7 +9,7 @@ from mtgrasp_jax.ops.nms import class_wise_nms, nms
 
 METHODS = ("greedy", "matrix")
 _nms_jit = jax.jit(nms, static_argnames=("max_output", "pre_nms_top_k", "method"))
-_cw_jit = jax.jit(class_wise_nms, static_argnames=("max_output", "pre_nms_top_k", "method"))
+_cw_jit = jax.jit(class_wise_nms, static_argnames=("max_output", "method"))
 
 
 def _iou_one(box, boxes):

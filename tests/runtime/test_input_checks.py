@@ -8,6 +8,7 @@ from test_robot_grasp import H, K, W, scene, transform
 from mtgrasp_jax.runtime import (
     CameraIntrinsics,
     Detections,
+    GraspOptions,
     fit_camera_to_robot,
     grasp_point,
     mean_normal,
@@ -91,20 +92,23 @@ def test_depth_of_another_size_gives_no_grasp():
     for on_missing in ("raise", "nearest"):
         with pytest.raises(ValueError, match=r"10x10 pixels \(W x H\) but the image it must be "
                                              r"registered to is 160x120"):
-            plan_robot_grasp(det, small, K, transform(), "book", on_missing_depth=on_missing)
+            plan_robot_grasp(det, small, K, transform(), "book",
+                             options=GraspOptions(on_missing_depth=on_missing))
     # the image size comes from the detections or from image_size=; without either, no grasp
     det.image_size = None
     with pytest.raises(ValueError, match=r"pass image_size=\(H, W\)"):
         plan_robot_grasp(det, small, K, transform(), "book")
     with pytest.raises(ValueError, match="160x120"):
-        plan_robot_grasp(det, small, K, transform(), "book", image_size=(H, W))
+        plan_robot_grasp(det, small, K, transform(), "book",
+                         options=GraspOptions(image_size=(H, W)))
 
 
 def test_unusable_depth_and_intrinsics_give_no_grasp():
     det, depth = scene()
     t = transform()
     with pytest.raises(ValueError, match="no valid pixel"):
-        plan_robot_grasp(det, np.full((H, W), np.nan), K, t, "book", on_missing_depth="nearest")
+        plan_robot_grasp(det, np.full((H, W), np.nan), K, t, "book",
+                         options=GraspOptions(on_missing_depth="nearest"))
     with pytest.raises(ValueError, match="bool array"):
         plan_robot_grasp(det, depth > 0.9, K, t, "book")
     with pytest.raises(ValueError, match="unknown unit"):
@@ -128,7 +132,7 @@ def test_depth_of_another_resolution_with_its_own_intrinsics():
     kd = CameraIntrinsics(K.fx / 2, K.fy / 2, K.cx / 2, K.cy / 2)
     with pytest.raises(ValueError, match="80x60 pixels"):
         plan_robot_grasp(det, half, K, t, "book")
-    g = plan_robot_grasp(det, half, K, t, "book", depth_intrinsics=kd)
+    g = plan_robot_grasp(det, half, K, t, "book", options=GraspOptions(depth_intrinsics=kd))
     assert g.object_index == full.object_index == 0 and g.grasp_index == full.grasp_index
     assert g.depth == pytest.approx(0.85)
     # the depth pixel lies in the box top (pixels 55..85 x 45..75 at full resolution)
@@ -196,6 +200,7 @@ def test_nearest_depth_fallback_is_reported():
     far[100:120, 0:20] = 1.0                       # valid only far from the box's grasps
     with pytest.raises(ValueError, match="no valid depth inside the grasp rectangle"):
         plan_robot_grasp(det, far, K, t, "book")
-    g = plan_robot_grasp(det, far, K, t, "book", on_missing_depth="nearest")
+    g = plan_robot_grasp(det, far, K, t, "book",
+                         options=GraspOptions(on_missing_depth="nearest"))
     assert g.depth_fallback and g.depth == 1.0
     assert 0 <= g.pixel[0] < 20 and 100 <= g.pixel[1] < 120

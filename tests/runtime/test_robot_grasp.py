@@ -7,6 +7,7 @@ from mtgrasp_jax.labels import CHILD, NONE, PARENT
 from mtgrasp_jax.runtime import (
     CameraIntrinsics,
     Detections,
+    PaddedOutputs,
     fit_affine,
     fit_camera_to_robot,
     plan_robot_grasp,
@@ -129,10 +130,10 @@ def test_detections_from_padded():
     rel[:3, :3] = det.relation_probs
     scores = pad(det.scores)
     scores[2] = 0.3                                  # below the threshold
-    d = Detections.from_padded(
+    d = Detections.from_padded(PaddedOutputs(
         boxes=pad(det.boxes) * 2.0, classes=pad(det.classes, -1).astype(int), scores=scores,
         valid=np.arange(m) < 3, grasps=pad(det.grasps) * [2, 2, 2, 2, 1],
-        grasp_scores=pad(det.grasp_scores), relation_probs=rel, class_names=NAMES,
+        grasp_scores=pad(det.grasp_scores), relation_probs=rel), class_names=NAMES,
         score_threshold=0.5, image_scale=2.0)
     assert len(d) == 2 and d.classes.tolist() == [1, 2]
     np.testing.assert_allclose(d.boxes, det.boxes[:2])
