@@ -212,7 +212,7 @@ def unreadable_message(e, workdir: str) -> str:
 def evaluate_model(args) -> int:
     from mtgrasp_jax import distributed
     from mtgrasp_jax.data.sources import DataRootError
-    from mtgrasp_jax.evaluation.model_eval import evaluate_checkpoint
+    from mtgrasp_jax.evaluation.model_eval import EvalOptions, evaluate_checkpoint
     from mtgrasp_jax.evaluation.outputs import (
         checkpoint_folder,
         checkpoint_folder_problem,
@@ -242,10 +242,11 @@ def evaluate_model(args) -> int:
     except distributed.DistributedError as e:
         return error(str(e))
     try:
-        metrics = evaluate_checkpoint(
-            args.ckpt, split=args.split, data_root=args.data_root, out_dir=folder,
-            relation_score_threshold=args.relation_score_threshold, protocol=args.protocol,
-            num_pictures=args.pictures, step=args.step, gt_box_relations=args.gt_box_relations)
+        options = EvalOptions(relation_score_threshold=args.relation_score_threshold,
+                              protocol=args.protocol, num_pictures=args.pictures,
+                              gt_box_relations=args.gt_box_relations)
+        metrics = evaluate_checkpoint(args.ckpt, split=args.split, data_root=args.data_root,
+                                      out_dir=folder, options=options, step=args.step)
     except CheckpointUnreadable as e:
         quiet_third_party_errors()   # what orbax's abandoned reads report as the process ends
         return error(unreadable_message(e, args.ckpt))

@@ -14,6 +14,8 @@ training pipeline), so every example is reproducible.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import cv2
 import numpy as np
 
@@ -180,9 +182,23 @@ def resize_and_pad(image, boxes, grasps, short_side, max_size, canvas):
     return out, boxes, grasps, scale, (rh, rw)
 
 
-def to_fixed_shapes(image, image_size, scale, boxes, classes, relations, grasps, grasp_owner,
-                    index, max_objects, max_grasps, rng=None) -> dict:
+class ExampleLabels(NamedTuple):
+    """One example's annotations in canvas pixels: boxes (N, 4), classes (N,), relations
+    (N, N), grasps (G, 5) and grasp_owner (G,) (the object slot of each grasp)."""
+
+    boxes: np.ndarray
+    classes: np.ndarray
+    relations: np.ndarray
+    grasps: np.ndarray
+    grasp_owner: np.ndarray
+
+
+def to_fixed_shapes(image, image_size, scale, labels: ExampleLabels, index, max_objects,
+                    max_grasps, rng=None) -> dict:
     """Pad one example to the batch-element layout of ``data/record.py`` (no batch axis).
+
+    ``labels``: :class:`ExampleLabels`; ``image`` (Hc, Wc, 3) the canvas, ``image_size`` the
+    valid (h, w) inside it, ``scale`` the resize factor, ``index`` the record's position.
 
     Objects beyond ``max_objects`` are dropped, keeping the FIRST ones in record order (with
     their grasps and relations); the reference never exceeds its cap of 20 on VMRD. Grasps
@@ -197,11 +213,11 @@ def to_fixed_shapes(image, image_size, scale, boxes, classes, relations, grasps,
     from mtgrasp_jax.labels import NONE
 
     m, gmax = int(max_objects), int(max_grasps)
-    boxes = np.asarray(boxes, np.float32).reshape(-1, 4)
-    classes = np.asarray(classes, np.int32).reshape(-1)
-    relations = np.asarray(relations, np.int32)
-    grasps = np.asarray(grasps, np.float32).reshape(-1, 5)
-    grasp_owner = np.asarray(grasp_owner, np.int32).reshape(-1)
+    boxes = np.asarray(labels.boxes, np.float32).reshape(-1, 4)
+    classes = np.asarray(labels.classes, np.int32).reshape(-1)
+    relations = np.asarray(labels.relations, np.int32)
+    grasps = np.asarray(labels.grasps, np.float32).reshape(-1, 5)
+    grasp_owner = np.asarray(labels.grasp_owner, np.int32).reshape(-1)
     n = min(len(boxes), m)
     keep_g = np.nonzero(grasp_owner < n)[0]
     if len(keep_g) > gmax:

@@ -32,7 +32,12 @@ import grain
 import ml_collections
 import numpy as np
 
-from mtgrasp_jax.data.augment import random_augment, resize_and_pad, to_fixed_shapes
+from mtgrasp_jax.data.augment import (
+    ExampleLabels,
+    random_augment,
+    resize_and_pad,
+    to_fixed_shapes,
+)
 from mtgrasp_jax.data.record import BATCH_KEYS, SceneRecord
 
 READ_THREADS = 2  # grain reader threads of every stream (in each worker process, if any)
@@ -82,8 +87,8 @@ def example_from_record(record: SceneRecord, data_cfg, image=None, rng=None, aug
     canvas = tuple(int(v) for v in data_cfg.canvas)
     canvas_img, boxes, grasps, scale, size = resize_and_pad(
         image, boxes, grasps, int(data_cfg.short_side), int(data_cfg.max_size), canvas)
-    return to_fixed_shapes(canvas_img, size, scale, boxes, record.classes, record.relations,
-                           grasps, record.grasp_owner, index, int(data_cfg.max_objects),
+    labels = ExampleLabels(boxes, record.classes, record.relations, grasps, record.grasp_owner)
+    return to_fixed_shapes(canvas_img, size, scale, labels, index, int(data_cfg.max_objects),
                            int(data_cfg.max_grasps), rng=rng)
 
 

@@ -33,6 +33,7 @@ from __future__ import annotations
 import pickle
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -99,32 +100,42 @@ def relations_on_gt_boxes(predictor, records, log=None) -> dict:
     return out
 
 
-def evaluate_checkpoint(workdir, split: str | None = None, data_root: str | None = None,
-                        out_dir=None,
-                        relation_score_threshold: float = RELATION_SCORE_THRESHOLD,
-                        protocol: str = OURS, num_pictures: int = 6,
-                        step: int | None = None, gt_box_relations: bool = False,
-                        log=None) -> dict | None:
-    """Evaluate ``workdir``'s checkpoint (``step``, default the latest) on ``split`` (default
-    the config's test split) of its data or of ``data_root``, and write the folder ``out_dir``
-    (module docstring). Returns the metrics (percent, ``metrics.evaluate_predictions``, plus
-    ``fps``, ``checkpoint``, ``split``, ``evaluation`` and, with ``gt_box_relations``, the
-    relation head on the ground-truth boxes) on process 0, None on the others."""
-    import cv2
+@dataclass(frozen=True)
+class EvalOptions:
+    """What :func:`evaluate_checkpoint` measures: the relation score threshold, the metric
+    ``protocol`` (``OURS`` or ``AUTHORS``, ``evaluation/protocol.py``), the number of pictures
+    drawn (the first images of the split) and whether the relation head is also scored on the
+    ground-truth boxes."""
 
+    relation_score_threshold: float = RELATION_SCORE_THRESHOLD
+    protocol: str = OURS
+    num_pictures: int = 6
+    gt_box_relations: bool = False
+
+
+def evaluate_checkpoint(workdir, split: str | None = None, data_root: str | None = None,
+                        out_dir=None, *, options: EvalOptions = EvalOptions(),
+                        step: int | None = None, log=None) -> dict | None:
+    """Evaluate ``workdir``'s checkpoint (``step``, default the latest) on ``split`` (default
+    the config's test split) of its data or of ``data_root``, as ``options`` says
+    (:class:`EvalOptions`), and write the folder ``out_dir`` (module docstring). Returns the
+    metrics (percent, ``metrics.evaluate_predictions``, plus ``fps``, ``checkpoint``, ``split``,
+    ``evaluation`` and, with ``gt_box_relations``, the relation head on the ground-truth boxes)
+    on process 0, None on the others."""
     from mtgrasp_jax.data.sources import class_list, dataset_root
     from mtgrasp_jax.data.vmrd import VMRDReader
     from mtgrasp_jax.inference import Predictor
 
-    check_protocol(protocol)
+    o = options
+    check_protocol(o.protocol)
     log = log or sys.stderr
     predictor = Predictor.from_workdir(workdir, step=step)
     config = predictor.config
     split = split or config.data.test_split
     out_dir = Path(out_dir) if out_dir else checkpoint_folder(
-        workdir, protocol, split, step, data_root, relation_score_threshold)
-    identity = checkpoint_identity(workdir, out_dir, step, split, data_root, protocol,
-                                   relation_score_threshold)
+        workdir, o.protocol, split, step, data_root, o.relation_score_threshold)
+    identity = checkpoint_identity(workdir, out_dir, step, split, data_root, o.protocol,
+                                   o.relation_score_threshold)
     problem = checkpoint_folder_problem(out_dir, identity, flag=None)
     if problem is not None:
         raise ValueError(problem)
@@ -133,7 +144,38 @@ def evaluate_checkpoint(workdir, split: str | None = None, data_root: str | None
     else:
         records = VMRDReader(dataset_root(config), classes=class_list(config),
                              strict=config.data.strict).read_split(split)
-    one_sided = read_one_sided(records) if protocol == AUTHORS else None
+    one_sided = read_one_sided(records) if o.protocol == AUTHORS else None
+
+    shares = [pickle.loads(b) for b in distributed.gather_bytes(
+        pickle.dumps(_predict_share(predictor, records, o, log)))]
+    if not distributed.is_primary():
+        return None
+    gathered = {k: v for share, _, _ in shares for k, v in share.items()}
+    preds = {rec.image_id: gathered[rec.image_id] for rec in records}
+    seconds = sum(s for _, s, _ in shares)
+    pictures = {k: v for _, _, share in shares for k, v in share.items()}
+    metrics = evaluate_predictions(records, preds, predictor.class_names,
+                                   o.relation_score_threshold, o.protocol, one_sided)
+    metrics["fps"] = len(records) / max(seconds, 1e-9)
+    if o.gt_box_relations:
+        metrics["gt_box_relations"] = relations_on_gt_boxes(predictor, records, log)
+    metrics["checkpoint"] = str(Path(workdir).absolute())
+    metrics["split"] = split
+    metrics[MARKER_KEY] = {**identity, "pictures": sorted(pictures)}
+    with atomic_output_folder(
+            out_dir, lambda: checkpoint_folder_problem(out_dir, identity, flag=None)) as tmp:
+        for name, png in pictures.items():
+            write_bytes_atomic(tmp / name, png)
+        save_predictions(tmp / "predictions.json", preds, predictor.class_names)
+        write_json_atomic(tmp / "metrics.json", metrics)
+    return metrics
+
+
+def _predict_share(predictor, records, o: EvalOptions, log):
+    """This process's share of ``records`` (every N-th from its index), predicted ->
+    (image id -> ``ImagePrediction``, seconds of inference, picture file name -> PNG bytes of
+    the images among the first ``o.num_pictures``); a progress line on ``log``."""
+    import cv2
 
     rank, count = distributed.process_index(), distributed.process_count()
     mine = list(range(rank, len(records), count))
@@ -151,8 +193,9 @@ def evaluate_checkpoint(workdir, split: str | None = None, data_root: str | None
         pred = predictor(image)
         seconds += time.perf_counter() - t
         local[rec.image_id] = to_image_prediction(pred)
-        if n < num_pictures:
-            drawn = draw_prediction(image, pred, predictor.class_names, relation_score_threshold)
+        if n < o.num_pictures:
+            drawn = draw_prediction(image, pred, predictor.class_names,
+                                    o.relation_score_threshold)
             ok, png = cv2.imencode(".png", np.ascontiguousarray(drawn[:, :, ::-1]))
             if not ok:
                 raise OSError(f"{rec.image_id}: could not encode its picture as PNG")
@@ -163,26 +206,4 @@ def evaluate_checkpoint(workdir, split: str | None = None, data_root: str | None
                   f"{(len(mine) - k - 1) / max(rate, 1e-9):.0f}s", end="", file=log,
                   flush=True)
     print(file=log)
-    shares = [pickle.loads(b) for b in distributed.gather_bytes(
-        pickle.dumps((local, seconds, pictures)))]
-    if not distributed.is_primary():
-        return None
-    gathered = {k: v for share, _, _ in shares for k, v in share.items()}
-    preds = {rec.image_id: gathered[rec.image_id] for rec in records}
-    seconds = sum(s for _, s, _ in shares)
-    pictures = {k: v for _, _, share in shares for k, v in share.items()}
-    metrics = evaluate_predictions(records, preds, predictor.class_names,
-                                   relation_score_threshold, protocol, one_sided)
-    metrics["fps"] = len(records) / max(seconds, 1e-9)
-    if gt_box_relations:
-        metrics["gt_box_relations"] = relations_on_gt_boxes(predictor, records, log)
-    metrics["checkpoint"] = str(Path(workdir).absolute())
-    metrics["split"] = split
-    metrics[MARKER_KEY] = {**identity, "pictures": sorted(pictures)}
-    with atomic_output_folder(
-            out_dir, lambda: checkpoint_folder_problem(out_dir, identity, flag=None)) as tmp:
-        for name, png in pictures.items():
-            write_bytes_atomic(tmp / name, png)
-        save_predictions(tmp / "predictions.json", preds, predictor.class_names)
-        write_json_atomic(tmp / "metrics.json", metrics)
-    return metrics
+    return local, seconds, pictures

@@ -9,6 +9,8 @@ RoI head. ``docs/onnx.md`` describes the graphs they build.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 OPSET = 17
@@ -119,12 +121,35 @@ def group_norm(g: Graph, x: str, scale, bias, name: str) -> str:
     return g.op("Add", [y, g.const(f32(bias).reshape(1, c, 1, 1), f"{name}/bias")], name)
 
 
-def conv_norm(g: Graph, x: str, params: dict, frozen: dict, conv_name: str, norm_name: str,
-              norm: str, stride: int, relu: bool, name: str) -> str:
-    """conv (no bias) -> FrozenBN (folded into the conv: per output channel
-    ``a = scale / sqrt(var + BN_EPS)``, ``b = bias - mean * a``, in float64) or GroupNorm ->
-    optional ReLU."""
+class Weights(NamedTuple):
+    """One module's parameters and its frozen BatchNorm statistics (nested dicts by name)."""
+
+    params: dict
+    frozen: dict
+
+    def child(self, name: str) -> Weights:
+        """The submodule ``name``'s weights (no frozen statistics: an empty dict)."""
+        return Weights(self.params[name], self.frozen.get(name, {}))
+
+
+class Blocks(NamedTuple):
+    """A ResNet's residual blocks: ``kind`` "bottleneck" or "basic", the stride on the 1x1
+    conv (the caffe style) or on the 3x3, and ``norm`` "frozen_bn" or "group"."""
+
+    kind: str
+    stride_in_1x1: bool
+    norm: str
+
+
+def conv_norm(g: Graph, x: str, w: Weights, conv_name: str, norm: str, stride: int, relu: bool,
+              name: str) -> str:
+    """conv ``conv_name`` (no bias) -> its norm (the name with "conv" -> "bn"): FrozenBN (folded
+    into the conv: per output channel ``a = scale / sqrt(var + BN_EPS)``,
+    ``b = bias - mean * a``, in float64) or GroupNorm -> optional ReLU."""
     from mtgrasp_jax.model.resnet import BN_EPS
+
+    params, frozen = w
+    norm_name = conv_name.replace("conv", "bn")
 
     kernel = f32(params[conv_name]["kernel"])
     pad = kernel.shape[0] // 2
@@ -143,16 +168,15 @@ def conv_norm(g: Graph, x: str, params: dict, frozen: dict, conv_name: str, norm
     return g.op("Relu", [y], f"{name}/{conv_name}_relu") if relu else y
 
 
-def res_block(g: Graph, x: str, kind: str, params: dict, frozen: dict, stride: int,
-              stride_in_1x1: bool, norm: str, name: str) -> str:
+def res_block(g: Graph, x: str, blocks: Blocks, w: Weights, stride: int, name: str) -> str:
     """Bottleneck / BasicBlock of model/resnet.py on NCHW ``x``."""
+    kind = blocks.kind
 
-    def cn(inp, i, s, relu, conv_name=None, bn=None):
-        return conv_norm(g, inp, params, frozen, conv_name or f"conv{i}", bn or f"bn{i}", norm,
-                         s, relu, name)
+    def cn(inp, i, s, relu, conv_name=None):
+        return conv_norm(g, inp, w, conv_name or f"conv{i}", blocks.norm, s, relu, name)
 
     if kind == "bottleneck":
-        s1, s2 = (stride, 1) if stride_in_1x1 else (1, stride)
+        s1, s2 = (stride, 1) if blocks.stride_in_1x1 else (1, stride)
         y = cn(x, 1, s1, True)
         y = cn(y, 2, s2, True)
         y = cn(y, 3, 1, False)
@@ -162,23 +186,22 @@ def res_block(g: Graph, x: str, kind: str, params: dict, frozen: dict, stride: i
     else:
         raise ValueError(f"unknown block kind {kind!r}")
     sc = x
-    if "downsample_conv" in params:
-        sc = cn(x, 0, stride, False, conv_name="downsample_conv", bn="downsample_bn")
+    if "downsample_conv" in w.params:
+        sc = cn(x, 0, stride, False, conv_name="downsample_conv")
     elif stride != 1:
         raise ValueError(f"{name}: a strided block without a projection shortcut")
     return g.op("Relu", [g.op("Add", [y, sc], f"{name}/residual")], f"{name}/out")
 
 
-def stage(g: Graph, x: str, kind: str, params: dict, frozen: dict, num_blocks: int,
-          stride: int, stride_in_1x1: bool, norm: str, name: str) -> str:
+def stage(g: Graph, x: str, blocks: Blocks, w: Weights, num_blocks: int, stride: int,
+          name: str) -> str:
     """``resnet.ResNetStage``: ``num_blocks`` blocks block_0.., the first with ``stride``."""
     for j in range(num_blocks):
         blk = f"block_{j}"
-        if blk not in params:
+        if blk not in w.params:
             raise ValueError(f"{name}: missing {blk} in the parameters")
-        x = res_block(g, x, kind, params[blk], frozen.get(blk, {}), stride if j == 0 else 1,
-                      stride_in_1x1, norm, f"{name}/{blk}")
-    if f"block_{num_blocks}" in params:
+        x = res_block(g, x, blocks, w.child(blk), stride if j == 0 else 1, f"{name}/{blk}")
+    if f"block_{num_blocks}" in w.params:
         raise ValueError(f"{name}: more than {num_blocks} blocks in the parameters")
     return x
 
@@ -203,8 +226,8 @@ def conv5(g: Graph, x: str, head, params: dict, frozen: dict, name: str) -> str:
 
     kind, sizes, _ = arch_spec(head.depth, base_width=head.base_width)
     n = head.num_blocks if head.num_blocks is not None else sizes[3]
-    return stage(g, x, kind, params["layer4"], frozen.get("layer4", {}), n, head.stride,
-                 head.style == "caffe", head.norm, f"{name}/layer4")
+    return stage(g, x, Blocks(kind, head.style == "caffe", head.norm),
+                 Weights(params, frozen).child("layer4"), n, head.stride, f"{name}/layer4")
 
 
 def spatial_mean(g: Graph, x: str, name: str) -> str:

@@ -59,15 +59,14 @@ def build_backbone_rpn(model, variables):
         x = g.op("Div", [x, g.const(n.std, "norm/std")], "norm/standardised")
     x = ops.nhwc_to_nchw(g, x, "norm/nchw")
 
-    s1x1 = bb.style == "caffe"
-    x = ops.conv_norm(g, x, pbb["stem"], fbb.get("stem", {}), "conv1", "bn1", bb.norm, 2, True,
-                      "backbone/stem")
+    blocks = ops.Blocks(kind, bb.style == "caffe", bb.norm)
+    weights = ops.Weights(pbb, fbb)
+    x = ops.conv_norm(g, x, weights.child("stem"), "conv1", bb.norm, 2, True, "backbone/stem")
     ph, pw = ((v + 2 * 3 - 7) // 2 + 1 for v in (hc, wc))
     x = ops.max_pool_3x3_s2(g, x, ph, pw, bb.stem_pool, "backbone/stem/pool")
     for i, stride in enumerate(LAYER_STRIDES):
         name = f"layer{i + 1}"
-        x = ops.stage(g, x, kind, pbb[name], fbb.get(name, {}), sizes[i], stride, s1x1, bb.norm,
-                      f"backbone/{name}")
+        x = ops.stage(g, x, blocks, weights.child(name), sizes[i], stride, f"backbone/{name}")
     features = g.op("Transpose", [x], "features", perm=[0, 2, 3, 1])
 
     rpn = params["rpn"]

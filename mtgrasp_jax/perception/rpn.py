@@ -119,8 +119,9 @@ class RPN(nn.Module):
 
     def propose(self, logits, deltas, image_size, pre_nms: int, post_nms: int):
         """:func:`propose` on the head's outputs -> (B, post_nms, 4), valid (B, post_nms)."""
-        return propose(logits, deltas, self.anchors(), image_size, pre_nms, post_nms,
-                       self.nms_iou, self.min_size, convention=self.convention)
+        return propose(logits, deltas, self.anchors(), image_size,
+                       ProposalCounts(pre_nms, post_nms), self.nms_iou, self.min_size,
+                       convention=self.convention)
 
     def proposals(self, features, image_size):
         """The test-time proposals (``rpn.pre_nms_test`` -> ``post_nms_test``) of features
@@ -278,15 +279,15 @@ def rpn_loss(cls_logits, box_deltas, targets, beta=1.0 / 9.0):
 # proposals
 
 
-def propose(rpn_logits, rpn_deltas, anchors, image_size, pre_nms: int, post_nms: int,
+def propose(rpn_logits, rpn_deltas, anchors, image_size, counts: ProposalCounts,
             nms_iou: float, min_size: float, convention: BoxConvention = CONTINUOUS):
     """Proposals per image, no gradient.
 
     rpn_logits (B, A), rpn_deltas (B, A, 4) of the :class:`RPN` head; anchors (A, 4); image_size
     (B, 2) valid ``(h, w)``. The deltas decode onto the anchors, the boxes are clipped to the
     image, those with a side under ``min_size`` are invalid, and NMS at ``nms_iou`` keeps up to
-    ``post_nms`` of the ``pre_nms`` best by objectness. -> boxes (B, post_nms, 4) canvas
-    pixels, by score, and valid (B, post_nms) bool. ``convention``: the box arithmetic of
+    ``counts.post_nms`` of the ``counts.pre_nms`` best by objectness. -> boxes (B, post_nms, 4)
+    canvas pixels, by score, and valid (B, post_nms) bool. ``convention``: the box arithmetic of
     decoding, clipping and the NMS IoU (``PY_FASTER_RCNN``: ``boxes.decode_plus_one``,
     ``clip_to_image_plus_one``, "+1" IoU).
     """
@@ -297,8 +298,8 @@ def propose(rpn_logits, rpn_deltas, anchors, image_size, pre_nms: int, post_nms:
     wh = boxes[..., 2:] - boxes[..., :2]
     valid = jnp.all(wh >= min_size, axis=-1)
     scores = jax.lax.stop_gradient(rpn_logits)
-    pre = min(pre_nms, anchors.shape[0])
-    post = min(post_nms, pre)
+    pre = min(counts.pre_nms, anchors.shape[0])
+    post = min(counts.post_nms, pre)
 
     def one(b, s, v):
         idx, keep = nms(b, s, nms_iou, post, valid=v, pre_nms_top_k=pre,

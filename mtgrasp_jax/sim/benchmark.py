@@ -326,7 +326,7 @@ def run_benchmark(perceivers: dict, episodes: int, seed: int, kinds, max_steps=N
     return results, strip, seconds
 
 
-def main(argv=None) -> int:
+def _parser() -> argparse.ArgumentParser:
     from mtgrasp_jax.sim.scenes import SCENE_TYPES
 
     p = argparse.ArgumentParser(prog="python -m mtgrasp_jax.sim.benchmark",
@@ -353,7 +353,13 @@ def main(argv=None) -> int:
                    help="picture strip of one episode (default <out stem>_strip.png beside "
                         "the JSON)")
     p.add_argument("--no-progress", action="store_true")
-    a = p.parse_args(argv)
+    return p
+
+
+def _check_args(p: argparse.ArgumentParser, a):
+    """The rows, whether they need the model, the JSON and the strip paths of the parsed
+    arguments ``a``, and a one-line problem (None when there is none); ``p.error`` on a usage
+    error."""
     for name, values in (("--scene-types", a.scene_types), ("--rows", a.rows or [])):
         twice = sorted({v for v in values if values.count(v) > 1})
         if twice:
@@ -365,6 +371,7 @@ def main(argv=None) -> int:
     problem = None if a.ckpt is None else checkpoint_problem(a.ckpt, model_rows)
     out_arg = a.out if a.out is not None else default_out(a.ckpt)
     problem = problem or output_file_problem(out_arg, "--out", _is_benchmark_json)
+    out = strip_path = None
     if problem is None:
         out = Path(out_arg)
         strip_arg = a.strip if a.strip is not None else str(
@@ -381,8 +388,12 @@ def main(argv=None) -> int:
         if not cv2.haveImageWriter(str(strip_path)):
             problem = (f"--strip {strip_path}: not a picture file name (.png, .jpg, ...; "
                        "without an extension PNG is written)")
-    if problem is not None:
-        return fail(problem)
+    return rows, model_rows, out, strip_path, problem
+
+
+def _perceivers(a, rows, model_rows: bool):
+    """The perception of each row, the exported model's description (None without a model)
+    and a one-line problem (None when the model loads and has the simulator's classes)."""
     from mtgrasp_jax.labels import SIM_CLASSES
     from mtgrasp_jax.sim.perception import GroundTruthPerception, ModelPerception, NoReasoning
 
@@ -391,14 +402,27 @@ def main(argv=None) -> int:
         try:
             model, exported = load_exported(a.ckpt)
         except (OSError, ValueError) as e:
-            return fail(str(e))
+            return None, None, str(e)
         if tuple(model.class_names) != SIM_CLASSES:
-            return fail(f"--ckpt {a.ckpt}: the model's classes are not the simulator's (train "
-                        "it with configs/sim.py)")
+            return None, None, (f"--ckpt {a.ckpt}: the model's classes are not the simulator's "
+                                "(train it with configs/sim.py)")
         mp = ModelPerception(model, a.score)
         perceivers.update({"model": mp, "no-reasoning": NoReasoning(mp)})
     perceivers["ground-truth"] = GroundTruthPerception()
-    perceivers = {r: perceivers[r] for r in rows}
+    return {r: perceivers[r] for r in rows}, exported, None
+
+
+def main(argv=None) -> int:
+    from mtgrasp_jax.labels import SIM_CLASSES
+
+    p = _parser()
+    a = p.parse_args(argv)
+    rows, model_rows, out, strip_path, problem = _check_args(p, a)
+    if problem is not None:
+        return fail(problem)
+    perceivers, exported, problem = _perceivers(a, rows, model_rows)
+    if problem is not None:
+        return fail(problem)
     try:
         t0 = time.time()
         results, strip, seconds = run_benchmark(perceivers, a.episodes, a.seed,
@@ -408,26 +432,8 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 1
     wall = time.time() - t0
-    table = summarise(results, list(a.scene_types))
-    print(f"Table III in simulation: target taken out, successes / episodes "
-          f"(seed {a.seed}, {a.episodes} per scene type)")
-    print(format_table(table, rows))
-    print(format_causes(table, rows))
-    timings = {r: step_timings(results[r]) for r in rows}
-    for r in rows:
-        t = timings[r]
-        print(f"time per step ({r}, {t.get('steps', 0)} steps): " + ", ".join(
-            f"{k} {1000 * t[k]:.0f} ms" for k in ("render", "inference", "runtime", "physics")
-            if k in t) + f"; {seconds[r]:.0f} s in all")
-    report = {
-        "benchmark": BENCHMARK, "strip": str(strip_path) if strip is not None else None,
-        "seed": a.seed, "episodes": a.episodes,
-        "max_steps": a.max_steps, "ckpt": a.ckpt, "exported": exported, "rows": rows,
-        "score_threshold": a.score, "table": table, "timings_per_step_s": timings,
-        "seconds_per_row": {r: round(s, 1) for r, s in seconds.items()},
-        "wall_seconds": round(wall, 1),
-        "episodes_detail": {r: [e.to_json() for e in results[r]] for r in rows},
-    }
+    report = _report(a, rows, results, seconds, wall, exported,
+                     str(strip_path) if strip is not None else None)
     print(f"benchmark wall time {wall:.0f} s (scene generation included)")
     from mtgrasp_jax.viz import save_image
 
@@ -441,6 +447,30 @@ def main(argv=None) -> int:
         print(f"error: cannot write the results: {e}", file=sys.stderr)
         return 1
     return 0
+
+
+def _report(a, rows, results, seconds, wall: float, exported, strip: str | None) -> dict:
+    """Print Table III, the failure causes and the step timings; -> the JSON report."""
+    table = summarise(results, list(a.scene_types))
+    print(f"Table III in simulation: target taken out, successes / episodes "
+          f"(seed {a.seed}, {a.episodes} per scene type)")
+    print(format_table(table, rows))
+    print(format_causes(table, rows))
+    timings = {r: step_timings(results[r]) for r in rows}
+    for r in rows:
+        t = timings[r]
+        print(f"time per step ({r}, {t.get('steps', 0)} steps): " + ", ".join(
+            f"{k} {1000 * t[k]:.0f} ms" for k in ("render", "inference", "runtime", "physics")
+            if k in t) + f"; {seconds[r]:.0f} s in all")
+    return {
+        "benchmark": BENCHMARK, "strip": strip,
+        "seed": a.seed, "episodes": a.episodes,
+        "max_steps": a.max_steps, "ckpt": a.ckpt, "exported": exported, "rows": rows,
+        "score_threshold": a.score, "table": table, "timings_per_step_s": timings,
+        "seconds_per_row": {r: round(s, 1) for r, s in seconds.items()},
+        "wall_seconds": round(wall, 1),
+        "episodes_detail": {r: [e.to_json() for e in results[r]] for r in rows},
+    }
 
 
 if __name__ == "__main__":

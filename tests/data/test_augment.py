@@ -168,8 +168,9 @@ def test_to_fixed_shapes_layout_and_truncation():
     grasps = np.arange(12 * 5, dtype=np.float32).reshape(12, 5)
     owner = np.array([0, 1, 2, 0, 1, 2, 0, 1, 2, 0, 1, 2], np.int32)
     img = np.zeros((16, 24, 3), np.float32)
-    ex = A.to_fixed_shapes(img, (10, 20), 0.5, boxes, classes, rel, grasps, owner, 7,
-                           max_objects=2, max_grasps=5, rng=np.random.default_rng(0))
+    labels = A.ExampleLabels(boxes, classes, rel, grasps, owner)
+    ex = A.to_fixed_shapes(img, (10, 20), 0.5, labels, 7, max_objects=2, max_grasps=5,
+                           rng=np.random.default_rng(0))
     expect = {"image": ((16, 24, 3), np.float32), "image_size": ((2,), np.int32),
               "scale": ((), np.float32), "boxes": ((2, 4), np.float32),
               "classes": ((2,), np.int32), "object_valid": ((2,), np.bool_),
@@ -187,7 +188,8 @@ def test_to_fixed_shapes_layout_and_truncation():
     rows = [int(r[0]) // 5 for r in ex["grasps"]]
     assert rows == sorted(rows) and all(owner[r] < 2 for r in rows)
     # Padding.
-    ex = A.to_fixed_shapes(img, (10, 20), 0.5, boxes, classes, rel, grasps[:2], owner[:2], 0,
+    ex = A.to_fixed_shapes(img, (10, 20), 0.5, labels._replace(grasps=grasps[:2],
+                                                                grasp_owner=owner[:2]), 0,
                            max_objects=4, max_grasps=6)
     np.testing.assert_array_equal(ex["object_valid"], [1, 1, 1, 0])
     np.testing.assert_array_equal(ex["grasp_valid"], [1, 1, 0, 0, 0, 0])

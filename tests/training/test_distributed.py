@@ -118,10 +118,10 @@ def _launch_runs(tiny_root, base: Path) -> dict:
     shutil.copytree(base / "two", evaluated, ignore=shutil.ignore_patterns("4"))
     two_eval = _start([REPO / "evaluate.py", "--ckpt", evaluated, "--step", 2, "--out",
                        base / "two_eval", "--pictures", 0], 2)
-    from mtgrasp_jax.evaluation.model_eval import evaluate_checkpoint
+    from mtgrasp_jax.evaluation.model_eval import EvalOptions, evaluate_checkpoint
 
     one_metrics = evaluate_checkpoint(evaluated, step=2, out_dir=base / "one_eval",
-                                      num_pictures=0)
+                                      options=EvalOptions(num_pictures=0))
     resumed, two_eval = _finish(resumed), _finish(two_eval)
     print(f"distributed runs: {t1 - t0:.1f} s for the first launches, "
           f"{time.monotonic() - t1:.1f} s for the relaunch and the evaluations")
