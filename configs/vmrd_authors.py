@@ -1,8 +1,24 @@
-"""configs/vmrd.py with the authors' test-time quirks, for scoring their checkpoints as they did.
+"""configs/vmrd.py as the authors' code runs, where the paper's text and their code disagree:
+their training schedule and input scale, and their test-time quirks for scoring their
+checkpoints as they did.
 
 python -m mtgrasp_jax.weights import-authors CKPT.pth --out runs/authors \
     --config configs/vmrd_authors.py
 python evaluate.py --ckpt runs/authors --protocol authors
+
+Training (their yml, ``cfgs/vmrdcompv1_all_in_one_res101.yml``, and ``trainval_net.py``):
+
+* lr x0.1 after the updates 200001 and 400002 (``train.lr_schedule = "multistep"``; the paper:
+  divided by 10 every 20000 iterations, configs/vmrd.py) over 507,960 steps: 30 epochs of
+  4233 images x 8 flip / rotation copies at batch 2 (their loader's roidb; inferred, the paper
+  gives no length);
+* input scale: short side 800 and no cap on the long side (``data.max_size`` at the largest
+  side the reader accepts), on a canvas that VMRD's 4:3 images fill (800 x 1067); the paper's
+  text (and configs/vmrd.py): 600, long side at most 1000;
+* relation labels as their loader reads them: a pair that only one object lists reads NONE
+  from the other (``data.relation_labels = "one_sided"``); configs/vmrd.py mirrors it.
+
+Test time:
 
 * relations: one direction per pair, the one whose first object comes first in class-major
   order (class index, then score), as their test code returns (``test.relation_directions``);
@@ -11,11 +27,21 @@ python evaluate.py --ckpt runs/authors --protocol authors
   bound on dw / dh, theta not wrapped (``grasp.decode``); configs/vmrd.py decodes as trained.
 """
 
-from mtgrasp_jax.defaults import paper_config
+from configs import vmrd
+from mtgrasp_jax.training.config_check import MAX_SIDE
 
 
 def get_config():
-    c = paper_config()
+    c = vmrd.get_config()
+    t = c.train
+    t.lr_schedule = "multistep"
+    t.lr_boundaries = (200001, 400002)
+    t.num_steps = 507960
+    d = c.data
+    d.short_side = 800
+    d.max_size = MAX_SIDE
+    d.canvas = (800, 1067)
+    d.relation_labels = "one_sided"
     c.model.test.relation_directions = "class_major"
     c.model.grasp.decode = "authors"
     return c

@@ -35,6 +35,9 @@ def paper_config() -> ml_collections.ConfigDict:
     d.augment_photometric = True
     d.num_workers = 2
     d.strict = True
+    d.relation_labels = "mirrored"  # training labels of a pair listed on one side only: the
+                                    # other side derived (PARENT <-> CHILD); "one_sided": NONE,
+                                    # as the authors' loader (data/vmrd.py)
     d.synthetic = s = ml_collections.ConfigDict()
     s.num_train = 3000
     s.num_test = 300
@@ -155,8 +158,12 @@ def paper_config() -> ml_collections.ConfigDict:
     tr.lr = 1e-3
     tr.momentum = 0.9
     tr.weight_decay = 5e-4
-    tr.lr_schedule = "step"         # the paper; "cosine": one decay to 0 at num_steps
+    tr.lr_schedule = "step"         # the paper; "cosine": one decay to 0 at num_steps;
+                                    # "multistep": times lr_gamma at each of lr_boundaries
     tr.lr_step = 20000              # "step": divide the lr by lr_gamma every lr_step steps
+    tr.lr_boundaries = ()           # "multistep": the steps (0-based) where it is multiplied
+    tr.bias_lr_factor = 1.0         # lr multiple of every *bias leaf (the authors': 2)
+    tr.decay_norm_scales = False    # weight decay on the trained norm scales (the authors')
     tr.lr_gamma = 0.1
     tr.warmup_steps = 0
     tr.grad_clip = 0.0              # 0: off

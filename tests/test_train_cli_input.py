@@ -52,7 +52,7 @@ BAD_VALUES = [
     ("train.max_minutes", -1.0, "must be a finite number >= 0"),
     ("train.max_minutes", INF, "must be a finite number >= 0"),
     ("train.optimizer", "adam", "expected one of 'sgd', 'adamw'"),
-    ("train.lr_schedule", "linear", "expected one of 'step', 'cosine'"),
+    ("train.lr_schedule", "linear", "expected one of 'step', 'multistep', 'cosine'"),
     ("seed", -1, "must be an integer from 0 to 4294967295"),
     ("seed", 2**32, "must be an integer from 0 to 4294967295"),
     ("data.dataset", "coco", "expected one of 'vmrd', 'synthetic'"),

@@ -54,7 +54,9 @@ def tiny_paper_config(root):
     c = get_config("vmrd")
     small = tiny_config(root)
     c.data = small.data
+    groups = {k: c.train[k] for k in ("bias_lr_factor", "decay_norm_scales")}
     c.train = small.train
+    c.train.update(groups)      # configs/vmrd.py's optimizer groups (the authors')
     m = c.model
     b = m.backbone
     b.depth = "50"

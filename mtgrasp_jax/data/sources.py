@@ -110,5 +110,5 @@ def dataset_root(config) -> Path:
 def load_records(config, split: str) -> list[SceneRecord]:
     """All records of ``split`` ('trainval', 'test', ...) of the config's dataset."""
     reader = VMRDReader(dataset_root(config), classes=class_list(config),
-                        strict=config.data.strict)
+                        strict=config.data.strict, relation_labels=config.data.relation_labels)
     return reader.read_split(split)

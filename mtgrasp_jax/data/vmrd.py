@@ -15,7 +15,10 @@ Rules (docs/data.md; boxes and grasps: docs/conventions.md):
 * ``<father>`` / ``<children>``: zero or more ``<num>`` node ids. The label of the ordered
   pair (o1, o2) is PARENT if index(o2) is in children(o1), else CHILD if index(o2) is in
   father(o1), else NONE. The matrix is then mirrored: where only one side of a pair is given,
-  the other is derived (PARENT <-> CHILD); two sides that contradict are a problem.
+  the other is derived (PARENT <-> CHILD); two sides that contradict are a problem. With
+  ``relation_labels="one_sided"`` (``data.relation_labels``; the authors' loader) the labels
+  are the ones given, unmirrored: the side that does not list the pair reads NONE (the
+  problems found are the same either way: contradictions and cycles are read mirrored).
 * Grasp lines ``x1 y1 x2 y2 x3 y3 x4 y4 node_id [ignored tokens]`` (no -1 shift), converted
   with ``geometry.grasps.corners_to_rect``; the owner is the object with that node id.
   Blank lines are ignored.
@@ -58,6 +61,9 @@ from mtgrasp_jax.geometry.grasps import corners_to_rect
 from mtgrasp_jax.labels import CHILD, CLASS_LISTS, NONE, PARENT, VMRD_CLASSES, mirror_relation
 
 log = logging.getLogger(__name__)
+
+
+RELATION_LABELS = ("mirrored", "one_sided")
 
 
 class VMRDFormatError(ValueError):
@@ -137,6 +143,8 @@ class VMRDReader:
       warn: with ``strict=False``, log one warning line per skipped image (or split line).
       decode_images: decode every image completely and verify it (``jpeg.image_problem``);
         slower. Without it each JPEG's structure is still walked to its end.
+      relation_labels: ``"mirrored"`` (a pair listed on one side only gets the mirrored label
+        on the other) or ``"one_sided"`` (it reads NONE there); module docstring.
     Attributes:
       problems: list of str ``file[:line]: what`` (grows with every read).
       skipped: number of images skipped (strict=False only).
@@ -144,7 +152,12 @@ class VMRDReader:
       one_sided: ``{xml path: number of object pairs whose relation only one side lists}``.
     """
 
-    def __init__(self, root, classes=VMRD_CLASSES, strict=True, warn=True, decode_images=False):
+    def __init__(self, root, classes=VMRD_CLASSES, strict=True, warn=True, decode_images=False,
+                 relation_labels="mirrored"):
+        if relation_labels not in RELATION_LABELS:
+            raise ValueError(f"relation_labels: expected one of {RELATION_LABELS}, got "
+                             f"{relation_labels!r}")
+        self.relation_labels = relation_labels
         self.root = Path(root)
         self.classes = tuple(classes)
         self.class_index = {c.lower().strip(): i for i, c in enumerate(self.classes) if i > 0}
@@ -368,7 +381,7 @@ class VMRDReader:
             problems.append(f"{path}: relation cycle: node {nodes[0]} " + "".join(
                 f"lies on node {v}, which " for v in nodes[1:-1])
                 + f"lies on node {nodes[-1]} (a stack has no cycle)")
-        return rel
+        return given if self.relation_labels == "one_sided" else rel
 
     def _parse_grasps(self, path, node_to_obj, problems):
         grasps, owner = [], []

@@ -14,7 +14,8 @@ then sets the schedule so that the whole of it fits the budget:
   run longer once the model detects objects);
 * every other step count of the schedule is scaled by ``N / num_steps``: the online phase's
   start (``model.relation.online_after_steps``) and, for ``lr_schedule = "step"``,
-  ``lr_step``; ``warmup_steps`` stays.
+  ``lr_step`` (for ``"multistep"``, each of ``lr_boundaries``, kept strictly increasing);
+  ``warmup_steps`` stays.
 
 The calibration steps keep the learning rates of the nominal schedule (their warm-up does not
 depend on ``num_steps``; with a cosine and no warm-up, the first 30 of 4400 steps differ by less
@@ -68,6 +69,11 @@ def scaled_schedule(config, num_steps: int) -> dict:
         online if online >= old else int(round(online * factor)))
     if tc.lr_schedule == "step":
         out["train.lr_step"] = max(int(round(int(tc.lr_step) * factor)), 1)
+    if tc.lr_schedule == "multistep":
+        bounds = []
+        for b in tc.lr_boundaries:
+            bounds.append(max(int(round(int(b) * factor)), bounds[-1] + 1 if bounds else 1))
+        out["train.lr_boundaries"] = tuple(bounds)
     return out
 
 

@@ -21,7 +21,9 @@ What is checked (``defaults.py`` has the fields):
   > 0; ``momentum`` in ``[0, 1)``; ``weight_decay``, ``grad_clip``, ``max_minutes`` finite and
   >= 0; ``lr_gamma`` in ``(0, 1]``; the optimizer and the schedule by name; with
   ``fit_to_budget``: ``max_minutes`` > 0, ``fit_calibration_steps`` >= 2 and ``fit_margin`` in
-  ``[0, 1)`` (the last two also without it);
+  ``[0, 1)`` (the last two also without it); for ``multistep``, ``lr_boundaries`` one or more
+  strictly increasing integers >= 1; ``bias_lr_factor`` a finite number > 0;
+  ``decay_norm_scales`` True or False; ``data.relation_labels`` by name;
 * ``loss``: the weights and smooth-L1 betas finite and >= 0;
 * ``model``: the fields whose wrong values a run would otherwise meet as a traceback or not at
   all: ``relation.online_after_steps`` >= 0, ``dtype`` (``DTYPES``),
@@ -43,7 +45,8 @@ MAX_BATCH = 4096
 MAX_WORKERS = 64                    # data loader processes (each holds a copy of the records)
 SEED_RANGE = (0, 2**32)
 OPTIMIZERS = ("sgd", "adamw")
-LR_SCHEDULES = ("step", "cosine")
+LR_SCHEDULES = ("step", "multistep", "cosine")
+RELATION_LABELS = ("mirrored", "one_sided")
 DATASETS = ("vmrd", "synthetic")
 DTYPES = ("float32", "bfloat16", "float16")
 
@@ -168,6 +171,12 @@ def config_problem(config) -> str | None:
         lambda: _choice(config, "train.lr_schedule", LR_SCHEDULES),
         lambda: _int(config, "train.lr_step", 1),
         lambda: _number(config, "train.lr_gamma", 0.0, lo_open=True, hi=1.0),
+        lambda: _boundaries_problem(config),
+        lambda: _number(config, "train.bias_lr_factor", 0.0, lo_open=True),
+        lambda: (None if config.train.decay_norm_scales in (True, False) else
+                 f"{_where('train.decay_norm_scales', config.train.decay_norm_scales)}: must "
+                 "be True or False"),
+        lambda: _choice(config, "data.relation_labels", RELATION_LABELS),
         lambda: _int(config, "train.warmup_steps", 0),
         lambda: (None if config.train.lr_schedule != "cosine"
                  or config.train.warmup_steps < config.train.num_steps else
@@ -201,6 +210,18 @@ def config_problem(config) -> str | None:
     for check in checks:
         if (problem := check()) is not None:
             return problem
+    return None
+
+
+def _boundaries_problem(config) -> str | None:
+    v = config.train.lr_boundaries
+    if not (isinstance(v, (tuple, list)) and all(_is_int(b) for b in v)):
+        return f"{_where('train.lr_boundaries', v)}: must be a tuple of integers"
+    if config.train.lr_schedule != "multistep":
+        return None
+    if not v or v[0] < 1 or any(b <= a for a, b in zip(v[:-1], v[1:], strict=True)):
+        return (f"{_where('train.lr_boundaries', v)}: the multistep schedule needs one or more "
+                "strictly increasing steps >= 1")
     return None
 
 

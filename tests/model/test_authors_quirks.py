@@ -67,8 +67,16 @@ def test_authors_grasp_decode_matches_their_formula_in_their_angle_sign():
 
 
 def test_vmrd_authors_config_differs_from_vmrd_only_in_the_quirks():
+    """Test-time quirks, and where the paper's text and their training code disagree."""
     a, b = get_config("vmrd_authors").to_dict(), get_config("vmrd").to_dict()
     assert a["model"]["test"].pop("relation_directions") == "class_major"
     assert a["model"]["grasp"].pop("decode") == "authors"
     del b["model"]["test"]["relation_directions"], b["model"]["grasp"]["decode"]
+    theirs = {("train", "lr_schedule"): "multistep", ("train", "lr_boundaries"): (200001, 400002),
+              ("train", "num_steps"): 507960, ("data", "short_side"): 800,
+              ("data", "max_size"): 8192, ("data", "canvas"): (800, 1067),
+              ("data", "relation_labels"): "one_sided"}
+    for (section, key), value in theirs.items():
+        assert a[section].pop(key) == value, key
+        del b[section][key]
     assert a == b

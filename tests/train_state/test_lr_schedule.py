@@ -52,7 +52,8 @@ def test_cosine_ends_at_zero_and_is_monotone_after_warmup():
 
 
 def test_bad_schedule_settings_are_named():
-    with pytest.raises(ValueError, match="lr_schedule: expected 'step' or 'cosine', got 'linear'"):
+    with pytest.raises(ValueError, match="lr_schedule: expected 'step', 'multistep' or "
+                       "'cosine', got 'linear'"):
         learning_rate_schedule(_train_cfg(lr_schedule="linear"))
     with pytest.raises(ValueError, match="num_steps .100. > warmup_steps .100."):
         learning_rate_schedule(_train_cfg(lr_schedule="cosine", num_steps=100, warmup_steps=100))

@@ -27,7 +27,7 @@ def _train_cfg(optimizer):
     return ml_collections.ConfigDict(dict(
         optimizer=optimizer, lr=0.05 if optimizer == "sgd" else 2e-3, momentum=0.9,
         weight_decay=0.01, lr_schedule="cosine", warmup_steps=2, num_steps=8, lr_step=100,
-        lr_gamma=0.1, grad_clip=1.5))
+        lr_gamma=0.1, grad_clip=1.5, bias_lr_factor=1.0, decay_norm_scales=False))
 
 
 def _reference(c, params, grads_seq, frozen=("stem",)):
