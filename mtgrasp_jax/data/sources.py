@@ -108,7 +108,9 @@ def dataset_root(config) -> Path:
 
 
 def load_records(config, split: str) -> list[SceneRecord]:
-    """All records of ``split`` ('trainval', 'test', ...) of the config's dataset."""
+    """All records of ``split`` ('trainval', 'test', ...) of the config's dataset, their
+    relations read as ``data.relation_labels`` says (the training records; the evaluation
+    reads mirrored ones and the one-sided matrices on its own, ``evaluation/``)."""
     reader = VMRDReader(dataset_root(config), classes=class_list(config),
                         strict=config.data.strict, relation_labels=config.data.relation_labels)
     return reader.read_split(split)

@@ -59,7 +59,7 @@ def fit_num_steps(budget_s: float, elapsed_s: float, steps_done: int, offline_st
 def scaled_schedule(config, num_steps: int) -> dict:
     """The step counts of ``config``'s schedule for ``num_steps`` steps (see the module
     docstring): ``{"train.num_steps": N, "model.relation.online_after_steps": ..., and
-    "train.lr_step" for a step schedule}``."""
+    "train.lr_step" for a step schedule, "train.lr_boundaries" for a multistep one}``."""
     tc = config.train
     old = int(tc.num_steps)
     factor = num_steps / old
