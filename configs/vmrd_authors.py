@@ -18,4 +18,15 @@ def get_config():
     c = paper_config()
     c.model.test.relation_directions = "class_major"
     c.model.grasp.decode = "authors"
+    d = c.data
+    d.crop = "keep_boxes"
+    d.expand_prob = 0.5
+    d.expand_max = 4.0
+    d.expand_fill = (123.0, 117.0, 104.0)
+    d.contrast = (0.5, 1.5)
+    d.contrast_about = "zero"
+    d.saturation = (0.5, 1.5)
+    d.gray_prob = 0.0
+    d.channel_swap_prob = 0.5
+    d.clip_pixels = False
     return c

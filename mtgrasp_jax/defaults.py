@@ -33,6 +33,19 @@ def paper_config() -> ml_collections.ConfigDict:
     d.augment_flip = True
     d.augment_rot90 = True
     d.augment_photometric = True
+    # The augmentation options below are the paper's text ("does not change the image size
+    # including reshape and crop") and the project's photometric values; configs/vmrd_authors.py
+    # sets the authors' code (docs/data.md, data/augment.py).
+    d.crop = "none"                 # "none" or "keep_boxes": a random crop keeping every box
+    d.expand_prob = 0.0             # zoom out with this probability (0: never)
+    d.expand_max = 4.0              # ... by U(1, expand_max), the rest filled with expand_fill
+    d.expand_fill = (123.0, 117.0, 104.0)  # RGB (the authors' BGR mean 104, 117, 123)
+    d.contrast = (0.6, 1.4)         # contrast factor range
+    d.contrast_about = "mean"       # "mean": around the image mean; "zero": pixels x factor
+    d.saturation = (0.6, 1.4)       # HSV saturation factor range
+    d.gray_prob = 0.1               # grayscale with this probability
+    d.channel_swap_prob = 0.1       # random channel permutation with this probability
+    d.clip_pixels = True            # clip to [0, 255] (False: never, as the authors)
     d.num_workers = 2
     d.strict = True
     d.synthetic = s = ml_collections.ConfigDict()

@@ -83,60 +83,209 @@ def rot90(image, boxes, grasps, k):
 
 
 def photometric(image, rng, brightness=32.0, contrast=(0.6, 1.4), saturation=(0.6, 1.4),
-                hue=18.0, p_gray=0.1, p_channel_swap=0.1):
+                hue=18.0, p_gray=0.1, p_channel_swap=0.1, contrast_about="mean", clip=True):
     """Random brightness, contrast, saturation, hue and colour-space changes (SSD-style).
 
-    Each of brightness (additive, +-``brightness``), contrast (multiplicative around the mean),
-    saturation and hue (HSV, hue shift +-``hue`` degrees) is applied with probability 0.5, in a
-    random order (contrast before or after the HSV part); then with ``p_gray`` the image is
-    converted to grayscale (3 equal channels) and with ``p_channel_swap`` its channels are
-    permuted. Input (H, W, 3) RGB uint8/float; returns float32 in [0, 255].
+    Each of brightness (additive, +-``brightness``), contrast (multiplicative, factor
+    U(``contrast``)), saturation (HSV S times U(``saturation``)) and hue (HSV, hue shift
+    +-``hue`` degrees) is applied with probability 0.5, in a random order (contrast before or
+    after the HSV part); then with ``p_gray`` the image is converted to grayscale (3 equal
+    channels) and with ``p_channel_swap`` its channels are permuted (one of the 6 orders, the
+    identity included). ``contrast_about``: ``"mean"`` scales around the image mean,
+    ``"zero"`` multiplies the pixel values (the authors' ``RandomContrast``). ``clip``: values
+    are clipped to [0, 255] before the HSV and gray conversions, S to [0, 1], and the result
+    to [0, 255]; with ``clip=False`` nothing is clipped anywhere (the authors' code), so the
+    result may leave [0, 255]. Input (H, W, 3) RGB uint8/float; returns float32.
     """
     img = np.asarray(image, np.float32).copy()
     if rng.uniform() < 0.5:
         img += rng.uniform(-brightness, brightness)
     contrast_first = rng.uniform() < 0.5
+    lim = (lambda x: np.clip(x, 0, 255)) if clip else (lambda x: x)
 
     def _contrast(x):
         if rng.uniform() < 0.5:
-            m = x.mean()
-            x = (x - m) * rng.uniform(*contrast) + m
+            if contrast_about == "mean":
+                m = x.mean()
+                x = (x - m) * rng.uniform(*contrast) + m
+            else:
+                x = x * np.float32(rng.uniform(*contrast))
         return x
 
     if contrast_first:
         img = _contrast(img)
     do_sat, do_hue = rng.uniform() < 0.5, rng.uniform() < 0.5
     if do_sat or do_hue:
-        hsv = cv2.cvtColor(np.clip(img, 0, 255) / 255.0, cv2.COLOR_RGB2HSV)  # H in [0, 360)
+        hsv = cv2.cvtColor(lim(img) / 255.0, cv2.COLOR_RGB2HSV)  # H in [0, 360)
         if do_sat:
-            hsv[..., 1] = np.clip(hsv[..., 1] * rng.uniform(*saturation), 0.0, 1.0)
+            s = hsv[..., 1] * rng.uniform(*saturation)
+            hsv[..., 1] = np.clip(s, 0.0, 1.0) if clip else s
         if do_hue:
             hsv[..., 0] = np.mod(hsv[..., 0] + rng.uniform(-hue, hue), 360.0)
         img = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB) * 255.0
     if not contrast_first:
         img = _contrast(img)
     if rng.uniform() < p_gray:
-        g = cv2.cvtColor(np.clip(img, 0, 255), cv2.COLOR_RGB2GRAY)
+        g = cv2.cvtColor(lim(img), cv2.COLOR_RGB2GRAY)
         img = np.repeat(g[..., None], 3, axis=2)
     if rng.uniform() < p_channel_swap:
         img = img[..., rng.permutation(3)]
-    return np.clip(img, 0.0, 255.0).astype(np.float32)
+    return lim(img).astype(np.float32)
 
 
-def random_augment(image, boxes, grasps, rng, flip=True, rotate=True, photo=True):
+# ----------------------------------------------------------------------------------------------
+# The authors' geometric augmentation (off unless data.crop / data.expand_prob turn it on).
+
+
+def _translate(boxes, grasps, dx, dy):
+    fn = lambda p: p + np.array([dx, dy], np.float64)
+    return _map_boxes(boxes, fn), _map_grasps(grasps, fn)
+
+
+def crop_keep_boxes(image, boxes, grasps, rng):
+    """A random crop that keeps every box whole (the authors' ``RandomCropKeepBoxes``).
+
+    With the union of the boxes ``[xmin, xmax] x [ymin, ymax]`` (clipped to the image), the
+    crop is ``[x0, x1) x [y0, y1)`` with ``x0 = floor(U(0, xmin))``, ``y0 = floor(U(0, ymin))``,
+    ``x1 = ceil(U(xmax, W))``, ``y1 = ceil(U(ymax, H))`` (integers, at least one pixel wide);
+    boxes and grasps shift by ``(-x0, -y0)``. Grasps are not dropped or clipped (a grasp may
+    reach past the crop, as in their code). The authors truncate ``x1`` and ``y1`` too, which
+    can cut up to a pixel off the right / bottom box; rounding up keeps every box inside.
+    Without boxes the image is returned unchanged (their code fails there).
+
+    Args: image (H, W, C); boxes (N, 4); grasps (G, 5); rng ``np.random.Generator``.
+    Returns: (image (y1 - y0, x1 - x0, C), boxes (N, 4) float32, grasps (G, 5) float32).
+    """
+    h, w = image.shape[:2]
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    if len(b) == 0:
+        return image, np.asarray(boxes, np.float32).reshape(-1, 4), \
+            np.asarray(grasps, np.float32).reshape(-1, 5)
+    xmin, ymin = np.clip(b[:, 0].min(), 0, w), np.clip(b[:, 1].min(), 0, h)
+    xmax = np.clip(b[:, 2].max(), xmin, w)
+    ymax = np.clip(b[:, 3].max(), ymin, h)
+    x0 = int(np.floor(rng.uniform(0.0, xmin)))
+    y0 = int(np.floor(rng.uniform(0.0, ymin)))
+    x1 = min(max(int(np.ceil(rng.uniform(xmax, w))), x0 + 1), w)
+    y1 = min(max(int(np.ceil(rng.uniform(ymax, h))), y0 + 1), h)
+    boxes, grasps = _translate(boxes, grasps, -x0, -y0)
+    return np.ascontiguousarray(image[y0:y1, x0:x1]), boxes, grasps
+
+
+def expand(image, boxes, grasps, rng, prob=0.5, max_ratio=4.0, fill=(123.0, 117.0, 104.0)):
+    """Zoom out (the authors' ``Expand``): with probability ``prob`` the image is placed in a
+    ``(int(H r), int(W r))`` canvas filled with ``fill``, ``r ~ U(1, max_ratio)``, at
+    ``(int(U(0, W r - W)), int(U(0, H r - H)))``; boxes and grasps shift by that offset.
+
+    Args: image (H, W, 3) float; ``fill`` (3,) the pixel value outside the image (RGB; the
+    authors fill with their BGR mean (104, 117, 123)).
+    Returns: (image float32, boxes (N, 4) float32, grasps (G, 5) float32); unchanged (but
+    float32) without expansion.
+    """
+    img = np.asarray(image, np.float32)
+    if not rng.uniform() < prob:
+        return img, np.asarray(boxes, np.float32).reshape(-1, 4), \
+            np.asarray(grasps, np.float32).reshape(-1, 5)
+    h, w = img.shape[:2]
+    ratio = rng.uniform(1.0, max_ratio)
+    left = int(rng.uniform(0.0, w * ratio - w))
+    top = int(rng.uniform(0.0, h * ratio - h))
+    eh, ew = max(int(h * ratio), top + h), max(int(w * ratio), left + w)
+    out = np.empty((eh, ew, img.shape[2]), np.float32)
+    out[...] = np.asarray(fill, np.float32)
+    out[top:top + h, left:left + w] = img
+    boxes, grasps = _translate(boxes, grasps, left, top)
+    return out, boxes, grasps
+
+
+def resize_to(image, boxes, grasps, size):
+    """Bilinear resize to ``size = (h, w)`` (x and y scaled apart, as the authors' ``Resize``
+    back to the input size); boxes scale exactly, grasps through their corners (under unequal
+    scales a turned rectangle becomes a parallelogram: ``corners_to_rect`` keeps its centre,
+    the side p1-p2 and its direction, and the length of p2-p3)."""
+    h0, w0 = image.shape[:2]
+    h, w = int(size[0]), int(size[1])
+    if (h0, w0) == (h, w):
+        return image, np.asarray(boxes, np.float32).reshape(-1, 4), \
+            np.asarray(grasps, np.float32).reshape(-1, 5)
+    sx, sy = w / w0, h / h0
+    fn = lambda p: p * np.array([sx, sy], np.float64)
+    img = cv2.resize(np.asarray(image, np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+    return img, _map_boxes(boxes, fn), _map_grasps(grasps, fn)
+
+
+class AugmentOptions(NamedTuple):
+    """The augmentation settings (``data.*`` of ``defaults.py``; the defaults are the paper's
+    text / today's behaviour, configs/vmrd_authors.py sets the authors' code)."""
+
+    flip: bool = True
+    rotate: bool = True
+    photo: bool = True
+    crop: str = "none"                       # "none" or "keep_boxes"
+    expand_prob: float = 0.0
+    expand_max: float = 4.0
+    expand_fill: tuple = (123.0, 117.0, 104.0)
+    contrast: tuple = (0.6, 1.4)
+    contrast_about: str = "mean"             # "mean" or "zero"
+    saturation: tuple = (0.6, 1.4)
+    gray_prob: float = 0.1
+    channel_swap_prob: float = 0.1
+    clip_pixels: bool = True
+
+
+AUGMENT_KEYS = {  # data config key -> AugmentOptions field
+    "augment_flip": "flip", "augment_rot90": "rotate", "augment_photometric": "photo",
+    "crop": "crop", "expand_prob": "expand_prob", "expand_max": "expand_max",
+    "expand_fill": "expand_fill", "contrast": "contrast", "contrast_about": "contrast_about",
+    "saturation": "saturation", "gray_prob": "gray_prob",
+    "channel_swap_prob": "channel_swap_prob", "clip_pixels": "clip_pixels",
+}
+
+
+def augment_options(data_cfg) -> AugmentOptions:
+    """:class:`AugmentOptions` from a data config; a key it lacks keeps the default."""
+    kw = {}
+    for key, field in AUGMENT_KEYS.items():
+        if key in data_cfg:
+            v = data_cfg[key]
+            kw[field] = tuple(v) if isinstance(v, (list, tuple)) else v
+    return AugmentOptions(**kw)
+
+
+def random_augment(image, boxes, grasps, rng, flip=True, rotate=True, photo=True,
+                   options: AugmentOptions | None = None):
     """The training augmentation: flip (p=0.5), rot90 by k ~ U{0..3}, photometric.
 
-    Returns (image, boxes, grasps); the image is float32 in [0, 255] when ``photo`` is on,
-    else of the input dtype; its size changes for odd k.
+    With ``options`` (:class:`AugmentOptions`; it replaces ``flip``, ``rotate``, ``photo``)
+    the order is the authors': flip, rot90, crop (``crop="keep_boxes"``), photometric,
+    expand (``expand_prob``), and, when the crop or the expand changed the size, a resize
+    back to the size after rot90. With the default options the random draws are exactly
+    those of flip, rot90 and photometric.
+
+    Returns (image, boxes, grasps); the image is float32 when ``photo`` is on (in [0, 255]
+    unless ``clip_pixels`` is off) or the geometry changed, else of the input dtype; its size
+    changes for odd k.
     """
-    if flip and rng.uniform() < 0.5:
+    o = options if options is not None else AugmentOptions(flip, rotate, photo)
+    if o.flip and rng.uniform() < 0.5:
         image, boxes, grasps = hflip(image, boxes, grasps)
-    if rotate:
+    if o.rotate:
         k = int(rng.integers(4))
         if k:
             image, boxes, grasps = rot90(image, boxes, grasps, k)
-    if photo:
-        image = photometric(image, rng)
+    size = image.shape[:2]
+    if o.crop == "keep_boxes":
+        image, boxes, grasps = crop_keep_boxes(image, boxes, grasps, rng)
+    if o.photo:
+        image = photometric(image, rng, contrast=tuple(o.contrast),
+                            saturation=tuple(o.saturation), p_gray=o.gray_prob,
+                            p_channel_swap=o.channel_swap_prob,
+                            contrast_about=o.contrast_about, clip=bool(o.clip_pixels))
+    if o.expand_prob > 0:
+        image, boxes, grasps = expand(image, boxes, grasps, rng, o.expand_prob, o.expand_max,
+                                      o.expand_fill)
+    if image.shape[:2] != size:
+        image, boxes, grasps = resize_to(image, boxes, grasps, size)
     return image, np.asarray(boxes, np.float32), np.asarray(grasps, np.float32)
 
 

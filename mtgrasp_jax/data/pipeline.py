@@ -33,7 +33,9 @@ import ml_collections
 import numpy as np
 
 from mtgrasp_jax.data.augment import (
+    AUGMENT_KEYS,
     ExampleLabels,
+    augment_options,
     random_augment,
     resize_and_pad,
     to_fixed_shapes,
@@ -48,7 +50,9 @@ def default_data_config() -> ml_collections.ConfigDict:
 
     Keys: ``short_side`` (int), ``max_size`` (int), ``canvas`` ((H, W), multiples of 16),
     ``max_objects`` (int, GT slots M), ``max_grasps`` (int, GT grasp slots G),
-    ``augment_flip``, ``augment_rot90``, ``augment_photometric`` (bools), ``num_workers``
+    ``augment_flip``, ``augment_rot90``, ``augment_photometric`` (bools), the augmentation
+    options of ``data/augment.AugmentOptions`` (``crop``, ``expand_*``, ``contrast``, ...),
+    ``num_workers``
     (int, grain worker processes; 0 = in process), and the other ``data`` keys of
     ``defaults.paper_config``. For VMRD at the paper's setting use short_side 600, max_size
     1000, canvas (608, 800).
@@ -81,9 +85,8 @@ def example_from_record(record: SceneRecord, data_cfg, image=None, rng=None, aug
     if augment:
         if rng is None:
             raise ValueError("augment=True needs an rng")
-        image, boxes, grasps = random_augment(
-            image, boxes, grasps, rng, flip=bool(data_cfg.augment_flip),
-            rotate=bool(data_cfg.augment_rot90), photo=bool(data_cfg.augment_photometric))
+        image, boxes, grasps = random_augment(image, boxes, grasps, rng,
+                                              options=augment_options(data_cfg))
     canvas = tuple(int(v) for v in data_cfg.canvas)
     canvas_img, boxes, grasps, scale, size = resize_and_pad(
         image, boxes, grasps, int(data_cfg.short_side), int(data_cfg.max_size), canvas)
@@ -110,10 +113,12 @@ class _MakeExample:
 
     def __init__(self, data_cfg, augment):
         # Plain values only, so that worker processes need not unpickle a ConfigDict.
+        keys = ("short_side", "max_size", "canvas", "max_objects", "max_grasps",
+                "augment_flip", "augment_rot90", "augment_photometric")
+        keys += tuple(k for k in AUGMENT_KEYS if k not in keys and k in data_cfg)
         self.cfg = ml_collections.ConfigDict({
-            k: (tuple(data_cfg.canvas) if k == "canvas" else getattr(data_cfg, k))
-            for k in ("short_side", "max_size", "canvas", "max_objects", "max_grasps",
-                      "augment_flip", "augment_rot90", "augment_photometric")})
+            k: (tuple(data_cfg[k]) if isinstance(data_cfg[k], (list, tuple)) else data_cfg[k])
+            for k in keys})
         self.augment = augment
 
     def __call__(self, element, rng=None):

@@ -14,7 +14,11 @@ What is checked (``defaults.py`` has the fields):
   scenes' image size: integers from 1 (the scenes: 32) to ``MAX_SIDE``; the caps on objects and
   grasps >= 1; ``num_workers`` from 0 to ``MAX_WORKERS``; the built-in scenes' counts
   (``num_train`` >= 1, ``num_test`` >= 0, together at most ``MAX_SYNTHETIC_IMAGES``) and
-  ``1 <= min_objects <= max_objects <= 9``;
+  ``1 <= min_objects <= max_objects <= 9``; the augmentation options: ``crop`` by name
+  (``CROPS``), ``contrast_about`` by name, ``expand_prob``, ``gray_prob``,
+  ``channel_swap_prob`` in ``[0, 1]``, ``expand_max`` >= 1, ``contrast`` and ``saturation``
+  ``(lo, hi)`` with ``0 <= lo <= hi``, ``expand_fill`` three finite numbers, ``clip_pixels``
+  a bool;
 * ``train``: ``batch_size``, ``num_steps``, ``lr_step``, ``checkpoint_every``,
   ``keep_checkpoints``, ``log_every`` integers >= 1 (``batch_size`` at most ``MAX_BATCH``);
   ``warmup_steps`` >= 0 (below ``num_steps`` for the cosine schedule); ``lr`` a finite number
@@ -46,6 +50,8 @@ OPTIMIZERS = ("sgd", "adamw")
 LR_SCHEDULES = ("step", "cosine")
 DATASETS = ("vmrd", "synthetic")
 DTYPES = ("float32", "bfloat16", "float16")
+CROPS = ("none", "keep_boxes")
+CONTRAST_ABOUT = ("mean", "zero")
 
 
 class ConfigValueError(ValueError):
@@ -117,6 +123,33 @@ def _positive_numbers(config, name: str) -> str | None:
     return None
 
 
+def _range(config, name: str) -> str | None:
+    v = _get(config, name)
+    if not (isinstance(v, (tuple, list)) and len(v) == 2
+            and all(_is_number(x) and math.isfinite(x) for x in v) and 0 <= v[0] <= v[1]):
+        return f"{_where(name, v)}: must be (lo, hi), two finite numbers with 0 <= lo <= hi"
+    return None
+
+
+def _augment_problems(config):
+    d = "data."
+    return [
+        lambda: _choice(config, d + "crop", CROPS),
+        lambda: _number(config, d + "expand_prob", 0.0, hi=1.0),
+        lambda: _number(config, d + "expand_max", 1.0),
+        lambda: (None if isinstance(f := config.data.expand_fill, (tuple, list)) and len(f) == 3
+                 and all(_is_number(x) and math.isfinite(x) for x in f) else
+                 f"{_where(d + 'expand_fill', f)}: must be three finite numbers (R, G, B)"),
+        lambda: _range(config, d + "contrast"),
+        lambda: _choice(config, d + "contrast_about", CONTRAST_ABOUT),
+        lambda: _range(config, d + "saturation"),
+        lambda: _number(config, d + "gray_prob", 0.0, hi=1.0),
+        lambda: _number(config, d + "channel_swap_prob", 0.0, hi=1.0),
+        lambda: (None if isinstance(config.data.clip_pixels, bool) else
+                 f"{_where(d + 'clip_pixels', config.data.clip_pixels)}: must be True or False"),
+    ]
+
+
 def _split(config, name: str) -> str | None:
     v = _get(config, name)
     if not isinstance(v, str) or not v.strip() or "/" in v or "\\" in v or v in (".", ".."):
@@ -145,6 +178,7 @@ def config_problem(config) -> str | None:
         lambda: _int(config, "data.max_objects", 1),
         lambda: _int(config, "data.max_grasps", 1),
         lambda: _int(config, "data.num_workers", 0, MAX_WORKERS),
+        *_augment_problems(config),
         lambda: _int(config, s + "num_train", 1, MAX_SYNTHETIC_IMAGES),
         lambda: _int(config, s + "num_test", 0, MAX_SYNTHETIC_IMAGES),
         lambda: (None if config.data.synthetic.num_train + config.data.synthetic.num_test
