@@ -71,4 +71,7 @@ def test_vmrd_authors_config_differs_from_vmrd_only_in_the_quirks():
     assert a["model"]["test"].pop("relation_directions") == "class_major"
     assert a["model"]["grasp"].pop("decode") == "authors"
     del b["model"]["test"]["relation_directions"], b["model"]["grasp"]["decode"]
+    for k in ("crop", "expand_prob", "expand_max", "expand_fill", "contrast", "contrast_about",
+              "saturation", "gray_prob", "channel_swap_prob", "clip_pixels"):  # augmentation
+        a["data"].pop(k), b["data"].pop(k)
     assert a == b
