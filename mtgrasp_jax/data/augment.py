@@ -8,6 +8,11 @@ bounding box of their transformed corners (exact for flips and 90-degree turns),
 mapped through their four corners (``rect_to_corners`` -> point map -> ``corners_to_rect``), so
 theta is right in the one convention. Class ids, grasp owners and relations do not change.
 
+The authors' geometric augmentation (a crop keeping every box, a zoom-out filled with the pixel
+mean, a resize back to the input size) and their photometric values are options
+(:class:`AugmentOptions`, the ``data.*`` values of ``defaults.py``), off by default (the paper's
+text) and on in configs/vmrd_authors.py; docs/data.md has the table.
+
 Randomness comes only from the ``np.random.Generator`` passed in (grain's per-element RNG in the
 training pipeline), so every example is reproducible.
 """
