@@ -79,4 +79,7 @@ def test_vmrd_authors_config_differs_from_vmrd_only_in_the_quirks():
     for (section, key), value in theirs.items():
         assert a[section].pop(key) == value, key
         del b[section][key]
+    for k in ("crop", "expand_prob", "expand_max", "expand_fill", "contrast", "contrast_about",
+              "saturation", "gray_prob", "channel_swap_prob", "clip_pixels"):  # augmentation
+        a["data"].pop(k), b["data"].pop(k)
     assert a == b
