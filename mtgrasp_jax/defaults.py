@@ -125,6 +125,10 @@ def paper_config() -> ml_collections.ConfigDict:
     rel.region_dims = (64,)         # fc widths
     rel.online_after_steps = 2500   # from this step on, also train on pairs of own detections
     rel.score_threshold = 0.5
+    rel.online_source = "sampled_rois"   # the online pairs' detections: of the sampled RoIs;
+    rel.online_proposals = 300      # "proposals": of the first this many RPN proposals (theirs)
+    rel.online_match = "same_class_iou"  # detection -> GT: same class, IoU >= 0.5;
+                                    # "max_iou_any_class": any class, no threshold (theirs)
     m.dedup = dd = ml_collections.ConfigDict()  # learned duplicate suppression (perception/
     dd.enabled = False              # dedup.py; not in the paper): rescores cross-class duplicates
     dd.max_detections = 10          # K: pairs among the first K detections (by score)

@@ -1,6 +1,6 @@
 """Matching detections to ground-truth objects: one function per rule.
 
-Both rules pair a detection only with a GT object of its own class, and both take the IoU
+The first two rules pair a detection only with a GT object of its own class; all take the IoU
 matrix the caller computed (``boxes.pairwise_iou`` with the caller's box convention,
 ``evaluation.protocol.box_iou`` for a protocol), so they hold no box convention of their own.
 
@@ -8,6 +8,11 @@ matrix the caller computed (``boxes.pairwise_iou`` with the caller's box convent
   with the highest IoU (the first of ties) when that IoU is ``>= iou_threshold`` (and > 0);
   several detections may take the same GT. The online relation pairs' matching
   (``reasoning.relation.relation_targets_for_detections``).
+* :func:`max_iou_any_class_match`, **many-to-one, any class, no threshold** (the authors'
+  online relation pairs, ``model.relation.online_match = "max_iou_any_class"``): each valid
+  detection takes the valid GT of any class with the highest IoU (the first of ties), whatever
+  that IoU, 0 included (a detection overlapping nothing takes the first valid GT), as long as
+  the image has a valid GT.
 * :func:`greedy_one_to_one_match`, **greedy one-to-one**: the detections, in the order given
   (by score), each take the not-yet-taken valid same-class GT with the highest IoU when that
   IoU is ``> iou_threshold``; of GTs at the same IoU the first (``ties="first"``) or the last
@@ -56,6 +61,30 @@ def best_iou_match(iou, det_classes, gt_classes, det_valid=None, gt_valid=None,
     best = xp.max(iou, axis=-1)
     matched_gt = xp.argmax(iou, axis=-1).astype(xp.int32)
     matched = (best >= iou_threshold) & (best > 0)
+    if det_valid is not None:
+        matched = xp.asarray(det_valid, bool) & matched
+    return matched_gt, matched
+
+
+def max_iou_any_class_match(iou, det_valid=None, gt_valid=None, xp=np):
+    """Many-to-one matching to the max-IoU GT of any class, without a threshold (module
+    docstring).
+
+    Args: iou (..., D, M) float (>= 0); det_valid (..., D) and gt_valid (..., M) bool or None.
+    Returns:
+      matched_gt: (..., D) int32, the slot of the detection's highest-IoU valid GT, the first
+        of ties (0 when it has none; read it where ``matched``);
+      matched: (..., D) bool, the detection is valid and the image has a valid GT.
+    """
+    iou = xp.asarray(iou)
+    lead = iou.shape[:-1]
+    if iou.shape[-1] == 0:
+        return xp.zeros(lead, xp.int32), xp.zeros(lead, bool)
+    gv = (xp.ones(iou.shape[:-2] + iou.shape[-1:], bool) if gt_valid is None
+          else xp.asarray(gt_valid, bool))
+    iou = xp.where(gv[..., None, :], iou, -1.0)
+    matched_gt = xp.argmax(iou, axis=-1).astype(xp.int32)
+    matched = xp.broadcast_to(xp.any(gv, axis=-1)[..., None], lead)
     if det_valid is not None:
         matched = xp.asarray(det_valid, bool) & matched
     return matched_gt, matched

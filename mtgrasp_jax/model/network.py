@@ -151,7 +151,8 @@ class MultiTaskNet(nn.Module):
 
         batch: the fixed-shape batch of ``data/record.py``. key: a PRNG key for the samplers.
         online_relations (static): also build relation pairs from this step's own detections
-        (and train ``model.dedup``).
+        (``relation.online_source``: of the sampled RoIs, or of the first
+        ``relation.online_proposals`` proposals) (and train ``model.dedup``).
         """
         k_rpn, k_roi = jax.random.split(key)
         feats = self.extract(batch["image"])
@@ -160,9 +161,15 @@ class MultiTaskNet(nn.Module):
         grasp_loss = self.grasp.train(sample, batch)
         online = None
         if online_relations:
-            online = self.objects.sample_detections(sample, batch["image_size"],
-                                                    self.relation.max_objects,
-                                                    self.relation.score_threshold)
+            rel = self.relation
+            if rel.online_source == "proposals":
+                # the authors': a test-time-like detection on the first proposals
+                online = self.objects.proposal_detections(
+                    feats, props, prop_valid, batch["image_size"], rel.online_proposals,
+                    rel.max_objects, rel.score_threshold)
+            else:
+                online = self.objects.sample_detections(sample, batch["image_size"],
+                                                        rel.max_objects, rel.score_threshold)
         relation_loss = self.relation.train(feats, batch["image"], batch, online)
         # The duplicate head trains in the online phase; it runs at init to create its weights.
         dedup_loss = None

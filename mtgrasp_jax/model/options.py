@@ -26,9 +26,10 @@ RELATION_DIRECTIONS = ("averaged", "class_major")
 def check_model_config(model_cfg) -> None:
     """ValueError for a ``model`` config section the network cannot build: an unknown
     ``roi.head`` / ``relation.head`` / ``roi.pool_mode`` / ``backbone.stem_pool`` /
-    ``grasp.trunk_norm`` / ``relation.mlp_norm``, or ``relation.box_masks`` without the "mlp"
-    relation head (the masks join the union branch as two extra channels of its flattened
-    input)."""
+    ``grasp.trunk_norm`` / ``relation.mlp_norm`` / ``relation.online_source`` /
+    ``relation.online_match``, ``relation.online_proposals`` < 1, or ``relation.box_masks``
+    without the "mlp" relation head (the masks join the union branch as two extra channels of
+    its flattened input)."""
     for section in ("roi", "relation"):
         kind = model_cfg[section].head
         if kind not in ROI_HEADS:
@@ -54,6 +55,16 @@ def check_model_config(model_cfg) -> None:
     if model_cfg.relation.mlp_norm not in relation.MLP_NORMS:
         raise ValueError(f"model.relation.mlp_norm must be one of {relation.MLP_NORMS}, got "
                          f"{model_cfg.relation.mlp_norm!r}")
+    rel = model_cfg.relation
+    if rel.online_source not in relation.ONLINE_SOURCES:
+        raise ValueError(f"model.relation.online_source must be one of "
+                         f"{relation.ONLINE_SOURCES}, got {rel.online_source!r}")
+    if rel.online_match not in relation.ONLINE_MATCHES:
+        raise ValueError(f"model.relation.online_match must be one of "
+                         f"{relation.ONLINE_MATCHES}, got {rel.online_match!r}")
+    if int(rel.online_proposals) < 1:
+        raise ValueError(f"model.relation.online_proposals must be >= 1, got "
+                         f"{rel.online_proposals!r}")
     if model_cfg.backbone.stem_pool not in STEM_POOLS:
         raise ValueError(f"model.backbone.stem_pool must be one of {STEM_POOLS}, got "
                          f"{model_cfg.backbone.stem_pool!r}")

@@ -311,6 +311,16 @@ class ObjectBranch(nn.Module):
                                           score_threshold))
         return det._replace(boxes=jax.lax.stop_gradient(det.boxes))
 
+    def proposal_detections(self, features, props, prop_valid, image_size, num_proposals: int,
+                            max_output: int, score_threshold: float) -> Detections:
+        """:meth:`detect` on the first ``num_proposals`` proposals (B, P, 4) (by objectness;
+        all of them when P is smaller), as the authors' online relation pairs take them:
+        up to ``max_output`` detections above ``score_threshold``, boxes without gradient."""
+        n = min(int(num_proposals), props.shape[1])
+        det, _, _ = self.detect(features, props[:, :n], prop_valid[:, :n], image_size,
+                                max_output, score_threshold)
+        return det._replace(boxes=jax.lax.stop_gradient(det.boxes))
+
     def train(self, key, features, props, prop_valid, batch) -> ObjectSample:
         """Sample RoIs against the ground truth, run the head on them, and its loss."""
         targets = roi_targets(

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mtgrasp_jax.geometry import boxes as box_ops
-from mtgrasp_jax.geometry.matching import best_iou_match
+from mtgrasp_jax.geometry.matching import best_iou_match, max_iou_any_class_match
 from mtgrasp_jax.labels import MIRROR_INDEX, NONE, NUM_RELATIONS, combine_directions
 from mtgrasp_jax.layers.batch_norm import MaskedBatchNorm
 from mtgrasp_jax.layers.pooling import RoIPooler
@@ -48,6 +48,14 @@ def pairs_to_matrix(values, n: int, fill=0.0):
 
 
 MLP_NORMS = ("none", "batch_norm")   # model.relation.mlp_norm
+# model.relation.online_source: the online pairs' detections, from the training sample's RoIs
+# ("sampled_rois", ground-truth boxes included) or, as the authors' code, from the first
+# model.relation.online_proposals RPN proposals ("proposals"; model/network.py).
+ONLINE_SOURCES = ("sampled_rois", "proposals")
+# model.relation.online_match: how an online detection finds its GT object
+# (relation_targets_for_detections): "same_class_iou" (geometry.matching.best_iou_match, IoU
+# >= 0.5) or the authors' "max_iou_any_class" (geometry.matching.max_iou_any_class_match).
+ONLINE_MATCHES = ("same_class_iou", "max_iou_any_class")
 
 
 class RelationHead(nn.Module):
@@ -100,11 +108,16 @@ def relation_targets(gt_relations, gt_valid):
 
 
 def relation_targets_for_detections(det_boxes, det_classes, det_valid, gt_boxes, gt_classes,
-                                    gt_valid, gt_relations, iou_threshold=0.5):
+                                    gt_valid, gt_relations, iou_threshold=0.5,
+                                    match: str = "same_class_iou"):
     """Relation labels of ordered pairs of an image's own detections (online training pairs).
 
-    Each detection is matched to its max-IoU same-class GT when that IoU is ``>= iou_threshold``
-    (``geometry.matching.best_iou_match``, many-to-one). A pair (i, j) of detections is valid
+    ``match`` (``ONLINE_MATCHES``): ``"same_class_iou"``: each detection is matched to its
+    max-IoU same-class GT when that IoU is ``>= iou_threshold``
+    (``geometry.matching.best_iou_match``, many-to-one); ``"max_iou_any_class"`` (the authors'):
+    to its max-IoU valid GT of any class, the first of ties, without a threshold
+    (``geometry.matching.max_iou_any_class_match``; ``det_classes`` and ``iou_threshold``
+    unused). A pair (i, j) of detections is valid
     when both are matched and to two DIFFERENT GT objects; it then gets the label of that GT
     pair. All other pairs (unmatched detections, i == j, and two detections of the same GT
     object) are invalid: they are left out of the loss rather than labelled NONE, because the
@@ -118,8 +131,13 @@ def relation_targets_for_detections(det_boxes, det_classes, det_valid, gt_boxes,
     iou = box_ops.pairwise_iou(jnp.asarray(det_boxes, jnp.float32),
                                jnp.asarray(gt_boxes, jnp.float32),
                                jnp.asarray(det_valid, bool), jnp.asarray(gt_valid, bool), xp=jnp)
-    matched_gt, matched = best_iou_match(iou, det_classes, gt_classes, det_valid, gt_valid,
-                                         iou_threshold, xp=jnp)
+    if match == "max_iou_any_class":
+        matched_gt, matched = max_iou_any_class_match(iou, det_valid, gt_valid, xp=jnp)
+    elif match == "same_class_iou":
+        matched_gt, matched = best_iou_match(iou, det_classes, gt_classes, det_valid, gt_valid,
+                                             iou_threshold, xp=jnp)
+    else:
+        raise ValueError(f"match must be one of {ONLINE_MATCHES}, got {match!r}")
     gi = matched_gt[:, :, None]
     gj = matched_gt[:, None, :]
     pair_valid = matched[:, :, None] & matched[:, None, :] & (gi != gj)
@@ -217,6 +235,9 @@ class OP2L(nn.Module):
     max_objects: int            # D
     score_threshold: float      # a detection's score to take part
     directions: str             # "averaged" | "class_major"
+    online_source: str = "sampled_rois"     # ONLINE_SOURCES
+    online_proposals: int = 300             # with "proposals": the first this many
+    online_match: str = "same_class_iou"    # ONLINE_MATCHES
 
     @classmethod
     def from_config(cls, model_cfg) -> OP2L:
@@ -227,7 +248,10 @@ class OP2L(nn.Module):
                    cues=PairCues.from_config(model_cfg), hidden=tuple(rel.hidden),
                    mlp_norm=rel.mlp_norm, max_objects=int(rel.max_objects),
                    score_threshold=rel.score_threshold,
-                   directions=model_cfg.test.relation_directions)
+                   directions=model_cfg.test.relation_directions,
+                   online_source=rel.online_source,
+                   online_proposals=int(rel.online_proposals),
+                   online_match=rel.online_match)
 
     def setup(self):
         self.o1 = self.branch.build("rel", "_o1")
@@ -340,8 +364,8 @@ class OP2L(nn.Module):
 
     def train(self, features, images, batch, online: Detections | None) -> RelationLoss:
         """The loss on the ground-truth objects' pairs and, with ``online`` detections (this
-        step's own, D of them), on their pairs too (labels of
-        :func:`relation_targets_for_detections`)."""
+        step's own, D of them, ``online_source``), on their pairs too (labels of
+        :func:`relation_targets_for_detections` under ``online_match``)."""
         d = self.max_objects
         pi, pj = ordered_pairs(d)
         labels, _ = relation_targets(batch["relations"][:, :d, :d], batch["object_valid"][:, :d])
@@ -352,7 +376,7 @@ class OP2L(nn.Module):
         det_boxes = online.boxes
         on_labels, on_valid = relation_targets_for_detections(
             det_boxes, online.classes, online.valid, batch["boxes"], batch["classes"],
-            batch["object_valid"], batch["relations"])
+            batch["object_valid"], batch["relations"], match=self.online_match)
         if self.mlp_norm == "batch_norm":
             # One batch of both pair sets, as the authors' code has it: the relation MLP's
             # BatchNorm normalises with the valid pairs of both and moves its running

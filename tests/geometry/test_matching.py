@@ -1,4 +1,4 @@
-"""The two detection matchers (``geometry/matching.py``) against plain-loop NumPy transcriptions
+"""The three detection matchers (``geometry/matching.py``) against plain-loop NumPy transcriptions
 of their rules on random inputs (ties, padding, other classes, batches), in NumPy and in
 jitted JAX, and on hand-made cases."""
 
@@ -9,7 +9,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mtgrasp_jax.geometry.matching import best_iou_match, greedy_one_to_one_match
+from mtgrasp_jax.geometry.matching import (
+    best_iou_match,
+    greedy_one_to_one_match,
+    max_iou_any_class_match,
+)
 
 
 def _best_loop(iou, dc, gc, dv, gv, thr):
@@ -25,6 +29,21 @@ def _best_loop(iou, dc, gc, dv, gv, thr):
                 best, arg = v, j
         slot[i] = arg
         ok[i] = bool(dv[i]) and best >= thr and best > 0
+    return slot, ok
+
+
+def _any_class_loop(iou, dv, gv):
+    """Many-to-one, any class, no threshold: each valid detection, its highest-IoU valid GT
+    (first of ties, IoU 0 included), when the image has a valid GT."""
+    d, m = iou.shape
+    slot, ok = np.zeros(d, np.int64), np.zeros(d, bool)
+    for i in range(d):
+        best, arg = -1.0, -1
+        for j in range(m):
+            if gv[j] and iou[i, j] > best:
+                best, arg = iou[i, j], j
+        if dv[i] and arg >= 0:
+            slot[i], ok[i] = arg, True
     return slot, ok
 
 
@@ -74,6 +93,40 @@ def test_best_iou_match_equals_the_loop(thr):
     assert 0 < ok_n.sum() < dv.sum()
     # several detections take the same GT
     assert any(len(set(slot_n[n][ok_n[n]])) < ok_n[n].sum() for n in range(len(iou)))
+
+
+def test_max_iou_any_class_match_equals_the_loop():
+    rng = np.random.default_rng(2)
+    iou, dc, gc, dv, gv = _random_case(rng, 40, 6, 5)
+    iou = np.where(gv[:, None, :] & dv[:, :, None], iou, 0.0)   # as pairwise_iou pads them
+    iou[:, 0] = 0.0                       # a detection overlapping nothing
+    gv[0] = False                         # an image without ground truth
+    jitted = jax.jit(functools.partial(max_iou_any_class_match, xp=jnp))
+    slot_j, ok_j = map(np.asarray, jitted(jnp.asarray(iou, jnp.float32), dv, gv))
+    slot_n, ok_n = max_iou_any_class_match(iou, dv, gv)
+    assert slot_j.dtype == np.int32 and ok_j.dtype == bool and slot_n.shape == (40, 6)
+    for n in range(len(iou)):
+        slot, ok = _any_class_loop(iou[n], dv[n], gv[n])
+        for got_slot, got_ok in ((slot_j[n], ok_j[n]), (slot_n[n], ok_n[n])):
+            np.testing.assert_array_equal(got_ok, ok, err_msg=f"image {n}")
+            np.testing.assert_array_equal(got_slot[ok], slot[ok], err_msg=f"image {n}")
+    assert not ok_n[0].any() and np.array_equal(ok_n[1:], dv[1:] & gv[1:].any(-1)[:, None])
+    # the rule differs from the same-class one: other classes and IoUs below 0.5 match too
+    _, ok_same = best_iou_match(iou, dc, gc, dv, gv, 0.5)
+    assert ok_n.sum() > ok_same.sum()
+    mixed = (slot_n != best_iou_match(iou, dc, gc, dv, gv, 0.0)[0]) & ok_n
+    assert mixed.any()
+
+
+def test_max_iou_any_class_hand_made():
+    # detection 0: ties at 0.6 -> the first valid GT (slot 0 is padding); detection 1 overlaps
+    # nothing -> the first valid GT; detection 2 is padding
+    iou = np.array([[0.9, 0.6, 0.6], [0.0, 0.0, 0.0], [0.0, 0.3, 0.0]])
+    slot, ok = max_iou_any_class_match(iou, np.array([True, True, False]),
+                                       np.array([False, True, True]))
+    assert slot[:2].tolist() == [1, 1] and ok.tolist() == [True, True, False]
+    slot, ok = max_iou_any_class_match(np.zeros((2, 0)))
+    assert slot.shape == ok.shape == (2,) and not ok.any()
 
 
 @pytest.mark.parametrize("ties", ["first", "last"])
