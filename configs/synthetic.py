@@ -70,6 +70,8 @@ def get_config():
     m.relation.pixel_size = 24       # the overlap-comparison branch (reasoning/pair_cues.py)
     m.relation.region_stats = True   # the same comparison on the union RoI's C4 features
     m.relation.online_after_steps = 2400  # own-detection pairs, and model.dedup, from here on
+    m.relation.online_source = "sampled_rois"     # pairs of the sampled RoIs' detections,
+    m.relation.online_match = "same_class_iou"    # matched to a same-class GT at IoU >= 0.5
     # The learned suppression of cross-class duplicates ("bar" on an L-shape's arm): the
     # extra detections that the top-k positives bring are what it removes (docs/experiments.md).
     m.dedup.enabled = True

@@ -125,10 +125,11 @@ def paper_config() -> ml_collections.ConfigDict:
     rel.region_dims = (64,)         # fc widths
     rel.online_after_steps = 2500   # from this step on, also train on pairs of own detections
     rel.score_threshold = 0.5
-    rel.online_source = "sampled_rois"   # the online pairs' detections: of the sampled RoIs;
-    rel.online_proposals = 300      # "proposals": of the first this many RPN proposals (theirs)
-    rel.online_match = "same_class_iou"  # detection -> GT: same class, IoU >= 0.5;
-                                    # "max_iou_any_class": any class, no threshold (theirs)
+    rel.online_source = "proposals"  # the online pairs' detections: the authors' test-time
+    rel.online_proposals = 300      # detection on the first 300 RPN proposals; "sampled_rois":
+                                    # of the training sample's RoIs (GT boxes included)
+    rel.online_match = "max_iou_any_class"  # detection -> GT: the authors' max IoU, any class,
+                                    # no threshold; "same_class_iou": same class, IoU >= 0.5
     m.dedup = dd = ml_collections.ConfigDict()  # learned duplicate suppression (perception/
     dd.enabled = False              # dedup.py; not in the paper): rescores cross-class duplicates
     dd.max_detections = 10          # K: pairs among the first K detections (by score)
@@ -210,6 +211,8 @@ ADDED_FIELDS: dict[str, object] = {
     "model.roi.pool_mode": "align",
     "model.grasp.trunk_norm": "none",
     "model.relation.mlp_norm": "none",
+    "model.relation.online_source": "sampled_rois",
+    "model.relation.online_match": "same_class_iou",
 }
 
 
