@@ -1,12 +1,5 @@
 """The paper's setting: VMRD, ResNet-101, short side 600, batch 2, 12x12 anchors, lr 1e-3.
 
-Where only the authors' code decides, it trains as their code does:
-
-* online relation pairs: from the detections among the first 300 RPN proposals (their
-  test-time detection), each matched to its highest-IoU ground-truth object of any class
-  without a threshold (``model.relation.online_source`` / ``online_proposals`` /
-  ``online_match``).
-
 python train.py --config=configs/vmrd.py --config.data.root=/path/to/VMRD --workdir=runs/vmrd
 
 Where the paper says nothing and only the authors' code decides, it trains as their code does:
@@ -23,8 +16,4 @@ def get_config():
     c = paper_config()
     c.train.bias_lr_factor = 2.0
     c.train.decay_norm_scales = True
-    rel = c.model.relation
-    rel.online_source = "proposals"
-    rel.online_proposals = 300
-    rel.online_match = "max_iou_any_class"
     return c

@@ -4,11 +4,11 @@ fill; the authors do not cap the long side).
 Other anchor sizes by override: --config.model.grasp.anchor_size=24
 """
 
-from mtgrasp_jax.defaults import paper_config
+from configs import vmrd
 
 
 def get_config():
-    c = paper_config()
+    c = vmrd.get_config()
     c.data.short_side = 800
     c.data.max_size = 1334
     c.data.canvas = (800, 1067)
