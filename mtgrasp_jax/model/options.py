@@ -26,7 +26,8 @@ RELATION_DIRECTIONS = ("averaged", "class_major")
 def check_model_config(model_cfg) -> None:
     """ValueError for a ``model`` config section the network cannot build: an unknown
     ``roi.head`` / ``relation.head`` / ``roi.pool_mode`` / ``backbone.stem_pool`` /
-    ``grasp.trunk_norm`` / ``relation.mlp_norm``, or ``relation.box_masks`` without the "mlp"
+    ``grasp.trunk_norm`` / ``grasp.mining`` / ``grasp.reg_norm`` / ``relation.mlp_norm``, a
+    ``grasp.clamp_centres`` that is not a bool, or ``relation.box_masks`` without the "mlp"
     relation head (the masks join the union branch as two extra channels of its flattened
     input)."""
     for section in ("roi", "relation"):
@@ -51,6 +52,15 @@ def check_model_config(model_cfg) -> None:
     if model_cfg.grasp.trunk_norm not in grasp.TRUNK_NORMS:
         raise ValueError(f"model.grasp.trunk_norm must be one of {grasp.TRUNK_NORMS}, got "
                          f"{model_cfg.grasp.trunk_norm!r}")
+    if model_cfg.grasp.mining not in grasp.MININGS:
+        raise ValueError(f"model.grasp.mining must be one of {grasp.MININGS}, got "
+                         f"{model_cfg.grasp.mining!r}")
+    if model_cfg.grasp.reg_norm not in grasp.REG_NORMS:
+        raise ValueError(f"model.grasp.reg_norm must be one of {grasp.REG_NORMS}, got "
+                         f"{model_cfg.grasp.reg_norm!r}")
+    if not isinstance(model_cfg.grasp.clamp_centres, bool):
+        raise ValueError("model.grasp.clamp_centres must be True or False, got "
+                         f"{model_cfg.grasp.clamp_centres!r}")
     if model_cfg.relation.mlp_norm not in relation.MLP_NORMS:
         raise ValueError(f"model.relation.mlp_norm must be one of {relation.MLP_NORMS}, got "
                          f"{model_cfg.relation.mlp_norm!r}")

@@ -125,8 +125,20 @@ class GraspAnchors(NamedTuple):
                                         xp=jnp)
 
 
+def clamped_centres(rois, gt_grasps):
+    """Each GT grasp centre clamped onto each RoI, as the authors' targets do before matching.
+
+    rois (B, F, 4) x1y1x2y2, gt_grasps (B, G, 5) -> (B, F, G, 2): ``(clip(cx, x1, x2),
+    clip(cy, y1, y2))``; a centre inside the RoI is unchanged.
+    """
+    rois = jnp.asarray(rois, jnp.float32)
+    g = jnp.asarray(gt_grasps, jnp.float32)
+    lo, hi = rois[:, :, None, 0:2], rois[:, :, None, 2:4]  # (B, F, 1, 2)
+    return jnp.minimum(jnp.maximum(g[:, None, :, 0:2], lo), hi)
+
+
 def grasp_match(rois, matched_gt, roi_is_fg, gt_grasps, grasp_owner, grasp_valid,
-                anchors: GraspAnchors = GraspAnchors()):
+                anchors: GraspAnchors = GraspAnchors(), clamp_centres: bool = False):
     """Which GT grasps each oriented anchor of each RoI matches.
 
     An anchor of a foreground RoI matches a valid GT grasp owned by the RoI's matched object when
@@ -139,6 +151,10 @@ def grasp_match(rois, matched_gt, roi_is_fg, gt_grasps, grasp_owner, grasp_valid
       rois: (B, F, 4); matched_gt: (B, F) int32 object slot; roi_is_fg: (B, F) bool.
       gt_grasps: (B, G, 5); grasp_owner: (B, G) int32 object slot; grasp_valid: (B, G) bool.
       anchors: :class:`GraspAnchors` (grid, k, angles).
+      clamp_centres: the authors' rule (``model.grasp.clamp_centres``): a centre outside the
+        RoI is first clamped onto its border (:func:`clamped_centres`) and then matched, a
+        centre on the right / bottom border belonging to the last cell; False: it matches
+        nothing.
     Returns:
       (B, F, grid * grid * k, G) bool, anchors ordered (iy, ix, a) as ``ops.anchors``.
     """
@@ -157,9 +173,16 @@ def grasp_match(rois, matched_gt, roi_is_fg, gt_grasps, grasp_owner, grasp_valid
     pos_ok = (cw > 0) & (ch > 0)
     cw = jnp.where(pos_ok, cw, 1.0)
     ch = jnp.where(pos_ok, ch, 1.0)
-    ix = jnp.floor((g[:, None, :, 0] - x1) / cw)  # (B, F, G)
-    iy = jnp.floor((g[:, None, :, 1] - y1) / ch)
-    in_roi = pos_ok & (ix >= 0) & (ix < grid) & (iy >= 0) & (iy < grid)
+    if clamp_centres:
+        c = clamped_centres(rois, g)  # (B, F, G, 2)
+        # a centre clamped onto x2 / y2 lies in the last cell
+        ix = jnp.minimum(jnp.floor((c[..., 0] - x1) / cw), grid - 1)
+        iy = jnp.minimum(jnp.floor((c[..., 1] - y1) / ch), grid - 1)
+        in_roi = pos_ok & (ix >= 0) & (iy >= 0)
+    else:
+        ix = jnp.floor((g[:, None, :, 0] - x1) / cw)  # (B, F, G)
+        iy = jnp.floor((g[:, None, :, 1] - y1) / ch)
+        in_roi = pos_ok & (ix >= 0) & (ix < grid) & (iy >= 0) & (iy < grid)
     cell = (jnp.clip(iy, 0, grid - 1) * grid + jnp.clip(ix, 0, grid - 1)).astype(jnp.int32)
     cell_hit = (cell[:, :, None, :] == jnp.arange(grid * grid)[None, None, :, None])
     cell_hit = cell_hit & (in_roi & owner_ok)[:, :, None, :]  # (B, F, grid*grid, G)
@@ -172,7 +195,7 @@ def grasp_match(rois, matched_gt, roi_is_fg, gt_grasps, grasp_owner, grasp_valid
 
 
 def grasp_targets(rois, matched_gt, roi_is_fg, gt_grasps, grasp_owner, grasp_valid,
-                  anchors: GraspAnchors = GraspAnchors()):
+                  anchors: GraspAnchors = GraspAnchors(), clamp_centres: bool = False):
     """Oriented-anchor targets of the grasp head (paper Eq. 1).
 
     Matching as :func:`grasp_match`. An anchor with several matching GT grasps gets the MEAN of
@@ -186,6 +209,8 @@ def grasp_targets(rois, matched_gt, roi_is_fg, gt_grasps, grasp_owner, grasp_val
         padding RoIs get no positives).
       gt_grasps: (B, G, 5); grasp_owner: (B, G) int32; grasp_valid: (B, G) bool.
       anchors: :class:`GraspAnchors`, the anchors and Eq. 1's std.
+      clamp_centres: as :func:`grasp_match`; the targets then encode the clamped centres
+        (each RoI's own, :func:`clamped_centres`), as the authors' do.
     Returns dict, K = grid * grid * k:
       positive: (B, F, K) bool; deltas: (B, F, K, 5) mean target deltas, zero where not positive;
       anchors: (B, F, K, 5); num_matches: (B, F, K) int32.
@@ -195,7 +220,8 @@ def grasp_targets(rois, matched_gt, roi_is_fg, gt_grasps, grasp_owner, grasp_val
     rois = jnp.asarray(rois, jnp.float32)
     g = jnp.asarray(gt_grasps, jnp.float32)
     anchors = spec.of(rois)
-    match = grasp_match(rois, matched_gt, roi_is_fg, g, grasp_owner, grasp_valid, spec)
+    match = grasp_match(rois, matched_gt, roi_is_fg, g, grasp_owner, grasp_valid, spec,
+                        clamp_centres)
     wgt = match.astype(jnp.float32)  # (B, F, K, G)
     n = jnp.sum(wgt, axis=-1)
     positive = n > 0
@@ -204,8 +230,13 @@ def grasp_targets(rois, matched_gt, roi_is_fg, gt_grasps, grasp_owner, grasp_val
     def mean_of(v):  # v: (B, G) -> (B, F, K)
         return jnp.einsum("bfkg,bg->bfk", wgt, v) / denom
 
-    cx = mean_of(g[..., 0])
-    cy = mean_of(g[..., 1])
+    if clamp_centres:
+        c = clamped_centres(rois, g)  # (B, F, G, 2)
+        cx = jnp.einsum("bfkg,bfg->bfk", wgt, c[..., 0]) / denom
+        cy = jnp.einsum("bfkg,bfg->bfk", wgt, c[..., 1]) / denom
+    else:
+        cx = mean_of(g[..., 0])
+        cy = mean_of(g[..., 1])
     log_w = mean_of(jnp.log(jnp.maximum(g[..., 2], 1e-6)))
     log_h = mean_of(jnp.log(jnp.maximum(g[..., 3], 1e-6)))
     ang = jnp.asarray(angles, jnp.float32)
@@ -243,8 +274,32 @@ def hard_negative_mask(neg_loss, candidate, num_keep):
     return keep & candidate
 
 
+def hard_negative_mask_rows(neg_loss, candidate, num_keep):
+    """:func:`hard_negative_mask` along the last axis, row by row: row ``r`` keeps its
+    ``num_keep[r]`` highest-loss candidates.
+
+    Args:
+      neg_loss: (..., K) loss of every element (ranked after ``stop_gradient``).
+      candidate: (..., K) bool, the elements that may be chosen.
+      num_keep: (...) int, per row (may be traced); at most the row's candidates are kept.
+    Returns:
+      (..., K) bool mask of the chosen elements. Ties are broken by position in the row.
+    """
+    flat = jnp.where(candidate, jax.lax.stop_gradient(neg_loss), -jnp.inf)
+    order = jnp.argsort(-flat, axis=-1, stable=True)
+    rank = jnp.argsort(order, axis=-1)  # the inverse permutation: each element's rank
+    return (rank < jnp.asarray(num_keep)[..., None]) & candidate
+
+
+MININGS = ("batch", "per_roi")      # model.grasp.mining
+REG_NORMS = ("batch", "per_roi")    # model.grasp.reg_norm
+# The authors' weight of a positive anchor in the regression loss (their
+# ``TRAIN.FCGN.BBOX_POSITIVE_WEIGHTS`` = 2 of the VMRD yml), with ``reg_norm = "per_roi"``.
+AUTHORS_POSITIVE_WEIGHT = 2.0
+
+
 def grasp_loss(cls_logits, deltas, positive, target_deltas, roi_valid_fg, neg_ratio=3,
-               beta=1.0):
+               beta=1.0, mining="batch", reg_norm="batch"):
     """Grasp head loss with online hard negative mining (paper Eq. 4-5).
 
     Args:
@@ -253,13 +308,21 @@ def grasp_loss(cls_logits, deltas, positive, target_deltas, roi_valid_fg, neg_ra
         (grasp_targets); positive: (B, F, K) bool.
       roi_valid_fg: (B, F) bool, the RoI slot holds a foreground RoI (only those anchors count).
       neg_ratio: negatives per positive (3).
+      mining (``model.grasp.mining``): "batch": the ``min(neg_ratio * P, #candidates)``
+        hardest negatives of the whole batch, P its positives; "per_roi" (the authors'): each
+        RoI's ``min(neg_ratio * P_r, K - 1, #candidates)`` hardest, P_r its positives.
+      reg_norm (``model.grasp.reg_norm``): "batch": the regression sum over the batch's
+        positives divided by P; "per_roi" (the authors'): each RoI's sum times
+        ``AUTHORS_POSITIVE_WEIGHT`` (2) over ``(P_r + min(neg_ratio * P_r, K - 1)) | 1``
+        (``4 P_r + 1`` for P_r <= K / 4 at neg_ratio 3), averaged over the foreground RoIs,
+        those without a positive counting as 0.
     Returns:
-      cls_loss: cross-entropy over the P positives (label graspable) and the
-        ``min(neg_ratio * P, #candidates)`` hardest negatives (label not graspable), divided by
-        their number; P counts positives over the whole batch; negatives are the non-positive
+      cls_loss: cross-entropy over the P positives (label graspable) and the mined negatives
+        (label not graspable), divided by their number; negatives are the non-positive
         anchors of foreground RoIs, ranked by their own (not-graspable) cross-entropy, i.e. the
         ones most confidently called graspable;
-      reg_loss: smooth-L1 summed over the 5 coordinates of the positives, divided by P.
+      reg_loss: smooth-L1 summed over the 5 coordinates of the positives, normalised as
+        ``reg_norm``.
       Both are 0 when P = 0.
     """
     roi_ok = jnp.asarray(roi_valid_fg, bool)[:, :, None]
@@ -268,12 +331,26 @@ def grasp_loss(cls_logits, deltas, positive, target_deltas, roi_valid_fg, neg_ra
     n_pos = jnp.sum(pos.astype(jnp.int32))
     ce_pos = softmax_cross_entropy(cls_logits, jnp.full(pos.shape, GRASPABLE, jnp.int32))
     ce_neg = softmax_cross_entropy(cls_logits, jnp.full(pos.shape, NOT_GRASPABLE, jnp.int32))
-    hard = hard_negative_mask(ce_neg, cand, neg_ratio * n_pos)
+    num_anchors = pos.shape[-1]
+    pos_r = jnp.sum(pos.astype(jnp.int32), axis=-1)  # (B, F)
+    neg_r = jnp.minimum(neg_ratio * pos_r, num_anchors - 1)  # the authors' per-RoI count
+    if mining == "per_roi":
+        hard = hard_negative_mask_rows(ce_neg, cand, neg_r)
+    else:
+        hard = hard_negative_mask(ce_neg, cand, neg_ratio * n_pos)
     n_neg = jnp.sum(hard.astype(jnp.int32))
     cls_sum = jnp.sum(jnp.where(pos, ce_pos, 0.0)) + jnp.sum(jnp.where(hard, ce_neg, 0.0))
     cls_loss = safe_div(cls_sum, n_pos + n_neg)
     reg = jnp.sum(smooth_l1(deltas.astype(jnp.float32) - target_deltas, beta), axis=-1)
-    reg_loss = safe_div(jnp.sum(jnp.where(pos, reg, 0.0)), n_pos)
+    if reg_norm == "per_roi":
+        reg_r = jnp.sum(jnp.where(pos, reg, 0.0), axis=-1)  # (B, F)
+        denom_r = jnp.bitwise_or(pos_r + neg_r, 1).astype(jnp.float32)
+        per_roi = AUTHORS_POSITIVE_WEIGHT * reg_r / denom_r
+        fg = roi_ok[..., 0]
+        reg_loss = safe_div(jnp.sum(jnp.where(fg, per_roi, 0.0)),
+                            jnp.sum(fg.astype(jnp.int32)))
+    else:
+        reg_loss = safe_div(jnp.sum(jnp.where(pos, reg, 0.0)), n_pos)
     return cls_loss, reg_loss
 
 
@@ -339,6 +416,10 @@ class GraspBranch(nn.Module):
     top_n: int
     decode: str
     num_foreground: int         # the RoI sample's leading foreground slots F
+    # The authors' target and loss rules (grasp_match, grasp_loss); off: the project's.
+    clamp_centres: bool = False
+    mining: str = "batch"
+    reg_norm: str = "batch"
 
     @classmethod
     def from_config(cls, model_cfg, num_foreground: int) -> GraspBranch:
@@ -346,7 +427,8 @@ class GraspBranch(nn.Module):
         return cls(k=g.k, width=g.head_width, trunk_norm=g.trunk_norm,
                    dtype=jnp.dtype(model_cfg.dtype), grid=model_cfg.roi.pool_size,
                    anchor_size=g.anchor_size, std=g.std, neg_ratio=g.neg_ratio, top_n=g.top_n,
-                   decode=g.decode, num_foreground=num_foreground)
+                   decode=g.decode, num_foreground=num_foreground,
+                   clamp_centres=bool(g.clamp_centres), mining=g.mining, reg_norm=g.reg_norm)
 
     def setup(self):
         self.grasp_head = GraspHead(k=self.k, width=self.width, trunk_norm=self.trunk_norm,
@@ -376,8 +458,9 @@ class GraspBranch(nn.Module):
         rois = t["rois"][:, :nf]
         target = grasp_targets(
             rois, t["matched_gt"][:, :nf], t["is_fg"][:, :nf], batch["grasps"],
-            batch["grasp_owner"], batch["grasp_valid"], self.anchors())
+            batch["grasp_owner"], batch["grasp_valid"], self.anchors(), self.clamp_centres)
         deltas, logits = self(sample.pooled[:, :nf])
         fg = t["is_fg"][:, :nf] & t["roi_valid"][:, :nf]
         return GraspLoss(*grasp_loss(logits, deltas, target["positive"], target["deltas"], fg,
-                                     neg_ratio=self.neg_ratio))
+                                     neg_ratio=self.neg_ratio, mining=self.mining,
+                                     reg_norm=self.reg_norm))
