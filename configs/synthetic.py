@@ -60,6 +60,9 @@ def get_config():
     m.grasp.head_width = 64
     m.grasp.trunk_norm = "none"        # biased convs, no BatchNorm (trained from scratch)
     m.grasp.anchor_size = 12.0
+    m.grasp.clamp_centres = False      # grasp targets and loss: the project's rules, not the
+    m.grasp.mining = "batch"           # authors' (perception/grasp.py)
+    m.grasp.reg_norm = "batch"
     m.relation.max_objects = 5
     m.relation.hidden = (256, 256)
     m.relation.mlp_norm = "none"       # fc -> ReLU, He-initialised

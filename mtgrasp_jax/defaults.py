@@ -105,10 +105,10 @@ def paper_config() -> ml_collections.ConfigDict:
     g.decode = "trained"            # "authors": their test-time decoding (configs/vmrd_authors.py)
     g.trunk_norm = "eval_bn"        # the authors' trunk: bias-free convs + BatchNorm in eval mode
                                     # (trainable affine); "none": biased convs, no norm
-    # The authors' grasp targets and loss (perception/grasp.py; on in configs/vmrd.py):
-    g.clamp_centres = False         # a GT centre outside its RoI clamped onto it, then matched
-    g.mining = "batch"              # "per_roi": 3 x each RoI's positives as hard negatives
-    g.reg_norm = "batch"            # "per_roi": 2 sum_r / (4 P_r + 1), mean over fg RoIs
+    # The authors' grasp targets and loss (perception/grasp.py; configs/synthetic.py: off):
+    g.clamp_centres = True          # a GT centre outside its RoI clamped onto it, then matched
+    g.mining = "per_roi"            # 3 x each RoI's positives as hard negatives ("batch": 3 P)
+    g.reg_norm = "per_roi"          # 2 sum_r / (4 P_r + 1), mean over fg RoIs ("batch": sum / P)
     m.relation = rel = ml_collections.ConfigDict()
     rel.max_objects = 10            # relation slots (pairs: D(D-1)); VMRD has <= 5 objects
     rel.hidden = (2048, 2048)
@@ -210,6 +210,9 @@ ADDED_FIELDS: dict[str, object] = {
     "model.roi.pool_mode": "align",
     "model.grasp.trunk_norm": "none",
     "model.relation.mlp_norm": "none",
+    "model.grasp.clamp_centres": False,
+    "model.grasp.mining": "batch",
+    "model.grasp.reg_norm": "batch",
 }
 
 

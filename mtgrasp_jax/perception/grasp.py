@@ -299,7 +299,7 @@ AUTHORS_POSITIVE_WEIGHT = 2.0
 
 
 def grasp_loss(cls_logits, deltas, positive, target_deltas, roi_valid_fg, neg_ratio=3,
-               beta=1.0, mining="batch", reg_norm="batch"):
+               mining="batch", reg_norm="batch"):
     """Grasp head loss with online hard negative mining (paper Eq. 4-5).
 
     Args:
@@ -321,8 +321,8 @@ def grasp_loss(cls_logits, deltas, positive, target_deltas, roi_valid_fg, neg_ra
         (label not graspable), divided by their number; negatives are the non-positive
         anchors of foreground RoIs, ranked by their own (not-graspable) cross-entropy, i.e. the
         ones most confidently called graspable;
-      reg_loss: smooth-L1 summed over the 5 coordinates of the positives, normalised as
-        ``reg_norm``.
+      reg_loss: smooth-L1 (beta 1, the authors' sigma 1) summed over the 5 coordinates of the
+        positives, normalised as ``reg_norm``.
       Both are 0 when P = 0.
     """
     roi_ok = jnp.asarray(roi_valid_fg, bool)[:, :, None]
@@ -341,7 +341,7 @@ def grasp_loss(cls_logits, deltas, positive, target_deltas, roi_valid_fg, neg_ra
     n_neg = jnp.sum(hard.astype(jnp.int32))
     cls_sum = jnp.sum(jnp.where(pos, ce_pos, 0.0)) + jnp.sum(jnp.where(hard, ce_neg, 0.0))
     cls_loss = safe_div(cls_sum, n_pos + n_neg)
-    reg = jnp.sum(smooth_l1(deltas.astype(jnp.float32) - target_deltas, beta), axis=-1)
+    reg = jnp.sum(smooth_l1(deltas.astype(jnp.float32) - target_deltas, 1.0), axis=-1)
     if reg_norm == "per_roi":
         reg_r = jnp.sum(jnp.where(pos, reg, 0.0), axis=-1)  # (B, F)
         denom_r = jnp.bitwise_or(pos_r + neg_r, 1).astype(jnp.float32)

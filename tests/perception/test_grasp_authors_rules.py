@@ -104,7 +104,7 @@ def test_clamped_targets_vs_numpy(seed):
     anchors = anchor_ops.grasp_anchors(rois, SPEC.grid, SPEC.k, SPEC.size)  # (B, F, K, 5)
     b, f = rois.shape[:2]
     ref = np.zeros((b, f, K, 5), np.float32)
-    for bi, fi, ki in zip(*np.nonzero(ref_match.any(-1))):
+    for bi, fi, ki in np.argwhere(ref_match.any(-1)):
         gi = np.flatnonzero(ref_match[bi, fi, ki])
         gc = g[bi, gi].copy()
         gc[:, :2] = cent[bi, fi, gi]
