@@ -121,6 +121,10 @@ def paper_config() -> ml_collections.ConfigDict:
     g.decode = "trained"            # "authors": their test-time decoding (configs/vmrd_authors.py)
     g.trunk_norm = "eval_bn"        # the authors' trunk: bias-free convs + BatchNorm in eval mode
                                     # (trainable affine); "none": biased convs, no norm
+    # The authors' grasp targets and loss (perception/grasp.py; configs/synthetic.py: off):
+    g.clamp_centres = True          # a GT centre outside its RoI clamped onto it, then matched
+    g.mining = "per_roi"            # 3 x each RoI's positives as hard negatives ("batch": 3 P)
+    g.reg_norm = "per_roi"          # 2 sum_r / (4 P_r + 1), mean over fg RoIs ("batch": sum / P)
     m.relation = rel = ml_collections.ConfigDict()
     rel.max_objects = 10            # relation slots (pairs: D(D-1)); VMRD has <= 5 objects
     rel.hidden = (2048, 2048)
@@ -233,6 +237,9 @@ ADDED_FIELDS: dict[str, object] = {
     "model.relation.mlp_norm": "none",
     "model.relation.online_source": "sampled_rois",
     "model.relation.online_match": "same_class_iou",
+    "model.grasp.clamp_centres": False,
+    "model.grasp.mining": "batch",
+    "model.grasp.reg_norm": "batch",
 }
 
 
