@@ -171,12 +171,7 @@ def config_problem(config) -> str | None:
         lambda: _choice(config, "train.lr_schedule", LR_SCHEDULES),
         lambda: _int(config, "train.lr_step", 1),
         lambda: _number(config, "train.lr_gamma", 0.0, lo_open=True, hi=1.0),
-        lambda: _boundaries_problem(config),
-        lambda: _number(config, "train.bias_lr_factor", 0.0, lo_open=True),
-        lambda: (None if config.train.decay_norm_scales in (True, False) else
-                 f"{_where('train.decay_norm_scales', config.train.decay_norm_scales)}: must "
-                 "be True or False"),
-        lambda: _choice(config, "data.relation_labels", RELATION_LABELS),
+        lambda: _authors_rules_problem(config),
         lambda: _int(config, "train.warmup_steps", 0),
         lambda: (None if config.train.lr_schedule != "cosine"
                  or config.train.warmup_steps < config.train.num_steps else
@@ -211,6 +206,17 @@ def config_problem(config) -> str | None:
         if (problem := check()) is not None:
             return problem
     return None
+
+
+def _authors_rules_problem(config) -> str | None:
+    """The multistep boundaries, the bias lr factor, the norm-scale decay and the relation
+    labels (the options of the authors' training)."""
+    return (_boundaries_problem(config)
+            or _number(config, "train.bias_lr_factor", 0.0, lo_open=True)
+            or (None if config.train.decay_norm_scales in (True, False) else
+                f"{_where('train.decay_norm_scales', config.train.decay_norm_scales)}: must "
+                "be True or False")
+            or _choice(config, "data.relation_labels", RELATION_LABELS))
 
 
 def _boundaries_problem(config) -> str | None:

@@ -48,8 +48,9 @@ AUTHORS_VALUES = {
 
 def load_config_file(path: str | os.PathLike | None):
     """The config of ``path``: a ``.py`` file with ``get_config()`` (as ``configs/*.py``) or a
-    saved ``config.json`` (or a workdir holding one); ``None``: ``configs/vmrd.py``'s
-    (``defaults.paper_config()``)."""
+    saved ``config.json`` (or a workdir holding one); ``None``: ``defaults.paper_config()``
+    (``configs/vmrd.py``'s network; without its training rules of the authors' code, e.g.
+    ``train.bias_lr_factor``)."""
     from mtgrasp_jax.defaults import load_saved_config, paper_config
 
     if path is None:

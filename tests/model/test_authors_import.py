@@ -602,6 +602,9 @@ def test_default_config_is_configs_vmrd():
 
     assert AW.load_config_file(None).to_dict() == paper_config().to_dict()
     from_file = AW.load_config_file(os.path.join(REPO, "configs", "vmrd.py"))
+    training = {"bias_lr_factor": 2.0, "decay_norm_scales": True}   # their optimizer groups
+    assert {k: from_file.train[k] for k in training} == training
+    from_file.train.update({k: paper_config().train[k] for k in training})
     assert from_file.to_dict() == paper_config().to_dict()
     assert AW.check_config(from_file) == []   # configs/vmrd.py has the authors' values
 
