@@ -87,21 +87,27 @@ def rot90(image, boxes, grasps, k):
 # Photometric distortion.
 
 
-def photometric(image, rng, brightness=32.0, contrast=(0.6, 1.4), saturation=(0.6, 1.4),
-                hue=18.0, p_gray=0.1, p_channel_swap=0.1, contrast_about="mean", clip=True):
+def photometric(image, rng, options: AugmentOptions | None = None, brightness=32.0,
+                hue=18.0):
     """Random brightness, contrast, saturation, hue and colour-space changes (SSD-style).
 
     Each of brightness (additive, +-``brightness``), contrast (multiplicative, factor
-    U(``contrast``)), saturation (HSV S times U(``saturation``)) and hue (HSV, hue shift
-    +-``hue`` degrees) is applied with probability 0.5, in a random order (contrast before or
-    after the HSV part); then with ``p_gray`` the image is converted to grayscale (3 equal
-    channels) and with ``p_channel_swap`` its channels are permuted (one of the 6 orders, the
-    identity included). ``contrast_about``: ``"mean"`` scales around the image mean,
-    ``"zero"`` multiplies the pixel values (the authors' ``RandomContrast``). ``clip``: values
-    are clipped to [0, 255] before the HSV and gray conversions, S to [0, 1], and the result
-    to [0, 255]; with ``clip=False`` nothing is clipped anywhere (the authors' code), so the
-    result may leave [0, 255]. Input (H, W, 3) RGB uint8/float; returns float32.
+    U(``options.contrast``)), saturation (HSV S times U(``options.saturation``)) and hue (HSV,
+    hue shift +-``hue`` degrees) is applied with probability 0.5, in a random order (contrast
+    before or after the HSV part); then with ``options.gray_prob`` the image is converted to
+    grayscale (3 equal channels) and with ``options.channel_swap_prob`` its channels are
+    permuted (one of the 6 orders, the identity included). ``options.contrast_about``:
+    ``"mean"`` scales around the image mean, ``"zero"`` multiplies the pixel values (the
+    authors' ``RandomContrast``). ``options.clip_pixels``: values are clipped to [0, 255]
+    before the HSV and gray conversions, S to [0, 1], and the result to [0, 255]; off, nothing
+    is clipped anywhere (the authors' code), so the result may leave [0, 255].
+    ``options`` (:class:`AugmentOptions`) defaults to ``AugmentOptions()``.
+    Input (H, W, 3) RGB uint8/float; returns float32.
     """
+    o = options if options is not None else AugmentOptions()
+    contrast, saturation = tuple(o.contrast), tuple(o.saturation)
+    p_gray, p_channel_swap = o.gray_prob, o.channel_swap_prob
+    contrast_about, clip = o.contrast_about, bool(o.clip_pixels)
     img = np.asarray(image, np.float32).copy()
     if rng.uniform() < 0.5:
         img += rng.uniform(-brightness, brightness)
@@ -282,10 +288,7 @@ def random_augment(image, boxes, grasps, rng, flip=True, rotate=True, photo=True
     if o.crop == "keep_boxes":
         image, boxes, grasps = crop_keep_boxes(image, boxes, grasps, rng)
     if o.photo:
-        image = photometric(image, rng, contrast=tuple(o.contrast),
-                            saturation=tuple(o.saturation), p_gray=o.gray_prob,
-                            p_channel_swap=o.channel_swap_prob,
-                            contrast_about=o.contrast_about, clip=bool(o.clip_pixels))
+        image = photometric(image, rng, o)
     if o.expand_prob > 0:
         image, boxes, grasps = expand(image, boxes, grasps, rng, o.expand_prob, o.expand_max,
                                       o.expand_fill)

@@ -256,11 +256,12 @@ def test_their_truncated_crop_can_cut_a_box():
 # Photometric values.
 
 
-def _photo(image, seed, **kw):
-    base = dict(brightness=0.0, contrast=(1.0, 1.0), saturation=(1.0, 1.0), hue=0.0,
-                p_gray=0.0, p_channel_swap=0.0, contrast_about="zero", clip=False)
+def _photo(image, seed, brightness=0.0, hue=0.0, p_channel_swap=0.0, clip=False, **kw):
+    base = dict(contrast=(1.0, 1.0), saturation=(1.0, 1.0), gray_prob=0.0,
+                channel_swap_prob=p_channel_swap, contrast_about="zero", clip_pixels=clip)
     base.update(kw)
-    return A.photometric(image, np.random.default_rng(seed), **base)
+    return A.photometric(image, np.random.default_rng(seed), A.AugmentOptions(**base),
+                         brightness=brightness, hue=hue)
 
 
 def test_contrast_range_multiplies_and_is_not_clipped():
