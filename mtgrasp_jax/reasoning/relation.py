@@ -56,6 +56,7 @@ ONLINE_SOURCES = ("sampled_rois", "proposals")
 # (relation_targets_for_detections): "same_class_iou" (geometry.matching.best_iou_match, IoU
 # >= 0.5) or the authors' "max_iou_any_class" (geometry.matching.max_iou_any_class_match).
 ONLINE_MATCHES = ("same_class_iou", "max_iou_any_class")
+SAME_CLASS_IOU = 0.5   # "same_class_iou"'s lowest matching IoU
 
 
 class RelationHead(nn.Module):
@@ -108,21 +109,19 @@ def relation_targets(gt_relations, gt_valid):
 
 
 def relation_targets_for_detections(det_boxes, det_classes, det_valid, gt_boxes, gt_classes,
-                                    gt_valid, gt_relations, iou_threshold=0.5,
-                                    match: str = "same_class_iou"):
+                                    gt_valid, gt_relations, match: str = "same_class_iou"):
     """Relation labels of ordered pairs of an image's own detections (online training pairs).
 
     ``match`` (``ONLINE_MATCHES``): ``"same_class_iou"``: each detection is matched to its
-    max-IoU same-class GT when that IoU is ``>= iou_threshold``
+    max-IoU same-class GT when that IoU is ``>= SAME_CLASS_IOU`` (0.5)
     (``geometry.matching.best_iou_match``, many-to-one); ``"max_iou_any_class"`` (the authors'):
     to its max-IoU valid GT of any class, the first of ties, without a threshold
-    (``geometry.matching.max_iou_any_class_match``; ``det_classes`` and ``iou_threshold``
-    unused). A pair (i, j) of detections is valid
-    when both are matched and to two DIFFERENT GT objects; it then gets the label of that GT
-    pair. All other pairs (unmatched detections, i == j, and two detections of the same GT
-    object) are invalid: they are left out of the loss rather than labelled NONE, because the
-    relation of an object with a duplicate of itself is undefined and a NONE label would teach
-    the head that overlapping copies have no relation.
+    (``geometry.matching.max_iou_any_class_match``; ``det_classes`` unused). A pair (i, j) of
+    detections is valid when both are matched and to two DIFFERENT GT objects; it then gets the
+    label of that GT pair. All other pairs (unmatched detections, i == j, and two detections of
+    the same GT object) are invalid: they are left out of the loss rather than labelled NONE,
+    because the relation of an object with a duplicate of itself is undefined and a NONE label
+    would teach the head that overlapping copies have no relation.
 
     Args: det_boxes: (B, D, 4); det_classes: (B, D) int32; det_valid: (B, D) bool; gt_boxes:
       (B, M, 4); gt_classes: (B, M); gt_valid: (B, M); gt_relations: (B, M, M) int32.
@@ -135,7 +134,7 @@ def relation_targets_for_detections(det_boxes, det_classes, det_valid, gt_boxes,
         matched_gt, matched = max_iou_any_class_match(iou, det_valid, gt_valid, xp=jnp)
     elif match == "same_class_iou":
         matched_gt, matched = best_iou_match(iou, det_classes, gt_classes, det_valid, gt_valid,
-                                             iou_threshold, xp=jnp)
+                                             SAME_CLASS_IOU, xp=jnp)
     else:
         raise ValueError(f"match must be one of {ONLINE_MATCHES}, got {match!r}")
     gi = matched_gt[:, :, None]
