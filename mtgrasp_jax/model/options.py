@@ -23,6 +23,18 @@ RELATION_POOL_MODES = ("roi", "pool")   # the object pooling (roi.pool_mode); ca
 RELATION_DIRECTIONS = ("averaged", "class_major")
 
 
+def _choices() -> dict[str, tuple]:
+    """The fields that take one of a few names (dotted under ``model``), with those names."""
+    return {"roi.head": ROI_HEADS, "relation.head": ROI_HEADS, "roi.pool_mode": POOL_MODES,
+            "box_convention": BOX_CONVENTIONS, "relation.pool_mode": RELATION_POOL_MODES,
+            "test.relation_directions": RELATION_DIRECTIONS, "grasp.decode": grasp.DECODES,
+            "grasp.trunk_norm": grasp.TRUNK_NORMS, "grasp.mining": grasp.MININGS,
+            "grasp.reg_norm": grasp.REG_NORMS, "relation.mlp_norm": relation.MLP_NORMS,
+            "relation.online_source": relation.ONLINE_SOURCES,
+            "relation.online_match": relation.ONLINE_MATCHES,
+            "backbone.stem_pool": STEM_POOLS}
+
+
 def check_model_config(model_cfg) -> None:
     """ValueError for a ``model`` config section the network cannot build: an unknown
     ``roi.head`` / ``relation.head`` / ``roi.pool_mode`` / ``backbone.stem_pool`` /
@@ -31,53 +43,19 @@ def check_model_config(model_cfg) -> None:
     a bool, ``relation.online_proposals`` < 1, or ``relation.box_masks`` without the "mlp"
     relation head (the masks join the union branch as two extra channels of its flattened
     input)."""
-    for section in ("roi", "relation"):
-        kind = model_cfg[section].head
-        if kind not in ROI_HEADS:
-            raise ValueError(f"model.{section}.head must be one of {ROI_HEADS}, got {kind!r}")
-    if model_cfg.roi.pool_mode not in POOL_MODES:
-        raise ValueError(f"model.roi.pool_mode must be one of {POOL_MODES}, got "
-                         f"{model_cfg.roi.pool_mode!r}")
-    if model_cfg.box_convention not in BOX_CONVENTIONS:
-        raise ValueError(f"model.box_convention must be one of {BOX_CONVENTIONS}, got "
-                         f"{model_cfg.box_convention!r}")
-    if model_cfg.relation.pool_mode not in RELATION_POOL_MODES:
-        raise ValueError(f"model.relation.pool_mode must be one of {RELATION_POOL_MODES}, got "
-                         f"{model_cfg.relation.pool_mode!r}")
-    if model_cfg.test.relation_directions not in RELATION_DIRECTIONS:
-        raise ValueError(f"model.test.relation_directions must be one of {RELATION_DIRECTIONS}, "
-                         f"got {model_cfg.test.relation_directions!r}")
-    if model_cfg.grasp.decode not in grasp.DECODES:
-        raise ValueError(f"model.grasp.decode must be one of {grasp.DECODES}, got "
-                         f"{model_cfg.grasp.decode!r}")
-    if model_cfg.grasp.trunk_norm not in grasp.TRUNK_NORMS:
-        raise ValueError(f"model.grasp.trunk_norm must be one of {grasp.TRUNK_NORMS}, got "
-                         f"{model_cfg.grasp.trunk_norm!r}")
-    if model_cfg.grasp.mining not in grasp.MININGS:
-        raise ValueError(f"model.grasp.mining must be one of {grasp.MININGS}, got "
-                         f"{model_cfg.grasp.mining!r}")
-    if model_cfg.grasp.reg_norm not in grasp.REG_NORMS:
-        raise ValueError(f"model.grasp.reg_norm must be one of {grasp.REG_NORMS}, got "
-                         f"{model_cfg.grasp.reg_norm!r}")
+    for name, choices in _choices().items():
+        value = model_cfg
+        for key in name.split("."):
+            value = value[key]
+        if value not in choices:
+            raise ValueError(f"model.{name} must be one of {choices}, got {value!r}")
     if not isinstance(model_cfg.grasp.clamp_centres, bool):
         raise ValueError("model.grasp.clamp_centres must be True or False, got "
                          f"{model_cfg.grasp.clamp_centres!r}")
-    if model_cfg.relation.mlp_norm not in relation.MLP_NORMS:
-        raise ValueError(f"model.relation.mlp_norm must be one of {relation.MLP_NORMS}, got "
-                         f"{model_cfg.relation.mlp_norm!r}")
     rel = model_cfg.relation
-    if rel.online_source not in relation.ONLINE_SOURCES:
-        raise ValueError(f"model.relation.online_source must be one of "
-                         f"{relation.ONLINE_SOURCES}, got {rel.online_source!r}")
-    if rel.online_match not in relation.ONLINE_MATCHES:
-        raise ValueError(f"model.relation.online_match must be one of "
-                         f"{relation.ONLINE_MATCHES}, got {rel.online_match!r}")
     if int(rel.online_proposals) < 1:
         raise ValueError(f"model.relation.online_proposals must be >= 1, got "
                          f"{rel.online_proposals!r}")
-    if model_cfg.backbone.stem_pool not in STEM_POOLS:
-        raise ValueError(f"model.backbone.stem_pool must be one of {STEM_POOLS}, got "
-                         f"{model_cfg.backbone.stem_pool!r}")
     if model_cfg.relation.box_masks and model_cfg.relation.head != "mlp":
         raise ValueError("model.relation.box_masks needs model.relation.head = 'mlp' (the masks "
                          "are two extra input channels of the union branch's MLP), got "
